@@ -1,16 +1,36 @@
 # insgps_ros: `make test` and `make demo` work on a fresh machine (they create .venv).
-PYTHON ?= python3
+#
+# .venv is ROS 2 Jazzy's Python (3.12) with Jazzy's rclpy, message packages and Fast DDS from PyPI
+# (requirements-ros.txt): the live nodes, the offline host and the tests all run in it.
+# With a ROS 2 Jazzy install sourced (/opt/ros/jazzy, Ubuntu 24.04), `make venv ROS=system` makes a
+# venv on the system Python that sees its rclpy instead (--system-site-packages, no ROS wheels).
+ROS ?= pypi
+ifeq ($(ROS),system)
+PYTHON ?= /usr/bin/python3
+VENV_FLAGS := --system-site-packages
+ROS_REQUIREMENTS :=
+else
+# The first Python 3.12 that runs: on PATH, else under pyenv.
+PYTHON ?= $(shell for p in python3.12 $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12); do \
+	$$p -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1 && { echo $$p; break; }; done)
+VENV_FLAGS :=
+ROS_REQUIREMENTS := -r requirements-ros.txt
+endif
 VENV   := .venv
 BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+STAMP  := $(VENV)/.installed-jazzy-$(ROS)
 
 .PHONY: venv test demo bench lint clean
 
-$(STAMP): requirements.txt requirements-dev.txt setup.py
-	$(PYTHON) -m venv $(VENV)
+$(STAMP): requirements.txt requirements-dev.txt requirements-ros.txt setup.py
+	@test -n "$(PYTHON)" || { echo "make: no Python 3.12 found (ROS 2 Jazzy's Python): install it" \
+		"(apt install python3.12, or pyenv install 3.12) or give make PYTHON=/path/to/python3.12" >&2; exit 2; }
+	$(PYTHON) -m venv --clear $(VENV_FLAGS) $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -r requirements-dev.txt
+	$(BIN)/pip install --quiet -r requirements-dev.txt $(ROS_REQUIREMENTS)
 	$(BIN)/pip install --quiet --no-deps -e . --config-settings editable_mode=compat
+	@$(BIN)/python -c "import rclpy, sensor_msgs.msg, nav_msgs.msg" || { echo "make: rclpy is not" \
+		"importable in $(VENV) (with ROS=system: source /opt/ros/jazzy/setup.bash first)" >&2; exit 2; }
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -21,27 +41,16 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/insgps demo --out results
 
-# `make bench`: speed and memory benchmark (issue 5; not part of `make test`). Simulates 20- and
-# 60-minute bags into bench/out/ once (~2 GB with the outputs), prints the table, writes bench/results.json.
+# `make bench`: speed and memory benchmark (not part of `make test`). Simulates 20- and 60-minute
+# bags into bench/out/ once (~2 GB with the outputs), prints the table, writes bench/results.json.
 bench: $(STAMP)
 	$(BIN)/python bench/bench.py
 
-# `make lint`: ruff over everything, and mypy over the rclpy layer (insgps_ros/ros) against the rclpy
-# API of rclpy-intellisense, in a venv of its own: never install it into .venv (see requirements-lint.txt).
-LINT_VENV  := .venv-lint
-LINT_BIN   := $(LINT_VENV)/bin
-LINT_STAMP := $(LINT_VENV)/.installed
-
-$(LINT_STAMP): requirements.txt requirements-lint.txt
-	$(PYTHON) -m venv $(LINT_VENV)
-	echo '*' > $(LINT_VENV)/.gitignore
-	$(LINT_BIN)/pip install --quiet --upgrade pip
-	$(LINT_BIN)/pip install --quiet -r requirements.txt -r requirements-lint.txt
-	touch $(LINT_STAMP)
-
-lint: $(STAMP) $(LINT_STAMP)
-	$(BIN)/ruff check insgps_ros test
-	$(LINT_BIN)/mypy --follow-untyped-imports --check-untyped-defs insgps_ros/ros
+# `make lint`: ruff over everything, and mypy over the rclpy layer (insgps_ros/ros) against the
+# real Jazzy rclpy in .venv.
+lint: $(STAMP)
+	$(BIN)/ruff check insgps_ros test bench
+	$(BIN)/mypy insgps_ros/ros
 
 clean:
-	rm -rf $(VENV) $(LINT_VENV) results build *.egg-info
+	rm -rf $(VENV) results build install log *.egg-info
