@@ -29,6 +29,7 @@ carries them. Latency must stay below the GNSS interval.
 from __future__ import annotations
 
 import math
+import re
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -182,6 +183,7 @@ class FusionComponent:
         self.b_g = np.zeros(3)
         self._prev_ins: NavState | None = None  # last /ins/odom state as received (jump test)
         self._imu: deque[ImuSample] = deque()  # recent samples: levelling window and F
+        self._early: deque[GnssFix] = deque()  # valid fixes stamped after the newest IMU sample
         self._fixes: deque[GnssFix] = deque()  # valid fixes waiting for their INS state
         #: Called with an :class:`EpochRecord` at alignment and every accepted update (smoother).
         self.recorder: Callable[[EpochRecord], None] | None = None
@@ -190,6 +192,7 @@ class FusionComponent:
         self._last_fix_t = -math.inf
         self._last_ins_t = -math.inf
         self._last_diag_t = -math.inf
+        self._missing_reported = 0  # IMU samples found missing up to the last /diagnostics
         self._align_status = "waiting for IMU and a valid GNSS fix"
         self._last_logged = ""
         self._dt = 0.01  # IMU interval, s (measured at alignment)
@@ -238,14 +241,33 @@ class FusionComponent:
             out.extend(self._try_align())
             if not self.aligned:
                 out.extend(self._diagnostics(s.t, force=False))
+        while self._early and self._early[0].t <= s.t + STAMP_TOLERANCE:
+            out.extend(self._take_fix(self._early.popleft()))
         return out
 
     def on_fix(self, fix: GnssFix) -> FusionOutput:
-        """A ``/gps/fix`` message; unusable ones (:func:`fix_problem`) are counted and dropped."""
-        out = FusionOutput()
+        """A ``/gps/fix`` message; unusable ones (:func:`fix_problem`) are counted and dropped.
+
+        A fix is taken once the IMU stream has reached its stamp, after the output
+        of that IMU sample. DDS gives no order between two topics, so a fix may
+        arrive before or after the IMU sample of the same stamp; either way the
+        result is the same, and the same as offline, where the bag's log time
+        orders them.
+        """
         if fix_problem(fix) is not None:
             self.counters.fixes_invalid += 1
-            return out
+            return FusionOutput()
+        if not self._imu or self._imu[-1].t < fix.t - STAMP_TOLERANCE:
+            self._early.append(fix)
+            while self._early[0].t < fix.t - float(self.values["ins.buffer_length"]):
+                self._early.popleft()  # no IMU for that long: nothing to fuse them with
+                self.counters.fixes_too_old += 1
+            return FusionOutput()
+        return self._take_fix(fix)
+
+    def _take_fix(self, fix: GnssFix) -> FusionOutput:
+        """A valid fix the IMU has caught up with: to the aligner, fused, or queued for its INS state."""
+        out = FusionOutput()
         if not self.aligned:
             self.aligner.on_fix(fix)
         if self.aligned and self.navs_cover(fix.t):
@@ -426,10 +448,12 @@ class FusionComponent:
         self._navs.append(nav)
         while self._navs[0].t < nav.t - float(self.values["ins.buffer_length"]):
             self._navs.popleft()
-        while self._fixes and self._fixes[0].t <= nav.t + STAMP_TOLERANCE:
-            out.extend(self._fuse(self._fixes.popleft()))
+        # The output at a fix epoch is the state before that fix is fused, whichever of the
+        # fix and the INS state arrived first (see on_fix).
         out.extend(self._publish(self.nav))
         out.extend(self._diagnostics(nav.t, force=False))
+        while self._fixes and self._fixes[0].t <= nav.t + STAMP_TOLERANCE:
+            out.extend(self._fuse(self._fixes.popleft()))
         return out
 
     def _fix_covariance(self, fix: GnssFix) -> NDArray:
@@ -583,37 +607,69 @@ class FusionComponent:
         out.fix.append(nav_to_fix(nav, self.ekf.P[DR, DR], str(self.values["base_frame"])))
         return out
 
-    def check_inputs(self, t_now: float) -> FusionOutput:
-        """For the live host's timer: diagnostics at node-clock time ``t_now`` (s), naming missing inputs."""
-        return self._diagnostics(t_now, force=True)
+    def check_inputs(
+        self, t_now: float, imu_silence: float | None, ins_silence: float | None = None
+    ) -> FusionOutput:
+        """For the live host's timer: ``/diagnostics`` now, naming missing inputs.
 
-    def _status(self, t: float) -> tuple[int, str]:
-        """Level and message of the fusion's state at time ``t``."""
+        Parameters
+        ----------
+        t_now : float
+            Node clock, s (the message's stamp).
+        imu_silence, ins_silence : float or None
+            Node-clock seconds since the IMU and ``/ins/odom`` last arrived (None:
+            never). Staleness is measured on arrival, so sensor stamps in another
+            time base (a bag played without ``--clock``, a driver in GPS time)
+            never make a fusing filter look stale.
+        """
+        return self._diagnostics(t_now, force=True, silence=(imu_silence, ins_silence))
+
+    def _stream_silence(self) -> tuple[float | None, float | None]:
+        """IMU and INS silences in the sensors' own time (stamps), for diagnostics within the stream."""
+        t = self._imu[-1].t if self._imu else math.nan
+        return (0.0 if self._imu else None), t - self._last_ins_t
+
+    def _gnss_age(self) -> float:
+        """Sensor time since the last fix was used, s (newest IMU stamp minus the fix stamp)."""
+        return (self._imu[-1].t if self._imu else math.nan) - self._last_fix_t
+
+    def _status(self, imu_silence: float | None, ins_silence: float | None) -> tuple[int, str]:
+        """Level and message of the fusion's state."""
         timeout = float(self.values["ins.timeout"])
-        if not self._imu or t - self._imu[-1].t > timeout:
-            return (
-                DIAG_ERROR,
-                "no /imu/data received" if not self._imu else f"no /imu/data for {t - self._imu[-1].t:.1f} s",
-            )
+        imu_topic = str(self.values["imu_topic"])
+        if imu_silence is None:
+            return DIAG_ERROR, f"no {imu_topic} received"
+        if imu_silence > timeout:
+            return DIAG_ERROR, f"no {imu_topic} for {imu_silence:.1f} s"
         if not self.aligned:
             return DIAG_WARN, self._align_status
-        if not self.internal and t - self._last_ins_t > timeout:
+        if not self.internal and not (ins_silence is not None and ins_silence <= timeout):
+            never = ins_silence is None or math.isinf(ins_silence)
+            silent = "received" if never else f"for {ins_silence:.1f} s"
             return DIAG_ERROR, (
-                f"no /ins/odom for {t - self._last_ins_t:.1f} s: start 'ros2 run insgps_ros ins_node' "
-                "or set ins.mode: internal"
+                f"no /ins/odom {silent}: start 'ros2 run insgps_ros ins_node' or set ins.mode: internal"
             )
-        if t - self._last_fix_t > 2.0:
-            return DIAG_WARN, f"GNSS outage for {t - self._last_fix_t:.1f} s: INS only"
+        missing = self.gate.missing - self._missing_reported
+        if missing > 0:
+            return DIAG_WARN, (
+                f"{missing} IMU samples missing since the last report ({self.gate.missing} in all): "
+                "input queue overflow or driver"
+            )
+        if self._gnss_age() > 2.0:
+            return DIAG_WARN, f"GNSS outage for {self._gnss_age():.1f} s: INS only"
         return DIAG_OK, "aligned"
 
-    def _diagnostics(self, t: float, force: bool) -> FusionOutput:
+    def _diagnostics(
+        self, t: float, force: bool, silence: tuple[float | None, float | None] | None = None
+    ) -> FusionOutput:
         out = FusionOutput()
         if not force and t - self._last_diag_t < float(self.values["diagnostics_period"]):
             return out
         self._last_diag_t = t
         c = self.counters
-        level_, message = self._status(t)
-        gnss_age = t - self._last_fix_t
+        level_, message = self._status(*(silence or self._stream_silence()))
+        self._missing_reported = self.gate.missing
+        gnss_age = self._gnss_age()
         values = {
             "aligned": str(self.aligned).lower(),
             "ins_mode": str(self.values["ins.mode"]),
@@ -629,6 +685,7 @@ class FusionComponent:
             "velocities_rejected_by_gate": str(c.velocities_rejected),
             "position_reinitialisations": str(c.reinitialisations),
             "imu_samples_dropped": str(sum(self.gate.counts.values())),
+            "imu_samples_missing": str(self.gate.missing),
             "imu_gaps": str(self.gate.gaps),
             "restarts": str(self.loops),
         }
@@ -636,10 +693,10 @@ class FusionComponent:
             values[f"accel_bias_{axis}_m_s2"] = f"{a:.3e}"
             values[f"gyro_bias_{axis}_rad_s"] = f"{g:.3e}"
         out.diagnostics.append((t, [DiagStatus("insgps_ros: fusion", level_, message, "insgps_ros", values)]))
-        key = message.split(" for ")[0].split(":")[0]  # the kind of problem, not its numbers
+        key = re.sub(r"[0-9.]+", "#", message.split(" for ")[0].split(":")[0])  # the kind, not the numbers
         if level_ != DIAG_OK and key != self._last_logged:
-            # Progress of the alignment is news, not a warning, in the log.
-            out.log.append((level_ if self.aligned else DIAG_OK, message))
+            # Progress of the alignment is news, not a warning, in the log; a missing input is.
+            out.log.append((DIAG_OK if level_ == DIAG_WARN and not self.aligned else level_, message))
         self._last_logged = key if level_ != DIAG_OK else ""
         return out
 

@@ -45,6 +45,11 @@ class ImuGate:
     counts: dict[str, int] = field(default_factory=lambda: {INVALID: 0, DUPLICATE: 0, BACKWARD: 0, LOOP: 0})
     gaps: int = 0
     last_gap: float = 0.0
+    #: Samples missing between accepted ones (from the stamps: lost by a queue, a driver, a bag).
+    missing: int = 0
+    #: Running estimate of the sample interval, s (NaN until two samples).
+    interval: float = math.nan
+    _late_run: int = 0
 
     def check(self, s: ImuSample) -> str:
         """``ok``, ``invalid``, ``duplicate``, ``backward`` or ``loop`` for sample ``s``."""
@@ -55,15 +60,38 @@ class ImuGate:
         elif s.t <= self.last_t + 1e-9:
             verdict = DUPLICATE if abs(s.t - self.last_t) <= 1e-9 else BACKWARD
         else:
-            if s.t - self.last_t > self.gap_warning and math.isfinite(self.last_t):
-                self.gaps += 1
-                self.last_gap = s.t - self.last_t
+            if math.isfinite(self.last_t):
+                dt = s.t - self.last_t
+                self._count_missing(dt)
+                if dt > self.gap_warning:
+                    self.gaps += 1
+                    self.last_gap = dt
             self.last_t = s.t
             return OK
         self.counts[verdict] += 1
         if verdict == LOOP:
             self.last_t = s.t
         return verdict
+
+
+    def _count_missing(self, dt: float) -> None:
+        """Count the samples an interval of ``dt`` s lacks, and track the nominal interval.
+
+        The interval estimate follows intervals within half and one and a half
+        of it (driver jitter); a longer one lacks ``round(dt / interval) - 1``
+        samples. A rate that changes for good (20 long intervals in a row, or a
+        short one) resets the estimate.
+        """
+        est = self.interval
+        if not est > 0.0 or dt < 0.5 * est:
+            self.interval, self._late_run = dt, 0
+        elif dt < 1.5 * est:
+            self.interval, self._late_run = est + 0.01 * (dt - est), 0
+        else:
+            self.missing += round(dt / est) - 1
+            self._late_run += 1
+            if self._late_run >= 20:
+                self.interval, self._late_run = dt, 0
 
 
 def fix_problem(fix: GnssFix) -> str | None:
@@ -110,3 +138,33 @@ class Mounting:
             # orientation of the IMU in the world -> of the body: C_b_w = C_imu_w C_b_imu.
             q = dcm_to_quat(quat_to_dcm(s.orientation_xyzw) @ C.T)
         return ImuSample(s.t, C @ s.f_ib_b, C @ s.w_ib_b, q, s.frame_id)
+
+
+@dataclass
+class StampSkew:
+    """Sensor stamps against the host's clock at arrival: one warning when they are far apart.
+
+    Staleness is measured on arrival, so a skew does not disturb the filter; but
+    it usually means a bag played without ``--clock`` (stamps of the recording
+    day) or a driver stamping in another time base (GPS time is 18 s ahead of
+    UTC), which a user wants to know once.
+
+    Parameters
+    ----------
+    limit : float
+        Skew that is reported, s.
+    """
+
+    limit: float = 5.0
+    warned: bool = False
+
+    def check(self, topic: str, stamp: float, arrival: float) -> str | None:
+        """The warning line for a ``topic`` message stamped ``stamp`` arriving at ``arrival`` (s), once."""
+        skew = stamp - arrival
+        if self.warned or abs(skew) <= self.limit:
+            return None
+        self.warned = True
+        return (
+            f"{topic} stamps are {skew:+.1f} s from the node clock: play bags with --clock and "
+            "use_sim_time, or check the driver's time base (diagnostics use arrival times)"
+        )

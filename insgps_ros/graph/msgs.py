@@ -27,13 +27,15 @@ Time
 ----
 Plain data carry the measurement time ``t`` as float seconds since the epoch
 of the message stamps (Unix time for real recordings, scenario time for
-simulations). On the wire it is quantised to 1 ns (``builtin_interfaces/Time``).
-:func:`t_to_ns` and :func:`ns_to_t` are exact inverses for any ``t`` that is a
-whole number of nanoseconds, and for any ``t`` above about 2^23 s (float
-resolution coarser than 1 ns, e.g. Unix time). A float ``t`` near Unix time
-has a resolution of about 0.24 us, so a stamp that goes bag -> plain data ->
-bag can move by up to about 120 ns; keep ``stamp_ns`` (int ns) where stamps
-must match exactly.
+simulations). On the wire it is an integer number of nanoseconds
+(``builtin_interfaces/Time``). Near Unix time a float has a resolution of about
+0.24 us, so ``ns -> t -> ns`` by arithmetic alone would move a stamp by up to
+120 ns. Stamps are therefore kept exact: every stamp decoded from a message
+is remembered (:data:`STAMPS`, the last few thousand), and :func:`t_to_ns`
+gives back the very nanoseconds of a remembered ``t``. An output stamped with
+an input's time (``/odometry/filtered`` at an IMU sample, ``/ins/reset`` at a
+GNSS epoch) so carries the input's stamp to the nanosecond, and joins it
+exactly. Other times are rounded to the nearest ns.
 
 Conventions
 -----------
@@ -77,6 +79,7 @@ __all__ = [
     "SERVICE_GLONASS",
     "SERVICE_GPS",
     "SERVICE_UNKNOWN",
+    "STAMPS",
     "STATUS_FIX",
     "STATUS_GBAS_FIX",
     "STATUS_NO_FIX",
@@ -87,6 +90,7 @@ __all__ = [
     "ImuSample",
     "MsgTypes",
     "Odom",
+    "StampBook",
     "diagnostics_from_msg",
     "diagnostics_to_msg",
     "fix_from_cdr",
@@ -245,8 +249,41 @@ class MsgTypes:
 # --------------------------------------------------------------------------- time
 
 
+class StampBook:
+    """The integer-nanosecond stamps behind recent float times.
+
+    A float ``t`` made from a stamp by :func:`ns_to_t` is the same float every
+    time, so it keys the stamp it came from. Two generations of ``size``
+    entries keep the last ``size`` to ``2 size`` stamps (at 1 kHz, 16 s or more:
+    corrections refer back at most ``ins.buffer_length``) in bounded memory.
+    """
+
+    def __init__(self, size: int = 1 << 14) -> None:
+        self._size = size
+        self._new: dict[float, int] = {}
+        self._old: dict[float, int] = {}
+
+    def remember(self, ns: int) -> float:
+        """The float time of stamp ``ns`` (ns), remembered."""
+        t = ns_to_t(ns)
+        new = self._new
+        new[t] = ns
+        if len(new) >= self._size:
+            self._old, self._new = new, {}
+        return t
+
+    def get(self, t: float) -> int | None:
+        """The remembered stamp (ns) of float time ``t``, or None."""
+        ns = self._new.get(t)
+        return self._old.get(t) if ns is None else ns
+
+
+#: Stamps of the messages decoded in this process (see "Time" above).
+STAMPS = StampBook()
+
+
 def t_to_ns(t: float) -> int:
-    """Float seconds to integer nanoseconds, rounded to the nearest ns.
+    """Float seconds to integer nanoseconds: the decoded stamp ``t`` came from, else rounded to 1 ns.
 
     Parameters
     ----------
@@ -263,6 +300,9 @@ def t_to_ns(t: float) -> int:
     ValueError
         If ``t`` is not finite.
     """
+    ns = STAMPS.get(t)
+    if ns is not None:
+        return ns
     t = float(t)
     if not math.isfinite(t):
         raise ValueError(f"time stamp must be finite, got {t}")
@@ -323,8 +363,8 @@ def ns_to_stamp(types: MsgTypes, ns: int) -> Any:
 
 
 def stamp_to_t(stamp: Any) -> float:
-    """``builtin_interfaces/Time`` to float seconds."""
-    return ns_to_t(stamp_to_ns(stamp))
+    """``builtin_interfaces/Time`` to float seconds (the stamp is remembered: :data:`STAMPS`)."""
+    return STAMPS.remember(stamp_to_ns(stamp))
 
 
 def t_to_stamp(types: MsgTypes, t: float) -> Any:
@@ -1016,7 +1056,7 @@ def imu_from_cdr(data: bytes | memoryview) -> ImuSample:
         if not q.any():
             q = None
     return ImuSample(
-        t=ns_to_t(ns),
+        t=STAMPS.remember(ns),
         f_ib_b=np.array(v[25:28]),
         w_ib_b=np.array(v[13:16]),
         orientation_xyzw=q,
@@ -1035,7 +1075,7 @@ def fix_from_cdr(data: bytes | memoryview) -> GnssFix:
     v = _FIX_BODY.unpack_from(data, 4 + pos)
     (cov_type,) = struct.unpack_from("<B", data, 4 + pos + 96)
     return GnssFix(
-        t=ns_to_t(ns),
+        t=STAMPS.remember(ns),
         lat_rad=v[0] / _RAD2DEG,
         lon_rad=v[1] / _RAD2DEG,
         alt_m=v[2],
@@ -1059,7 +1099,7 @@ def odom_from_cdr(data: bytes | memoryview) -> Odom:
     pos += -pos % 8
     v = _ODOM_BODY.unpack_from(data, 4 + pos)
     return Odom(
-        t=ns_to_t(ns),
+        t=STAMPS.remember(ns),
         frame_id=frame_id,
         child_frame_id=child,
         position=np.array(v[0:3]),

@@ -180,6 +180,19 @@ PARAMETERS: tuple[Param, ...] = (
     Param("diagnostics_period", 1.0, "s between /diagnostics messages", (FUSION,), True),
     Param("scenario", "harbour_patrol", "simulated scenario (config/scenarios)", (IMU_SIM, GPS_SIM)),
     Param("seed", 0, "random seed of the simulated sensor errors", (IMU_SIM, GPS_SIM)),
+    Param(
+        "sim.start_time",
+        math.nan,
+        "s, stamp of scenario time zero; NaN: imu_sim_node's clock at its start, on /sim/start_time",
+        (IMU_SIM, GPS_SIM),
+    ),
+    Param(
+        "sim.rate",
+        0.0,
+        "x real time: imu_sim_node publishes /clock at this rate (run every node with use_sim_time); "
+        "0: follow the node clock",
+        (IMU_SIM,),
+    ),
 )
 _BY_NAME = {p.name: p for p in PARAMETERS}
 #: Accepted in files but owned by ROS itself.
@@ -231,6 +244,8 @@ def check_value(name: str, value: Any) -> Value:
         raise ParameterError(f"parameter {name!r} must be one of {', '.join(p.choices)}, got {value!r}")
     if name in ("gnss.lever_arm", "imu.mounting_rpy") and len(value) != 3:
         raise ParameterError(f"parameter {name!r} must have 3 elements [x, y, z], got {value!r}")
+    if name == "sim.rate" and not value >= 0.0:
+        raise ParameterError(f"parameter {name!r} must be >= 0 (0: follow the node clock), got {value!r}")
     if name == "datum" and len(value) not in (0, 3):
         raise ParameterError(f"parameter {name!r} must be [] or [lat_deg, lon_deg, alt_m], got {value!r}")
     return value

@@ -28,6 +28,7 @@ every node (e.g. ``-p use_sim_time:=true``; not ``__node`` or ``__ns``)::
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tempfile
 from collections.abc import Mapping, Sequence
@@ -42,11 +43,10 @@ from rclpy.context import Context
 from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.utilities import remove_ros_args
 
 from insgps_ros.graph import params
 from insgps_ros.graph.params import ParameterError, Value
-from insgps_ros.ros.common import EXIT_BAD_PARAMETERS, SimShared
+from insgps_ros.ros.common import EXIT_BAD_PARAMETERS, SimShared, split_ros_args
 from insgps_ros.ros.fusion_node import FusionNode
 from insgps_ros.ros.gps_sim_node import GpsSimNode
 from insgps_ros.ros.imu_sim_node import ImuSimNode
@@ -76,6 +76,9 @@ class Options:
         ``{"initial_heading": 45.0}``; ``use_sim_time`` is accepted.
     executor : {"single", "multi"}
         See :func:`make_executor`.
+    rate : float
+        With the simulators: ``imu_sim_node`` publishes ``/clock`` at this many
+        times real time and every node runs on it (``sim.rate``, ``use_sim_time``); 0: real time.
     """
 
     params_file: Path | None = None
@@ -85,6 +88,7 @@ class Options:
     remaps: tuple[str, ...] = ()
     overrides: Mapping[str, Value] = field(default_factory=dict)
     executor: str = "single"
+    rate: float = 0.0
 
 
 def sim_parameters(run: SimulatedRun) -> dict[str, Value]:
@@ -118,6 +122,8 @@ def build_nodes(options: Options, context: Context | None = None) -> list[Node]:
     """
     files = [options.params_file] if options.params_file is not None else []
     common = dict(options.overrides)
+    if options.sim and options.rate > 0.0:
+        common["use_sim_time"] = True
     nodes: list[Node] = []
     try:
         with tempfile.TemporaryDirectory(prefix="insgps_bringup_") as tmp:
@@ -129,7 +135,9 @@ def build_nodes(options: Options, context: Context | None = None) -> list[Node]:
                 if options.seed is not None:
                     sim_overrides["seed"] = int(options.seed)
                 kw = _node_kwargs(files, options.remaps, sim_overrides, context)
-                imu_sim = ImuSimNode(shared=shared, **kw)
+                clock = {"sim.rate": float(options.rate)} if options.rate > 0.0 else {}
+                imu_kw = _node_kwargs(files, options.remaps, {**sim_overrides, **clock}, context)
+                imu_sim = ImuSimNode(shared=shared, **imu_kw)
                 nodes.append(imu_sim)
                 nodes.append(GpsSimNode(shared=shared, **kw))
                 sim_file = Path(tmp) / "sim_parameters.yaml"
@@ -166,6 +174,16 @@ def make_executor(kind: str = "single", context: Context | None = None) -> Execu
     raise ValueError(f"executor must be single or multi, got {kind!r}")
 
 
+def _rate(text: str) -> float:
+    try:
+        rate = float(text)
+    except ValueError:
+        rate = math.nan
+    if not rate > 0.0:
+        raise argparse.ArgumentTypeError(f"rate must be a number > 0, got {text!r}")
+    return rate
+
+
 def _remap(text: str) -> str:
     if ":=" not in text or text.startswith(":=") or text.endswith(":="):
         raise argparse.ArgumentTypeError(f"remap must be FROM:=TO, got {text!r}")
@@ -190,11 +208,18 @@ def parse_args(argv: Sequence[str]) -> Options:
     )
     ap.add_argument("--use-sim-time", action="store_true", help="every node on /clock time")
     ap.add_argument(
+        "--rate",
+        type=_rate,
+        default=0.0,
+        metavar="R",
+        help="simulate at R x real time on a /clock that imu_sim_node publishes (every node on it)",
+    )
+    ap.add_argument(
         "--executor", choices=("single", "multi"), default="single", help="rclpy executor (default: single)"
     )
     ns = ap.parse_args(list(argv))
-    if ns.no_sim and (ns.scenario is not None or ns.seed is not None):
-        ap.error("--scenario and --seed need the simulators (drop --no-sim)")
+    if ns.no_sim and (ns.scenario is not None or ns.seed is not None or ns.rate > 0.0):
+        ap.error("--scenario, --seed and --rate need the simulators (drop --no-sim)")
     overrides: dict[str, Value] = {"use_sim_time": True} if ns.use_sim_time else {}
     return Options(
         params_file=ns.params,
@@ -204,6 +229,7 @@ def parse_args(argv: Sequence[str]) -> Options:
         remaps=tuple(ns.remap),
         overrides=overrides,
         executor=ns.executor,
+        rate=ns.rate,
     )
 
 
@@ -220,12 +246,13 @@ def _precheck(options: Options) -> None:
 def main(args: list[str] | None = None) -> int:
     """``ros2 run insgps_ros bringup [--params FILE] [--no-sim] [--scenario S] [--seed N] [--remap A:=B]``."""
     argv = list(sys.argv if args is None else args)
+    ros_args, own_args = split_ros_args(argv[1:])
     logger = rclpy.logging.get_logger("bringup")
-    rclpy.init(args=argv)
+    rclpy.init(args=argv[:1] + ros_args)
     executor: Executor | None = None
     nodes: list[Node] = []
     try:
-        options = parse_args(remove_ros_args(args=argv)[1:])
+        options = parse_args(own_args)
         try:
             _precheck(options)
         except ParameterError as exc:

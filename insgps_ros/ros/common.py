@@ -29,7 +29,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from insgps_ros.graph.msgs import DIAG_ERROR, DIAG_WARN, MsgTypes, ns_to_t
 from insgps_ros.graph.params import ParameterError, Value, check_value
@@ -37,8 +37,15 @@ from insgps_ros.ros import schema
 from insgps_ros.sim.scenario import SimulatedRun, load_scenario, simulate
 
 #: Sensor inputs (and the simulated sensors' outputs): best effort, so best-effort and reliable
-#: publishers and ``ros2 bag play`` all reach the subscriptions.
-SENSOR_QOS: QoSProfile = qos_profile_sensor_data
+#: publishers and ``ros2 bag play`` all reach the subscriptions; volatile; and a queue for a second
+#: of a 1 kHz IMU (rclpy's sensor-data profile keeps 5), so a subscriber that falls behind for a
+#: moment (a burst from a player catching up, a slow callback) catches up instead of losing samples.
+SENSOR_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
 #: Outputs: reliable, depth 10, volatile; reliable and best-effort subscribers both receive them.
 OUTPUT_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
@@ -48,13 +55,25 @@ OUTPUT_QOS = QoSProfile(
 )
 #: ``/ins/reset`` and ``/ins/imu_bias`` (both directions): reliable (DESIGN.md section 3).
 CORRECTION_QOS = OUTPUT_QOS
-#: ``/ins/odom`` into the fusion: reliable, with room for a second of the INS rate should the
+#: ``/ins/odom`` into the fusion: reliable, with room for a second of a 1 kHz INS should the
 #: fusion fall behind (the lost-correction test compares consecutive states).
 INS_ODOM_IN_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
-    depth=100,
+    depth=1000,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
+)
+
+#: ``/clock`` as rclpy's and rclcpp's time sources subscribe it: best effort, keep last 1.
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+#: Where ``imu_sim_node`` announces the stamp of scenario time zero to ``gps_sim_node``.
+START_TIME_TOPIC = "sim/start_time"
+#: Latched, so a simulator that starts later still gets it.
+START_TIME_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
 #: Exit status of a node whose parameters are unusable.
@@ -196,17 +215,16 @@ class ComponentNode(Node):
 
 
 class SimShared:
-    """What the simulator nodes of one process share: the simulated run and the start time.
+    """The simulated run that the simulator nodes of one process share.
 
     ``simulate`` is deterministic for a scenario and seed, so two simulator
-    nodes agree anyway; sharing saves the work, and a common ``t0`` keeps the
-    GNSS stamps on the IMU sample grid.
+    nodes agree anyway; sharing saves the work. (They share their time origin
+    through ``/sim/start_time``, in one process or several.)
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._runs: dict[tuple[str, int], SimulatedRun] = {}
-        self._t0: float | None = None
 
     def run(self, scenario: str, seed: int) -> SimulatedRun:
         """The simulated run of ``scenario`` (name or path) and ``seed``."""
@@ -216,12 +234,28 @@ class SimShared:
                 self._runs[key] = simulate(load_scenario(scenario), seed)
             return self._runs[key]
 
-    def t0(self, now: float) -> float:
-        """The stamp of scenario time zero: ``now`` for the first caller, the same for every later one."""
-        with self._lock:
-            if self._t0 is None:
-                self._t0 = now
-            return self._t0
+
+def split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """``argv`` (without the program name) split into ROS arguments and the program's own.
+
+    ROS arguments are those between ``--ros-args`` and ``--`` (or the end), as
+    many times as given, with their ``--ros-args`` markers. Only these go to
+    ``rclpy.init``: rcl reads any other argument containing ``:=`` as a
+    (deprecated) global remapping rule, so ``--remap FROM:=TO`` of the
+    program's own would be taken from it.
+    """
+    ros: list[str] = []
+    own: list[str] = []
+    inside = False
+    for arg in argv:
+        if arg == "--ros-args":
+            inside = True
+            ros.append(arg)
+        elif inside and arg == "--":
+            inside = False
+        else:
+            (ros if inside else own).append(arg)
+    return ros, own
 
 
 def spin_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:

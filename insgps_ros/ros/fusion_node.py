@@ -28,13 +28,16 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import Imu, NavSatFix
 
 from insgps_ros.graph.fusion import FusionComponent, FusionOutput
+from insgps_ros.graph.inputs import StampSkew
 from insgps_ros.graph.msgs import (
     diagnostics_to_msg,
-    fix_from_msg,
-    fix_to_msg,
-    imu_from_msg,
-    imu_to_msg,
-    odom_from_msg,
+    fix_from_cdr,
+    fix_to_cdr,
+    imu_from_cdr,
+    imu_to_cdr,
+    ns_to_t,
+    odom_from_cdr,
+    odom_to_cdr,
     odom_to_msg,
     velocity_from_msg,
 )
@@ -87,8 +90,9 @@ class FusionNode(ComponentNode):
                 self.destroy_node()
                 raise ParameterError(f"parameter 'publish_tf': true needs tf2_ros ({exc})") from None
             self.tf = TransformBroadcaster(self)
-        self.create_subscription(Imu, self.str_param("imu_topic"), self._on_imu, SENSOR_QOS)
-        self.create_subscription(NavSatFix, self.str_param("gnss_topic"), self._on_fix, SENSOR_QOS)
+        # The IMU-rate traffic is raw CDR both ways (msgs' codecs): no rclpy message objects.
+        self.create_subscription(Imu, self.str_param("imu_topic"), self._on_imu, SENSOR_QOS, raw=True)
+        self.create_subscription(NavSatFix, self.str_param("gnss_topic"), self._on_fix, SENSOR_QOS, raw=True)
         vel_topic = self.str_param("gnss_velocity_topic")
         if vel_topic:
             vel_type = (
@@ -99,44 +103,62 @@ class FusionNode(ComponentNode):
             self.create_subscription(vel_type, vel_topic, self._on_velocity, SENSOR_QOS)
         mode = self.str_param("ins.mode")
         if mode == "external":
-            self.create_subscription(Odometry, "ins/odom", self._on_ins_odom, INS_ODOM_IN_QOS)
+            self.create_subscription(Odometry, "ins/odom", self._on_ins_odom, INS_ODOM_IN_QOS, raw=True)
+        # Node-clock arrival times (ns) of the IMU and /ins/odom: staleness is measured on arrival.
+        self._imu_arrival: int | None = None
+        self._ins_arrival: int | None = None
+        self._skew = StampSkew()
         self.timer = self.create_timer(self.float_param("diagnostics_period"), self._check_inputs)
         self.get_logger().info(
             f"ins.mode {mode}; IMU on {self.resolve_topic_name(self.str_param('imu_topic'))}, "
             f"GNSS on {self.resolve_topic_name(self.str_param('gnss_topic'))}"
         )
 
-    def _on_imu(self, msg: Imu) -> None:
-        self._emit(self.fusion.on_imu(imu_from_msg(msg)))
+    def _on_imu(self, data: bytes) -> None:
+        now = self.get_clock().now().nanoseconds
+        self._imu_arrival = now
+        sample = imu_from_cdr(data)
+        if not self._skew.warned:
+            line = self._skew.check(self.str_param("imu_topic"), sample.t, ns_to_t(now))
+            if line is not None:
+                self.get_logger().warning(line)
+        self._emit(self.fusion.on_imu(sample))
 
-    def _on_fix(self, msg: NavSatFix) -> None:
-        self._emit(self.fusion.on_fix(fix_from_msg(msg)))
+    def _on_fix(self, data: bytes) -> None:
+        self._emit(self.fusion.on_fix(fix_from_cdr(data)))
 
     def _on_velocity(self, msg: Any) -> None:
         self._emit(self.fusion.on_velocity(velocity_from_msg(msg)))
 
-    def _on_ins_odom(self, msg: Odometry) -> None:
-        self._emit(self.fusion.on_ins_odom(odom_from_msg(msg)))
+    def _on_ins_odom(self, data: bytes) -> None:
+        self._ins_arrival = self.get_clock().now().nanoseconds
+        self._emit(self.fusion.on_ins_odom(odom_from_cdr(data)))
 
     def _check_inputs(self) -> None:
-        now = self.now_s()
-        if now > 0.0:  # use_sim_time before the first /clock
-            self._emit(self.fusion.check_inputs(now))
+        now = self.get_clock().now().nanoseconds
+        if now <= 0:  # use_sim_time before the first /clock
+            return
+
+        def silence(arrival: int | None) -> float | None:
+            return None if arrival is None else ns_to_t(now - arrival)
+
+        self._emit(
+            self.fusion.check_inputs(ns_to_t(now), silence(self._imu_arrival), silence(self._ins_arrival))
+        )
 
     def _emit(self, out: FusionOutput) -> None:
         """Publish a component output and log its lines."""
         types = self.types
         for reset in out.reset:
-            self.pub_reset.publish(odom_to_msg(types, reset))
+            self.pub_reset.publish(odom_to_cdr(reset))
         for bias in out.bias:
-            self.pub_bias.publish(imu_to_msg(types, bias))
+            self.pub_bias.publish(imu_to_cdr(bias))
         for odom in out.odom:
-            msg = odom_to_msg(types, odom)
-            self.pub_odom.publish(msg)
+            self.pub_odom.publish(odom_to_cdr(odom))
             if self.tf is not None:
-                self.tf.sendTransform(transform_from_odometry(msg))
+                self.tf.sendTransform(transform_from_odometry(odom_to_msg(types, odom)))
         for fix in out.fix:
-            self.pub_fix.publish(fix_to_msg(types, fix))
+            self.pub_fix.publish(fix_to_cdr(fix))
         for t, statuses in out.diagnostics:
             self.pub_diag.publish(diagnostics_to_msg(types, t, statuses))
         for level, line in out.log:

@@ -2,25 +2,40 @@
 
 Hosts :class:`insgps_ros.graph.gps_sim.GpsSimComponent`. A timer at the fix
 rate releases the fixes whose stamp has come on the node clock (epochs in an
-outage are published as ``STATUS_NO_FIX``, as receivers do); scenario time
-zero is the clock at the first tick. Published with sensor-data QoS.
+outage are published as ``STATUS_NO_FIX``, as receivers do). Published with
+sensor-data QoS.
 
-Parameters: ``scenario``, ``seed``, ``gnss_topic``, ``use_sim_time``.
+Time. Scenario time zero is stamp ``sim.start_time`` if set, else the one that
+``imu_sim_node`` publishes on ``/sim/start_time`` (transient local: it reaches
+this node whether it starts before or after the IMU simulator, in the same
+process or another), so the fixes lie on the IMU's time line. A new start time
+(the IMU simulator restarted) starts the fixes over.
+
+Parameters: ``scenario``, ``seed``, ``gnss_topic``, ``sim.start_time``, ``use_sim_time``.
 
     ros2 run insgps_ros gps_sim_node --ros-args -p scenario:=paper_planar
 """
 
 from __future__ import annotations
 
+import math
 import sys
 from typing import Any
 
+from builtin_interfaces.msg import Time
 from sensor_msgs.msg import NavSatFix
 
 from insgps_ros.graph.gps_sim import GpsSimComponent
-from insgps_ros.graph.msgs import fix_to_msg
+from insgps_ros.graph.msgs import fix_to_cdr, stamp_to_t
 from insgps_ros.graph.params import GPS_SIM
-from insgps_ros.ros.common import SENSOR_QOS, ComponentNode, SimShared, msg_types, spin_node
+from insgps_ros.ros.common import (
+    SENSOR_QOS,
+    START_TIME_QOS,
+    START_TIME_TOPIC,
+    ComponentNode,
+    SimShared,
+    spin_node,
+)
 
 
 class GpsSimNode(ComponentNode):
@@ -29,7 +44,7 @@ class GpsSimNode(ComponentNode):
     Parameters
     ----------
     shared : SimShared, optional
-        Run and start time shared with an ``imu_sim_node`` in the same process.
+        The simulated run, shared with an ``imu_sim_node`` in the same process.
     **kwargs
         ``rclpy.node.Node`` keyword arguments.
     """
@@ -38,24 +53,42 @@ class GpsSimNode(ComponentNode):
         super().__init__(GPS_SIM, **kwargs)
         self.shared = shared if shared is not None else SimShared()
         self.run = self.shared.run(self.str_param("scenario"), self.int_param("seed"))
-        self.types = msg_types()
         self.sim: GpsSimComponent | None = None
+        start = self.float_param("sim.start_time")
+        self.t0: float | None = None if math.isnan(start) else start
+        if self.t0 is None:
+            self.create_subscription(Time, START_TIME_TOPIC, self._on_start_time, START_TIME_QOS)
         self.pub_fix = self.create_publisher(NavSatFix, self.str_param("gnss_topic"), SENSOR_QOS)
         rate = float(self.run.scenario.gnss.rate_hz)
         self.timer = self.create_timer(1.0 / rate, self._tick)
         self.get_logger().info(
             f"scenario {self.run.scenario.name!r} (seed {self.values['seed']}): "
             f"{len(self.run.gnss.t)} GNSS epochs at {rate:g} Hz"
+            + ("" if self.t0 is None else f", scenario start at stamp {self.t0:.3f} s")
         )
+
+    def _on_start_time(self, msg: Time) -> None:
+        t0 = stamp_to_t(msg)
+        if t0 != self.t0:
+            if self.t0 is not None:
+                self.get_logger().info(f"new scenario start at stamp {t0:.3f} s: fixes start over")
+            self.t0, self.sim = t0, None
 
     def _tick(self) -> None:
         now = self.now_s()
         if now <= 0.0:  # use_sim_time before the first /clock
             return
         if self.sim is None:
-            self.sim = GpsSimComponent(self.run, self.shared.t0(now))
+            if self.t0 is None:
+                self.get_logger().info(
+                    f"waiting for the scenario start time on {self.resolve_topic_name(START_TIME_TOPIC)} "
+                    "(published by imu_sim_node; or set sim.start_time)",
+                    throttle_duration_sec=5.0,
+                )
+                return
+            self.sim = GpsSimComponent(self.run, self.t0)
         for fix in self.sim.until(now):
-            self.pub_fix.publish(fix_to_msg(self.types, fix))
+            self.pub_fix.publish(fix_to_cdr(fix))
         if self.sim.done:
             self.get_logger().info("scenario finished: no more GNSS fixes")
             self.timer.cancel()

@@ -1,38 +1,64 @@
 """``imu_sim_node``: a simulated scenario's IMU samples (``/imu/data``) and truth (``/ground_truth/odom``).
 
 Hosts :class:`insgps_ros.graph.imu_sim.ImuSimComponent`. A timer at the IMU
-rate releases the samples whose stamp has come on the node clock; scenario
-time zero is the clock at the first tick (with ``use_sim_time``: the first
-tick after ``/clock`` started). ``/imu/data`` is published with sensor-data
-QoS, ``/ground_truth/odom`` reliable.
+rate releases the samples whose stamp has come. ``/imu/data`` is published
+with sensor-data QoS, ``/ground_truth/odom`` reliable.
 
-Parameters (``insgps_ros.graph.params``): ``scenario``, ``seed``, ``imu_topic``, ``use_sim_time``.
-The simulated IMU's grade is the scenario's.
+Time. Scenario time zero is stamp ``sim.start_time`` if set, else the node's
+clock when it starts (with ``use_sim_time``: the first ``/clock``). The node
+publishes that stamp on ``/sim/start_time`` (reliable, transient local), so a
+``gps_sim_node`` in another process, started before or after it, stamps its
+fixes on the same time line. With ``sim.rate: R > 0`` the node is the clock:
+it publishes ``/clock`` running at R times real time from the wall time at its
+start, and releases the samples by that clock; run every node of the graph
+with ``use_sim_time: true`` (``bringup --rate R`` does).
+
+Parameters (``insgps_ros.graph.params``): ``scenario``, ``seed``, ``imu_topic``,
+``sim.start_time``, ``sim.rate``, ``use_sim_time``. The simulated IMU's grade is the scenario's.
 
     ros2 run insgps_ros imu_sim_node --ros-args -p scenario:=paper_planar
+    ros2 run insgps_ros imu_sim_node --ros-args -p scenario:=paper_planar -p sim.rate:=10.0 \
+        -p use_sim_time:=true
 """
 
 from __future__ import annotations
 
+import math
 import sys
+import time
 from typing import Any
 
+from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
+from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu
 
 from insgps_ros.graph.imu_sim import ImuSimComponent
-from insgps_ros.graph.msgs import imu_to_msg, odom_to_msg
+from insgps_ros.graph.msgs import imu_to_cdr, ns_to_t, odom_to_cdr, t_to_ns
 from insgps_ros.graph.params import IMU_SIM
-from insgps_ros.ros.common import OUTPUT_QOS, SENSOR_QOS, ComponentNode, SimShared, msg_types, spin_node
+from insgps_ros.ros.common import (
+    CLOCK_QOS,
+    OUTPUT_QOS,
+    SENSOR_QOS,
+    START_TIME_QOS,
+    START_TIME_TOPIC,
+    ComponentNode,
+    SimShared,
+    spin_node,
+)
+
+#: Shortest tick of the release timer with ``sim.rate``, s of wall time.
+MIN_TICK = 0.002
 
 
 class ImuSimNode(ComponentNode):
-    """Publishes a simulated run's IMU samples and truth, paced by the node clock.
+    """Publishes a simulated run's IMU samples and truth, paced by the node clock (or its own ``/clock``).
 
     Parameters
     ----------
     shared : SimShared, optional
-        Run and start time shared with a ``gps_sim_node`` in the same process.
+        The simulated run, shared with a ``gps_sim_node`` in the same process.
     **kwargs
         ``rclpy.node.Node`` keyword arguments.
     """
@@ -41,26 +67,51 @@ class ImuSimNode(ComponentNode):
         super().__init__(IMU_SIM, **kwargs)
         self.shared = shared if shared is not None else SimShared()
         self.run = self.shared.run(self.str_param("scenario"), self.int_param("seed"))
-        self.types = msg_types()
         self.sim: ImuSimComponent | None = None
         self.pub_imu = self.create_publisher(Imu, self.str_param("imu_topic"), SENSOR_QOS)
         self.pub_truth = self.create_publisher(Odometry, "ground_truth/odom", OUTPUT_QOS)
-        rate = float(self.run.scenario.profile.rate)
-        self.timer = self.create_timer(1.0 / rate, self._tick)
+        self.pub_start = self.create_publisher(Time, START_TIME_TOPIC, START_TIME_QOS)
+        imu_rate = float(self.run.scenario.profile.rate)
+        self.rate = self.float_param("sim.rate")
+        self._clock_origin: tuple[int, int] | None = None  # (monotonic ns, clock ns) with sim.rate
+        if self.rate > 0.0:
+            self.pub_clock = self.create_publisher(ClockMsg, "/clock", CLOCK_QOS)
+            period = max(1.0 / (imu_rate * self.rate), MIN_TICK)
+            self.timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        else:
+            self.timer = self.create_timer(1.0 / imu_rate, self._tick)
         self.get_logger().info(
             f"scenario {self.run.scenario.name!r} (seed {self.values['seed']}): "
-            f"{len(self.run.t_imu)} IMU samples at {rate:g} Hz"
+            f"{len(self.run.t_imu)} IMU samples at {imu_rate:g} Hz"
+            + (f", /clock at {self.rate:g}x real time" if self.rate > 0.0 else "")
         )
 
+    def _now_ns(self) -> int:
+        """The clock the samples are released by, ns: the node clock, or the ``/clock`` published here."""
+        if self.rate <= 0.0:
+            return self.get_clock().now().nanoseconds
+        mono = time.monotonic_ns()
+        if self._clock_origin is None:
+            self._clock_origin = (mono, time.time_ns())
+        mono0, clock0 = self._clock_origin
+        now = clock0 + round((mono - mono0) * self.rate)
+        sec, nanosec = divmod(now, 1_000_000_000)
+        self.pub_clock.publish(ClockMsg(clock=Time(sec=sec, nanosec=nanosec)))
+        return now
+
     def _tick(self) -> None:
-        now = self.now_s()
-        if now <= 0.0:  # use_sim_time before the first /clock
+        now = self._now_ns()
+        if now <= 0:  # use_sim_time before the first /clock
             return
         if self.sim is None:
-            self.sim = ImuSimComponent(self.run, self.shared.t0(now))
-        for sample, truth in self.sim.until(now):
-            self.pub_imu.publish(imu_to_msg(self.types, sample))
-            self.pub_truth.publish(odom_to_msg(self.types, truth))
+            start = self.float_param("sim.start_time")
+            t0 = ns_to_t(now) if math.isnan(start) else start
+            sec, nanosec = divmod(t_to_ns(t0), 1_000_000_000)
+            self.pub_start.publish(Time(sec=sec, nanosec=nanosec))
+            self.sim = ImuSimComponent(self.run, t0)
+        for sample, truth in self.sim.until(ns_to_t(now)):
+            self.pub_imu.publish(imu_to_cdr(sample))
+            self.pub_truth.publish(odom_to_cdr(truth))
         if self.sim.done:
             self.get_logger().info("scenario finished: no more IMU samples")
             self.timer.cancel()

@@ -25,9 +25,9 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import Imu
 
 from insgps_ros.graph.ins import InsComponent
-from insgps_ros.graph.msgs import imu_from_msg, odom_from_msg, odom_to_msg
+from insgps_ros.graph.msgs import imu_from_cdr, odom_from_cdr, odom_to_cdr
 from insgps_ros.graph.params import INS
-from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, msg_types, spin_node
+from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
 
 #: The fusion's correction topic that a free INS takes its initial state from (not namespaced).
 FREE_RESET_TOPIC = "/ins/reset"
@@ -49,35 +49,35 @@ class InsNode(ComponentNode):
         super().__init__(INS, **kwargs)
         self.free = self.bool_param("ins.free")
         self.ins = InsComponent.from_params(self.values)
-        self.types = msg_types()
         odom_topic = FREE_ODOM_TOPIC if self.free else "ins/odom"
         self.pub_odom = self.create_publisher(Odometry, odom_topic, OUTPUT_QOS)
-        self.create_subscription(Imu, self.str_param("imu_topic"), self._on_imu, SENSOR_QOS)
+        # Raw CDR in and out (msgs' codecs): no rclpy message objects at the IMU rate.
+        self.create_subscription(Imu, self.str_param("imu_topic"), self._on_imu, SENSOR_QOS, raw=True)
         reset_topic = FREE_RESET_TOPIC if self.free else "ins/reset"
-        self.create_subscription(Odometry, reset_topic, self._on_reset, CORRECTION_QOS)
+        self.create_subscription(Odometry, reset_topic, self._on_reset, CORRECTION_QOS, raw=True)
         if not self.free:
-            self.create_subscription(Imu, "ins/imu_bias", self._on_bias, CORRECTION_QOS)
+            self.create_subscription(Imu, "ins/imu_bias", self._on_bias, CORRECTION_QOS, raw=True)
         self._stale_logged = 0
         self.get_logger().info(
             ("free INS: " if self.free else "")
             + f"waiting for the initial state on {self.resolve_topic_name(reset_topic)}"
         )
 
-    def _on_imu(self, msg: Imu) -> None:
-        odom = self.ins.on_imu(imu_from_msg(msg))
+    def _on_imu(self, data: bytes) -> None:
+        odom = self.ins.on_imu(imu_from_cdr(data))
         if odom is not None:
-            self.pub_odom.publish(odom_to_msg(self.types, odom))
+            self.pub_odom.publish(odom_to_cdr(odom))
 
-    def _on_reset(self, msg: Odometry) -> None:
+    def _on_reset(self, data: bytes) -> None:
         was_initialised = self.ins.initialised
-        applied = self.ins.on_reset(odom_from_msg(msg))
+        applied = self.ins.on_reset(odom_from_cdr(data))
         if applied and not was_initialised:
             nav = self.ins.nav
             self.get_logger().info(f"initialised at t={nav.t:.3f} s" if nav is not None else "initialised")
         self._report_stale()
 
-    def _on_bias(self, msg: Imu) -> None:
-        self.ins.on_bias(imu_from_msg(msg))
+    def _on_bias(self, data: bytes) -> None:
+        self.ins.on_bias(imu_from_cdr(data))
         self._report_stale()
 
     def _report_stale(self) -> None:
