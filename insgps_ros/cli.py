@@ -380,6 +380,49 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------------------------------------
+# record
+# ------------------------------------------------------------------------------------------------
+def _record_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("topics", nargs="*", metavar="TOPIC", help="topics to record (or --all)")
+    p.add_argument("--out", required=True, type=Path, metavar="BAG", help="bag directory to create")
+    p.add_argument(
+        "--all", action="store_true", help="every topic on the graph (but /rosout, /parameter_events)"
+    )
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument(
+        "--idle",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop once every topic was received and nothing came for S seconds",
+    )
+    p.add_argument("--use-sim-time", action="store_true", help="log times on /clock")
+
+
+@command("record", "record topics of the live graph into a rosbag2 MCAP bag (ros2 bag record)", _record_args)
+def cmd_record(args: argparse.Namespace) -> int:
+    """``insgps record TOPIC... --out BAG [--duration S] [--idle S]``."""
+    from insgps_ros.bag import BagError
+
+    if bool(args.topics) == args.all:
+        raise CliError("give the topics to record, or --all")
+    try:
+        from insgps_ros.ros.record import record
+    except ImportError as e:
+        raise CliError(f"insgps record needs rclpy (ROS 2 Jazzy): {e}") from None
+    ros_args = ["--ros-args", "-p", "use_sim_time:=true"] if args.use_sim_time else []
+    try:
+        counts = record(args.out, args.topics, args.duration, args.idle, ros_args)
+    except BagError as e:
+        raise CliError(str(e)) from None
+    missing = [t for t in args.topics if not counts.get(t)]
+    print(f"{args.out}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+    if missing:
+        print(f"{PROG}: warning: nothing received on {', '.join(missing)}", file=sys.stderr)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------
 # main
 # ------------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:

@@ -17,6 +17,12 @@ rotation since the levelling is applied exactly::
     C_b_e(t_a) = R_earth(t_a - t_lev) C_n_e(t_lev) Rz(psi0) C_b_L(t_a)
 
 Velocity at ``t_a`` comes from a quadratic least-squares fit of the fixes.
+
+Everything happens at a fix's stamp: the aligner takes the IMU samples in
+stamp order with the fixes (up to the first sample at or after each fix), so
+the solution is the same whether a fix arrives before or after the IMU
+samples that follow it (live, DDS gives no order between topics) and the same
+as offline. ``t_a`` is the time of that sample.
 """
 
 from __future__ import annotations
@@ -153,7 +159,8 @@ class Aligner:
         self.fix_covariance = fix_covariance
         self.lever_arm_b = lever_arm_b
         self.status = "waiting for IMU and a valid GNSS fix"
-        self._imu: deque[ImuSample] = deque()
+        self._imu: deque[ImuSample] = deque()  # tracked samples, up to the latest fix
+        self._pending: deque[ImuSample] = deque()  # samples after the latest fix, not tracked yet
         self._fixes: deque[GnssFix] = deque()
         self._t_lev = math.nan
         self._C_b_L: NDArray | None = None  # tracked attitude in the levelling frame
@@ -161,7 +168,19 @@ class Aligner:
         self._yaw_track: deque[tuple[float, float]] = deque()  # (t, yaw of C_b_L), for straightness
 
     def on_imu(self, s: ImuSample) -> None:
-        """A sample in the body frame."""
+        """A sample in the body frame (tracked when a fix at or after its stamp comes)."""
+        self._pending.append(s)
+        # Without fixes the samples are tracked all the same, a buffer length behind.
+        while self._pending[0].t < s.t - float(self.values["ins.buffer_length"]):
+            self._track(self._pending.popleft())
+
+    def _advance(self, t: float) -> None:
+        """Track the pending samples up to the first one at or after stamp ``t``."""
+        while self._pending and not (self._imu and self._imu[-1].t >= t - 1e-6):
+            self._track(self._pending.popleft())
+
+    def _track(self, s: ImuSample) -> None:
+        """Levelling window, and the attitude carried with the gyros in the levelling frame."""
         if self._imu and self._C_b_L is not None:
             C_new_old, _ = body_rotation(np.asarray(s.w_ib_b) * (s.t - self._imu[-1].t))
             self._C_b_L = self._C_b_L @ C_new_old
@@ -175,6 +194,7 @@ class Aligner:
 
     def on_fix(self, fix: GnssFix) -> None:
         """A valid fix: course history, and re-levelling while the vessel is slow."""
+        self._advance(fix.t)
         self._fixes.append(fix)
         while self._fixes and self._fixes[0].t < fix.t - float(self.values["init.course_window"]):
             self._fixes.popleft()

@@ -237,10 +237,8 @@ class FusionComponent:
         elif self.aligned and s.t - self._last_ins_t > float(self.values["ins.timeout"]):
             out.extend(self._diagnostics(s.t, force=False))
         if not self.aligned:
-            self.aligner.on_imu(s)
-            out.extend(self._try_align())
-            if not self.aligned:
-                out.extend(self._diagnostics(s.t, force=False))
+            self.aligner.on_imu(s)  # (the aligner solves at fixes)
+            out.extend(self._diagnostics(s.t, force=False))
         while self._early and self._early[0].t <= s.t + STAMP_TOLERANCE:
             out.extend(self._take_fix(self._early.popleft()))
         return out
@@ -306,14 +304,8 @@ class FusionComponent:
             self.counters.velocities_rejected += 1
             return out
         self.counters.velocities_accepted += 1
-        b_a, b_g = self.b_a, self.b_g
-        self._record(before)
-        self.nav, self.b_a, self.b_g = self.ekf.correct(self.nav, self.b_a, self.b_g)
-        self._navs.clear()
-        self._navs.append(self.nav)
-        if not self.internal:
-            self._pending = _Correction(self.nav.t, self.b_a - b_a, self.b_g - b_g, self.nav)
-        out.extend(self._send_correction(self.nav))
+        self._record(before, at)
+        out.extend(self._feed_back(at))
         return out
 
     def navs_cover(self, t: float) -> bool:
@@ -411,6 +403,10 @@ class FusionComponent:
             self.recorder(EpochRecord(nav.t, nav, self.b_a, self.b_g, x0, P0, x0, P0, np.eye(self.ekf.n)))
         out.extend(self._send_correction(nav, first=True))
         out.extend(self._publish(nav))
+        # The solution is at the fix's epoch: samples that came after it are integrated now,
+        # as they would have been had the fix come first (the INS re-integrates them too).
+        for s in [s for s in self._imu if s.t > nav.t + STAMP_TOLERANCE]:
+            out.extend(self._on_ins_state(self._integrate(self.nav, s), s))
         return out
 
     # ------------------------------------------------------------------ filter
@@ -492,26 +488,52 @@ class FusionComponent:
             return out
         self._rejected_since = math.inf
         self.counters.fixes_accepted += 1
-        b_a, b_g = self.b_a, self.b_g
-        self._record(before)
-        self.nav, self.b_a, self.b_g = self.ekf.correct(self.nav, self.b_a, self.b_g)
-        self._navs.clear()  # older states predate the correction
-        self._navs.append(self.nav)
-        if not self.internal:
-            self._pending = _Correction(self.nav.t, self.b_a - b_a, self.b_g - b_g, self.nav)
-        out.extend(self._send_correction(self.nav))
+        self._record(before, at_fix)
+        out.extend(self._feed_back(at_fix))
         return out
 
-    def _record(self, before: tuple[NDArray, NDArray, NDArray]) -> None:
-        """Give the recorder (smoother) this epoch: the state before the update, after it, and Phi."""
+    def _feed_back(self, at: NavState) -> FusionOutput:
+        """Close the loop at the update's epoch ``at`` (the state the measurement was taken with).
+
+        The error estimate is removed from ``at`` (Groves eq. 14.7-14.10) and the
+        samples since are integrated again with the new bias estimates, as the INS
+        does with the correction (stamped ``at.t``): a measurement that came after
+        later IMU samples gives the trajectory it would have given on time.
+        """
+        assert self.ekf is not None and self.nav is not None
+        b_a, b_g = self.b_a, self.b_g
+        corrected, self.b_a, self.b_g = self.ekf.correct(at, b_a, b_g)
+        self._navs.clear()  # older states predate the correction
+        self._navs.append(corrected)
+        nav = corrected
+        for s in self._samples_after(corrected.t, self.nav.t):
+            nav = self._integrate(nav, s)
+            self._navs.append(nav)
+        self.nav = nav
+        if not self.internal:
+            self._pending = _Correction(corrected.t, self.b_a - b_a, self.b_g - b_g, nav)
+        return self._send_correction(corrected)
+
+    def _samples_after(self, t0: float, t1: float) -> list[ImuSample]:
+        """The buffered samples stamped in ``(t0, t1]``, in time order."""
+        found = []
+        for s in reversed(self._imu):
+            if s.t <= t0 + STAMP_TOLERANCE:
+                break
+            if s.t <= t1 + STAMP_TOLERANCE:
+                found.append(s)
+        return found[::-1]
+
+    def _record(self, before: tuple[NDArray, NDArray, NDArray], at: NavState) -> None:
+        """Give the recorder (smoother) the epoch of ``at``: the state before the update, after, and Phi."""
         if self.recorder is None:
             return
-        assert self.ekf is not None and self.nav is not None
+        assert self.ekf is not None
         x_minus, P_minus, Phi = before
         self.recorder(
             EpochRecord(
-                self.nav.t,
-                self.nav,
+                at.t,
+                at,
                 self.b_a,
                 self.b_g,
                 x_minus,

@@ -5,7 +5,10 @@ rate releases the samples whose stamp has come. ``/imu/data`` is published
 with sensor-data QoS, ``/ground_truth/odom`` reliable.
 
 Time. Scenario time zero is stamp ``sim.start_time`` if set, else the node's
-clock when it starts (with ``use_sim_time``: the first ``/clock``). The node
+clock when the scenario starts: once ``/imu/data`` has a subscriber, and
+:data:`START_GRACE` s of wall time more for the other subscribers to be
+matched (so nothing of the scenario's start is lost to discovery; at most
+:data:`START_WAIT` s after the node started, subscribers or not). The node
 publishes that stamp on ``/sim/start_time`` (reliable, transient local), so a
 ``gps_sim_node`` in another process, started before or after it, stamps its
 fixes on the same time line. With ``sim.rate: R > 0`` the node is the clock:
@@ -50,6 +53,10 @@ from insgps_ros.ros.common import (
 
 #: Shortest tick of the release timer with ``sim.rate``, s of wall time.
 MIN_TICK = 0.002
+#: Wall time between the first subscriber of ``/imu/data`` and the scenario start, s.
+START_GRACE = 1.0
+#: Longest wait for a subscriber before the scenario starts anyway, s of wall time.
+START_WAIT = 10.0
 
 
 class ImuSimNode(ComponentNode):
@@ -74,6 +81,8 @@ class ImuSimNode(ComponentNode):
         imu_rate = float(self.run.scenario.profile.rate)
         self.rate = self.float_param("sim.rate")
         self._clock_origin: tuple[int, int] | None = None  # (monotonic ns, clock ns) with sim.rate
+        self._created = time.monotonic()
+        self._subscribed: float | None = None  # wall time the first subscriber was seen
         if self.rate > 0.0:
             self.pub_clock = self.create_publisher(ClockMsg, "/clock", CLOCK_QOS)
             period = max(1.0 / (imu_rate * self.rate), MIN_TICK)
@@ -104,6 +113,8 @@ class ImuSimNode(ComponentNode):
         if now <= 0:  # use_sim_time before the first /clock
             return
         if self.sim is None:
+            if not self._ready():
+                return
             start = self.float_param("sim.start_time")
             t0 = ns_to_t(now) if math.isnan(start) else start
             sec, nanosec = divmod(t_to_ns(t0), 1_000_000_000)
@@ -115,6 +126,19 @@ class ImuSimNode(ComponentNode):
         if self.sim.done:
             self.get_logger().info("scenario finished: no more IMU samples")
             self.timer.cancel()
+
+
+    def _ready(self) -> bool:
+        """True once the scenario may start (see the module docstring)."""
+        wall = time.monotonic()
+        if self._subscribed is None and self.pub_imu.get_subscription_count() > 0:
+            self._subscribed = wall
+        if self._subscribed is not None:
+            return wall - self._subscribed >= START_GRACE
+        if wall - self._created >= START_WAIT:
+            self.get_logger().warning(f"no subscriber of /imu/data after {START_WAIT:g} s: starting anyway")
+            return True
+        return False
 
 
 def main(args: list[str] | None = None) -> int:

@@ -1,0 +1,143 @@
+"""``insgps record``: what an outside subscriber receives, into a rosbag2 MCAP bag (``ros2 bag record``).
+
+For machines without the ROS 2 CLI, and for the live tests and the demo: the
+topics are found on the graph (their types from discovery), subscribed raw
+(CDR bytes, no message objects) and written as received, each with the log
+time of its arrival on the node clock and the QoS its publishers offer (best
+effort if any publisher is, else reliable). The bag is closed and readable
+however the recording ends: ``--duration``, ``--idle`` (seconds without a
+message once every topic has been seen), or Ctrl-C.
+
+    insgps record --out live /odometry/filtered /ground_truth/odom /gps/fix --idle 5
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from insgps_ros.bag import BagWriter
+
+#: Topics never recorded with ``--all`` (every node has them).
+NOT_ALL = ("/rosout", "/parameter_events")
+#: The recording subscription: best effort reaches reliable and best-effort publishers alike; deep
+#: enough for a second of a 1 kHz topic.
+RECORD_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+
+class Recorder(Node):
+    """Subscribes the wanted topics as they appear on the graph and writes what arrives.
+
+    Parameters
+    ----------
+    writer : BagWriter
+        Open output bag.
+    topics : sequence of str
+        Topics to record; empty: every topic but :data:`NOT_ALL`.
+    **kwargs
+        ``rclpy.node.Node`` keyword arguments.
+    """
+
+    def __init__(self, writer: BagWriter, topics: Sequence[str], **kwargs: object) -> None:
+        super().__init__("insgps_record", **kwargs)  # type: ignore[arg-type]
+        self.writer = writer
+        self.all = not topics
+        self.waiting = set(topics)
+        self.counts: dict[str, int] = {}
+        self.last_arrival = time.monotonic()
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._discovery = self.create_timer(0.1, self._discover, clock=steady)
+        self._discover()
+
+    @property
+    def complete(self) -> bool:
+        """True once every wanted topic has been subscribed (always False with ``--all``)."""
+        return not self.all and not self.waiting
+
+    def _discover(self) -> None:
+        for name, types in self.get_topic_names_and_types():
+            if name in self.counts or not (name in self.waiting or (self.all and name not in NOT_ALL)):
+                continue
+            infos = self.get_publishers_info_by_topic(name)
+            if not infos:
+                continue
+            best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos)
+            self.writer.add_topic(name, types[0], "sensor" if best_effort else "reliable")
+            self.counts[name] = 0
+            self.create_subscription(
+                self._type_of(types[0]), name, self._callback(name), RECORD_QOS, raw=True
+            )
+            self.waiting.discard(name)
+        if self.complete:
+            self._discovery.cancel()
+
+    @staticmethod
+    def _type_of(name: str) -> type:
+        """The message class of a type name such as ``nav_msgs/msg/Odometry``."""
+        package, kind, cls = name.split("/")
+        return getattr(importlib.import_module(f"{package}.{kind}"), cls)
+
+    def _callback(self, topic: str) -> Callable[[bytes], None]:
+        clock = self.get_clock()
+
+        def write(data: bytes) -> None:
+            self.writer.write_cdr(topic, data, clock.now().nanoseconds)
+            self.counts[topic] += 1
+            self.last_arrival = time.monotonic()
+
+        return write
+
+
+def record(
+    out: Path,
+    topics: Sequence[str],
+    duration: float | None = None,
+    idle: float | None = None,
+    ros_args: Sequence[str] = (),
+) -> dict[str, int]:
+    """Record until ``duration`` (s), ``idle`` s without messages once every topic is seen, or Ctrl-C.
+
+    Returns
+    -------
+    dict
+        Messages written per topic.
+    """
+    rclpy.init(args=["insgps", *ros_args])
+    counts: dict[str, int] = {}
+    try:
+        with BagWriter(out) as writer:
+            node = Recorder(writer, topics)
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            t_end = time.monotonic() + duration if duration is not None else None
+            try:
+                while rclpy.ok():
+                    executor.spin_once(timeout_sec=0.05)
+                    now = time.monotonic()
+                    if t_end is not None and now >= t_end:
+                        break
+                    if idle is not None and node.complete and now - node.last_arrival >= idle:
+                        if all(node.counts.values()):
+                            break
+            except (KeyboardInterrupt, ExternalShutdownException):
+                pass
+            finally:
+                counts = dict(node.counts)
+                executor.shutdown()
+                node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    return counts
