@@ -585,6 +585,23 @@ class BagReader:
             raise BagError(f"{self.path}: no topic {name} (topics: {present})")
         return topics[name]
 
+    def offered_qos(self, topic: str) -> list[Qos]:
+        """The QoS profiles the recorded publishers of ``topic`` offered (rosbag2 ``offered_qos_profiles``).
+
+        Empty when the recorder stored none (e.g. bags converted from ROS 1).
+
+        Raises
+        ------
+        BagError
+            Topic not in the bag.
+        """
+        self.require_topic(topic)
+        out: list[Qos] = []
+        for c in self._conns():
+            if c.topic == topic:
+                out.extend(getattr(c.ext, "offered_qos_profiles", None) or [])
+        return out
+
     def message_count(self, topic: str | None = None) -> int:
         """Number of messages of ``topic`` (all topics if None), from the metadata.
 

@@ -380,6 +380,130 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------------------------------------
+# play
+# ------------------------------------------------------------------------------------------------
+def _play_args(p: argparse.ArgumentParser) -> None:
+    # Values are checked by the handler (insgps_ros.playback), so that a bad one is one line.
+    p.add_argument("bag", type=Path, help="rosbag2 directory (MCAP or SQLite3) or .mcap file; put it first")
+    p.add_argument(
+        "-r", "--rate", default="1", metavar="R", help="speed: R times the recorded rate (default: 1)"
+    )
+    p.add_argument(
+        "--clock",
+        nargs="?",
+        const="default",
+        default=None,
+        metavar="HZ",
+        help="publish /clock (rosgraph_msgs/Clock, bag time) at HZ of wall time, from before the "
+        "first message on (default HZ: 100), for nodes with use_sim_time",
+    )
+    p.add_argument(
+        "-l", "--loop", action="store_true", help="start over at the end (time jumps back), until Ctrl-C"
+    )
+    p.add_argument("--topics", nargs="+", default=[], metavar="TOPIC", help="play only these topics")
+    p.add_argument(
+        "--remap",
+        action="append",
+        default=[],
+        metavar="FROM:=TO",
+        help="publish topic FROM as TO (repeatable; --remap A:=B or --remap=A:=B)",
+    )
+    p.add_argument("--delay", default="0", metavar="S", help="wait S seconds before the first message")
+    p.add_argument(
+        "--wait-for-subscribers",
+        action="store_true",
+        help="before the first message, wait until every published topic has a subscriber "
+        "(at most --wait-timeout), so nothing is lost to discovery",
+    )
+    p.add_argument(
+        "--wait-timeout", default="30", metavar="S", help="limit of --wait-for-subscribers, s (default: 30)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
+
+
+def _seconds(text: str, what: str, positive: bool = False) -> float:
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and (value > 0.0 if positive else value >= 0.0)):
+        raise CliError(f"{what} must be a number {'> 0' if positive else '>= 0'}, got {text!r}")
+    return value
+
+
+@command("play", "publish a bag's topics over ROS 2 in time, with their recorded QoS", _play_args)
+def cmd_play(args: argparse.Namespace) -> int:
+    """``insgps play BAG [--rate R] [--clock [HZ]] [--loop] [--topics T ...] [--remap FROM:=TO] ...``."""
+    from insgps_ros.bag import BagError
+    from insgps_ros.playback import DEFAULT_CLOCK_HZ, PlayError, PlayOptions, parse_rate, parse_remap
+
+    try:
+        clock_hz = 0.0
+        if args.clock is not None:
+            clock_hz = DEFAULT_CLOCK_HZ if args.clock == "default" else _seconds(args.clock, "--clock", True)
+        options = PlayOptions(
+            rate=parse_rate(args.rate),
+            clock_hz=clock_hz,
+            loop=args.loop,
+            topics=tuple(args.topics),
+            remaps=tuple(parse_remap(r) for r in args.remap),
+            delay=_seconds(args.delay, "--delay"),
+            wait_for_subscribers=args.wait_for_subscribers,
+            wait_timeout=_seconds(args.wait_timeout, "--wait-timeout", True),
+            progress=not args.no_progress,
+            ros_args=tuple(args.ros_args),
+        )
+        if not args.bag.exists():
+            raise CliError(f"{args.bag}: no such file or directory")
+        try:
+            from insgps_ros.ros.play import play
+        except ImportError as e:
+            raise CliError(f"insgps play needs rclpy (ROS 2 Jazzy): {e}") from None
+        return play(args.bag, options)
+    except (BagError, PlayError) as e:
+        raise CliError(str(e)) from None
+
+
+# ------------------------------------------------------------------------------------------------
+# ROS arguments
+# ------------------------------------------------------------------------------------------------
+def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Split ``argv`` into the command's arguments and the ROS arguments, as rcl delimits them.
+
+    ROS arguments are those after ``--ros-args`` up to ``--`` or the end (the
+    section may repeat). Nothing else is handed to rclpy: rcl would also read a
+    bare ``FROM:=TO`` outside ``--ros-args`` as a (deprecated) remap rule for
+    the whole process, and ``rclpy.utilities.remove_ros_args`` drops it, which
+    would take the value of ``--remap FROM:=TO`` away from argparse.
+
+    Returns
+    -------
+    plain : list of str
+        For argparse.
+    ros : list of str
+        The ROS arguments without the ``--ros-args`` and ``--`` delimiters.
+    """
+    plain: list[str] = []
+    ros: list[str] = []
+    in_ros = False
+    for a in argv:
+        if in_ros:
+            if a == "--":
+                in_ros = False
+            elif a == "--ros-args":
+                continue
+            else:
+                ros.append(a)
+        elif a == "--ros-args":
+            in_ros = True
+        else:
+            plain.append(a)
+    return plain, ros
+
+
+# ------------------------------------------------------------------------------------------------
 # main
 # ------------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
@@ -413,13 +537,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     -------
     int
         0 on success, 2 for bad usage or unusable input/output (one line on
-        stderr), 130 when interrupted.
+        stderr), 130 when interrupted (``play``: 0, as ``ros2 bag play``).
     """
     parser = build_parser()
+    plain, ros_args = split_ros_args(sys.argv[1:] if argv is None else list(argv))
     try:
-        args = parser.parse_args(None if argv is None else list(argv))
+        args = parser.parse_args(plain)
     except SystemExit as e:  # --help (0) or a usage error (2, argparse printed the reason)
         return e.code if isinstance(e.code, int) else EXIT_USAGE
+    if ros_args and args.command != "play":
+        return _error(f"ROS arguments (--ros-args {' '.join(ros_args)}) are for insgps play only")
+    args.ros_args = ros_args
     try:
         return int(args._run(args))
     except CliError as e:

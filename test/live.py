@@ -552,10 +552,25 @@ class Listener:
         """``get_publishers_info_by_topic``: the publishers of ``topic`` this node has discovered."""
         return list(self.node.get_publishers_info_by_topic(topic))
 
-    def wait_for_graph(self, topic: str, n: int = 1, timeout: float = DEFAULT_TIMEOUT) -> list[Any]:
-        """Wait until ``n`` publishers of ``topic`` are discovered; their endpoint infos (maybe fewer)."""
-        _poll(lambda: len(self.publishers_info(topic)) >= n, timeout)
-        return self.publishers_info(topic)
+    def wait_for_graph(
+        self, topic: str, n: int = 1, timeout: float = DEFAULT_TIMEOUT, node: str | None = None
+    ) -> list[Any]:
+        """Wait until ``n`` publishers of ``topic`` (of node ``node``, if given) are discovered.
+
+        The DDS endpoint is discovered before the ROS node it belongs to (rmw
+        reports ``_NODE_NAME_UNKNOWN_`` until then), so give ``node`` to check names.
+
+        Returns
+        -------
+        list of rclpy.topic_endpoint_info.TopicEndpointInfo
+            The matching publishers (fewer than ``n`` on timeout).
+        """
+
+        def found() -> list[Any]:
+            return [i for i in self.publishers_info(topic) if node is None or i.node_name == node]
+
+        _poll(lambda: len(found()) >= n, timeout)
+        return found()
 
 
 def _poll(predicate: Callable[[], bool], timeout: float, period: float = 0.02) -> bool:
