@@ -17,6 +17,8 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <!-- /clock of insgps play -->
+  <exec_depend>rosgraph_msgs</exec_depend>
   <!-- only with publish_tf: true (map -> base_link on /tf) -->
   <exec_depend>tf2_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

@@ -434,11 +434,12 @@ class Pacer:
                     break
                 wake = due if clock is None else min(due, next_tick)
                 sleep((wake - now) / 1e9)
-            publish(topic, data)
+            # Counted first: a Ctrl-C during the (C) publish call is raised once it has returned.
             published[topic] = published.get(topic, 0) + 1
             lag = now - due
             if lag > stats.max_lag_ns:
                 stats.max_lag_ns = lag
+            publish(topic, data)
             if progress is not None:
                 progress((log_ns - start_ns) / span)
         if clock is not None:

@@ -39,7 +39,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -162,6 +162,28 @@ def script(name: str) -> str:
 # ------------------------------------------------------------------------------------------------
 # processes
 # ------------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _sigint_not_ignored() -> Iterator[None]:
+    """While starting a child: SIGINT not ignored, so that the child can be interrupted.
+
+    A process started in the background by a non-interactive shell (``make test &``,
+    some CI runners) has SIGINT ignored, children inherit that over ``exec``, and
+    Python then installs no KeyboardInterrupt handler: :meth:`NodeProcess.interrupt`
+    would do nothing.
+    """
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) != signal.SIG_IGN
+    ):
+        yield
+        return
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class NodeProcess:
     """A console script of this venv as a process on a test's domain (a context manager).
 
@@ -224,15 +246,16 @@ class NodeProcess:
         out = open(Path(self._dir.name) / "stdout", "wb")  # closed below: Popen has its own copies
         err = open(Path(self._dir.name) / "stderr", "wb")
         try:
-            self.proc = subprocess.Popen(
-                self.argv,
-                stdin=subprocess.DEVNULL,
-                stdout=out,
-                stderr=err,
-                env=self.env,
-                cwd=self.cwd,
-                start_new_session=True,
-            )
+            with _sigint_not_ignored():
+                self.proc = subprocess.Popen(
+                    self.argv,
+                    stdin=subprocess.DEVNULL,
+                    stdout=out,
+                    stderr=err,
+                    env=self.env,
+                    cwd=self.cwd,
+                    start_new_session=True,
+                )
         finally:
             out.close()
             err.close()

@@ -79,9 +79,12 @@ def test_listener_publishes_to_itself_and_shuts_down(domain_id):
 
 
 def test_node_process_output_status_and_interrupt(domain_id):
-    with Listener(domain_id) as ls, NodeProcess(
-        "fusion_node", "--ros-args", "-p", "diagnostics_period:=0.2", domain_id=domain_id
-    ) as node:
+    with (
+        Listener(domain_id) as ls,
+        NodeProcess(
+            "fusion_node", "--ros-args", "-p", "diagnostics_period:=0.2", domain_id=domain_id
+        ) as node,
+    ):
         ls.listen("/diagnostics", DiagnosticArray, RELIABLE)
         assert ls.wait_for("/diagnostics", 2, timeout=60), node.output()
         assert node.alive

@@ -7,6 +7,8 @@ loose lower bounds only (a message is never published before its schedule).
 
 from __future__ import annotations
 
+import itertools
+import shutil
 from pathlib import Path
 
 import pytest
@@ -15,7 +17,8 @@ rclpy = pytest.importorskip("rclpy")
 
 from live import Listener, NodeProcess  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import Imu, NavSatFix  # noqa: E402
 
 from insgps_ros.bag import BagReader  # noqa: E402
@@ -108,3 +111,166 @@ def test_every_message_arrives_in_order_byte_identical_with_the_recorded_qos(bag
         expected = (log_last - log_first) / 1e9 / rate
         assert (t_last - t_first) / 1e9 >= expected - max_lag_s(proc) - 0.5, (expected, summary(proc))
         assert "Traceback" not in proc.stderr
+
+
+def test_clock_covers_the_bag_time_and_is_monotonic(bag, domain_id):
+    rate, hz = 4.0, 50.0
+    with BagReader(bag) as r:
+        start, end = r.start_ns, r.end_ns
+    with Listener(domain_id) as ls:
+        ls.listen("/clock", Clock, BEST_EFFORT)
+        ls.listen("/gps/fix", NavSatFix, BEST_EFFORT)
+        args = ("--rate", str(rate), "--clock", str(hz), "--topics", "/gps/fix", "--wait-for-subscribers")
+        with play(bag, *args, domain_id=domain_id) as proc:
+            infos = ls.wait_for_graph("/clock", timeout=TIMEOUT, node="insgps_play")
+            assert infos, proc.output()
+            # rclcpp::ClockQoS, as ros2 bag play publishes /clock
+            assert infos[0].qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+            assert infos[0].qos_profile.durability == DurabilityPolicy.VOLATILE
+            assert proc.wait(TIMEOUT) == 0, proc.output()
+        ls.wait_quiet("/clock", 0.5, timeout=10)
+        stamps = [m.clock.sec * 1_000_000_000 + m.clock.nanosec for _, m in ls.messages("/clock")]
+        fixes = [
+            (t, m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
+            for t, m in ls.messages("/gps/fix")
+        ]
+    assert stamps[0] == start and stamps[-1] == end, (stamps[:3], stamps[-3:], start, end)
+    assert all(b >= a for a, b in itertools.pairwise(stamps)), "/clock went back"
+    # playing takes at least (end - start) / rate of wall time: some ticks every period of it (loose)
+    assert len(stamps) >= 0.25 * hz * (end - start) / 1e9 / rate, summary(proc)
+    assert len(set(stamps)) > 10  # it moves with the bag, not just its ends
+    assert f"/clock {len(stamps)}" in summary(proc)  # every one published arrived
+    assert len(fixes) == 9
+
+
+@pytest.mark.parametrize("spelling", ["separate", "equals"])
+def test_topics_and_remap(bag, domain_id, spelling):
+    rec = recorded(bag)
+    remap = ["--remap", "/gps/fix:=/rx/fix"] if spelling == "separate" else ["--remap=/gps/fix:=/rx/fix"]
+    remap += ["--remap=imu/data:=/xsens/imu"] if spelling == "equals" else ["--remap", "imu/data:=/xsens/imu"]
+    with Listener(domain_id) as ls:
+        for topic in ("/rx/fix", "/gps/fix"):
+            ls.listen(topic, NavSatFix, BEST_EFFORT, raw=True)
+        for topic in ("/xsens/imu", "/imu/data"):
+            ls.listen(topic, Imu, BEST_EFFORT, raw=True)
+        ls.listen("/ground_truth/odom", Odometry, RELIABLE, raw=True)
+        args = ("--rate", "8", "--topics", "/gps/fix", "imu/data", *remap, "--wait-for-subscribers")
+        with play(bag, *args, "--ros-args", "-r", "__node:=bag_player", domain_id=domain_id) as proc:
+            assert ls.wait_for_graph("/rx/fix", timeout=TIMEOUT, node="bag_player"), proc.output()
+            assert ls.wait_for("/rx/fix", len(rec["/gps/fix"]), timeout=TIMEOUT), proc.output()
+            assert ls.wait_for("/xsens/imu", len(rec["/imu/data"]), timeout=TIMEOUT), proc.output()
+            assert proc.wait(TIMEOUT) == 0, proc.output()
+        assert [d for _, d in ls.messages("/rx/fix")] == [padded(d) for _, d in rec["/gps/fix"]]
+        assert [d for _, d in ls.messages("/xsens/imu")] == [padded(d) for _, d in rec["/imu/data"]]
+        for topic in ("/gps/fix", "/imu/data", "/ground_truth/odom"):  # not played under these names
+            assert ls.count(topic) == 0 and not ls.publishers_info(topic), topic
+    assert "publishing /gps/fix as /rx/fix" in proc.stderr and "Traceback" not in proc.stderr
+    assert "/ground_truth/odom" not in summary(proc)
+
+
+def test_loop_plays_again_with_time_jumping_back(bag, domain_id):
+    rec = recorded(bag)["/gps/fix"]
+    with Listener(domain_id) as ls:
+        ls.listen("/gps/fix", NavSatFix, BEST_EFFORT, raw=True)
+        args = ("--rate", "8", "--topics", "/gps/fix", "--loop", "--wait-for-subscribers")
+        with play(bag, *args, domain_id=domain_id) as proc:
+            assert ls.wait_for("/gps/fix", 2 * len(rec) + 1, timeout=TIMEOUT), proc.output()
+            assert proc.interrupt() == 0, proc.output()
+        ls.wait_quiet("/gps/fix", 0.5, timeout=10)
+        got = [d for _, d in ls.messages("/gps/fix")]
+    assert got[: 2 * len(rec)] == [padded(d) for _, d in rec] * 2  # time jumps back: the same stamps again
+    line = summary(proc)
+    assert line.startswith("interrupted: ")
+    passes = int(line.split(" pass")[0].rsplit("(", 1)[1])
+    assert passes >= 3 and f"published {len(got)} messages" in line, line
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("sig", "phase"),
+    [("SIGINT", "waiting"), ("SIGINT", "delay"), ("SIGINT", "playing"), ("SIGTERM", "playing")],
+)
+def test_interrupt_ends_cleanly(bag, domain_id, phase, sig):
+    args = {
+        "waiting": ("--wait-for-subscribers", "--wait-timeout", "600"),  # nobody subscribes
+        "delay": ("--delay", "600"),
+        "playing": ("--rate", "0.1", "--wait-for-subscribers"),
+    }[phase]
+    with Listener(domain_id) as ls:
+        if phase == "playing":
+            ls.listen("/gps/fix", NavSatFix, BEST_EFFORT, raw=True)
+        with play(bag, "--topics", "/gps/fix", *args, domain_id=domain_id) as proc:
+            assert ls.wait_for_graph("/gps/fix", timeout=TIMEOUT, node="insgps_play"), proc.output()
+            if phase == "waiting":
+                assert proc.wait_for_text("waiting up to 600 s for subscribers on /gps/fix", TIMEOUT)
+            if phase == "playing":
+                assert ls.wait_for("/gps/fix", 1, timeout=TIMEOUT), proc.output()
+            if sig == "SIGINT":
+                status = proc.interrupt()
+            else:
+                proc.proc.terminate()
+                status = proc.wait()
+        assert status == 0, proc.output()
+    assert "Traceback" not in proc.stderr, proc.output()
+    published = int(summary(proc).split("interrupted: published ")[1].split()[0])
+    assert published == (1 if phase == "playing" else 0), proc.output()
+
+
+def test_recorded_without_qos_falls_back_by_type(domain_id):
+    """The Husky bag (converted from ROS 1) has no offered QoS: sensor_msgs best effort, the rest reliable."""
+    husky = Path(__file__).resolve().parents[2] / "shared" / "data" / "husky_gps_imu"
+    if not husky.is_dir():
+        husky = Path("/work/shared/data/husky_gps_imu")
+    if not husky.is_dir():
+        pytest.skip("no shared Husky recording")
+    with Listener(domain_id) as ls:
+        with play(husky, "--wait-for-subscribers", "--wait-timeout", "600", domain_id=domain_id) as proc:
+            expected = {
+                "/imu/data": ReliabilityPolicy.BEST_EFFORT,
+                "/fix": ReliabilityPolicy.BEST_EFFORT,
+                "/husky_velocity_controller/odom": ReliabilityPolicy.RELIABLE,
+            }
+            for topic, reliability in expected.items():
+                infos = ls.wait_for_graph(topic, timeout=TIMEOUT, node="insgps_play")
+                assert infos and infos[0].qos_profile.reliability == reliability, (topic, proc.output())
+            assert proc.interrupt() == 0, proc.output()
+
+
+@pytest.fixture(scope="module")
+def broken(bag, tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("broken")
+    (root / "notabag").mkdir()
+    truncated = root / "truncated"
+    shutil.copytree(bag, truncated)
+    mcap = next(truncated.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    return {"missing": root / "missing", "notabag": root / "notabag", "truncated": truncated, "bag": bag}
+
+
+@pytest.mark.parametrize(
+    ("which", "args", "message"),
+    [
+        ("missing", (), "no such file or directory"),
+        ("notabag", (), "not a rosbag2 bag"),
+        ("truncated", (), "truncated"),
+        ("bag", ("--topics", "/imu/data", "/nope"), "no topic /nope (topics: /gps/fix"),
+        ("bag", ("--remap", "/gps/fix"), "remap must be from:=to, got '/gps/fix'"),
+        ("bag", ("--remap=/gps/fix:=",), "remap must be from:=to"),
+        ("bag", ("--remap", "/gps/fix:=/a b"), "is not a topic name"),
+        ("bag", ("--remap", "/gps/fix:=/imu/data"), "would both be published on /imu/data"),
+        ("bag", ("--rate", "0"), "rate must be a number > 0, got '0'"),
+        ("bag", ("--rate", "fast"), "rate must be a number > 0, got 'fast'"),
+        ("bag", ("--clock", "-5"), "--clock must be a number > 0"),
+        ("bag", ("--delay", "-1"), "--delay must be a number >= 0"),
+        ("bag", ("--ros-args", "--bogus"), "unknown ['--bogus']"),
+        ("bag", ("--ros-args", "-r"), "ros arguments '-r'"),
+    ],
+)
+def test_bad_input_is_one_line_and_status_2(broken, domain_id, which, args, message):
+    with NodeProcess("insgps", "play", str(broken[which]), *args, domain_id=domain_id) as proc:
+        status = proc.wait(TIMEOUT)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert status == 2, proc.output()
+    assert len(lines) == 1 and lines[0].startswith("insgps: error: "), proc.output()
+    assert message in lines[0].lower(), lines[0]
+    assert proc.stdout == ""

@@ -19,8 +19,10 @@ which only ends that way.
 from __future__ import annotations
 
 import importlib
+import os
 import signal
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -127,6 +129,43 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+class _Held:
+    def __init__(self) -> None:
+        self.keep = True
+
+    def discard(self) -> None:
+        self.keep = False
+
+
+@contextmanager
+def _stderr_held() -> Iterator[_Held]:
+    """Hold back what C code writes to file descriptor 2 in the block; write it out after, unless discarded.
+
+    rcl logs a line of its own when it cannot parse the ROS arguments; the user
+    gets the one ``insgps: error:`` line instead.
+    """
+    held = _Held()
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable descriptor 2
+        yield held
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield held
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if held.keep:
+                tmp.seek(0)
+                data = tmp.read()
+                if data:
+                    sys.stderr.buffer.write(data)
+                    sys.stderr.flush()
+
+
 def _note(err: TextIO, line: str) -> None:
     err.write(f"insgps: {line}\n")
     err.flush()
@@ -145,10 +184,14 @@ class Player:
 
     def __init__(self, topics: list[PlayTopic], options: PlayOptions) -> None:
         self.context = Context()
-        try:
-            rclpy.init(args=["insgps", *options.ros_args], context=self.context)
-        except Exception as exc:
-            raise PlayError(f"ROS arguments {' '.join(options.ros_args)!r}: {_first_line(exc)}") from None
+        ros_args = ["--ros-args", *options.ros_args] if options.ros_args else []
+        with _stderr_held() as held:
+            try:
+                rclpy.init(args=["insgps", *ros_args], context=self.context)
+            except Exception as exc:
+                held.discard()  # rcl has logged its own line about it
+                reason = f"unknown {exc}" if type(exc).__name__ == "UnknownROSArgsError" else _first_line(exc)
+                raise PlayError(f"ROS arguments {' '.join(options.ros_args)!r}: {reason}") from None
         self.node: Node | None = None
         try:
             self.node = Node(NODE_NAME, context=self.context)
