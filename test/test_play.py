@@ -15,6 +15,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from live import Listener, NodeProcess  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
@@ -274,3 +275,31 @@ def test_bad_input_is_one_line_and_status_2(broken, domain_id, which, args, mess
     assert len(lines) == 1 and lines[0].startswith("insgps: error: "), proc.output()
     assert message in lines[0].lower(), lines[0]
     assert proc.stdout == ""
+
+
+def test_fusion_node_runs_on_the_bags_clock(tmp_path, domain_id):
+    """The README's "live graph from a bag": fusion_node with use_sim_time, fed by insgps play --clock."""
+    bag = simulate_bag("paper_planar", tmp_path / "pp", duration=12)
+    with BagReader(bag) as r:
+        start, end, n_imu = r.start_ns, r.end_ns, r.message_count("/imu/data")
+    with Listener(domain_id) as ls:
+        ls.listen("/odometry/filtered", Odometry, RELIABLE)
+        ls.listen("/diagnostics", DiagnosticArray, RELIABLE)
+        node_args = ["--params-file", str(bag / "insgps_params.yaml"), "-p", "ins.mode:=internal"]
+        node_args += ["-p", "use_sim_time:=true"]
+        with NodeProcess("fusion_node", "--ros-args", *node_args, domain_id=domain_id) as node:
+            args = ("--clock", "--rate", "2", "--wait-for-subscribers", "--topics", "/imu/data", "/gps/fix")
+            with play(bag, *args, domain_id=domain_id) as proc:
+                assert proc.wait(TIMEOUT) == 0, proc.output() + node.output()
+            ls.wait_quiet("/odometry/filtered", 1.0, timeout=30)
+            assert node.interrupt() == 0, node.output()
+        odom = [
+            m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, m in ls.messages("/odometry/filtered")
+        ]
+        diag = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, m in ls.messages("/diagnostics")]
+    assert "aligned at t=" in node.stderr, node.output()
+    # fused at the IMU rate once aligned (levelling takes the first seconds), on the bag's stamps
+    assert len(odom) >= n_imu // 4, (len(odom), n_imu, node.output())
+    assert odom == sorted(odom) and start <= odom[0] and odom[-1] <= end
+    # the diagnostics timer runs on /clock: bag time, not the wall clock
+    assert len(diag) >= 3 and all(start <= t <= end for t in diag), diag
