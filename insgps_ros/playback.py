@@ -359,10 +359,9 @@ class Pacer:
         self.now_ns = now_ns
         self.sleep = sleep
         self.stats = PlayStats()
+        self._t0 = self._start = self._next_tick = 0  # the pass being played (monotonic ns, log ns)
 
-    def hold(
-        self, seconds: float, clock_ns: int, publish_clock: Callable[[int], None] | None = None
-    ) -> None:
+    def hold(self, seconds: float, clock_ns: int, publish_clock: Callable[[int], None] | None = None) -> None:
         """Wait ``seconds`` of wall time (``--delay``), publishing ``/clock`` at ``clock_ns`` meanwhile."""
         end = self.now_ns() + round(seconds * 1e9)
         while True:
@@ -405,35 +404,24 @@ class Pacer:
             It is sent at ``start_ns`` before the first message, every clock
             period with the bag time of the moment (never later than the next
             message to go out, so it is monotonic and never ahead of the data),
-            and at ``end_ns`` after the last message.
+            and at ``end_ns`` when the pass ends: at the schedule of ``end_ns``,
+            so a pass lasts the bag's span / rate whatever topics are played.
         progress : callable, optional
             Called with the fraction of the bag's time span played, 0..1.
         """
         stats = self.stats
         stats.passes += 1
-        now_ns, sleep, rate = self.now_ns, self.sleep, self.rate
         clock = publish_clock if self.clock_period_ns else None
-        period = self.clock_period_ns
         span = max(end_ns - start_ns, 1)
-        t0 = now_ns()
-        next_tick = t0 + period
+        t0 = self.now_ns()
+        self._t0, self._start, self._next_tick = t0, start_ns, t0 + self.clock_period_ns
         if clock is not None:
             self._clock(clock, start_ns)
         published = stats.published
+        rate = self.rate
         for topic, log_ns, data in messages:
             due = t0 + round((log_ns - start_ns) / rate)
-            while True:
-                now = now_ns()
-                if clock is not None and now >= next_tick:
-                    bag_now = start_ns + round((now - t0) * rate)
-                    self._clock(clock, min(bag_now, log_ns))
-                    next_tick += period
-                    if next_tick <= now:  # behind: ticks are not caught up, only the schedule
-                        next_tick = now + period
-                if now >= due:
-                    break
-                wake = due if clock is None else min(due, next_tick)
-                sleep((wake - now) / 1e9)
+            now = self._wait_until(due, log_ns, clock)
             # Counted first: a Ctrl-C during the (C) publish call is raised once it has returned.
             published[topic] = published.get(topic, 0) + 1
             lag = now - due
@@ -442,7 +430,29 @@ class Pacer:
             publish(topic, data)
             if progress is not None:
                 progress((log_ns - start_ns) / span)
+        # The pass lasts the bag's span (the topics played may end before the bag does).
+        self._wait_until(t0 + round((end_ns - start_ns) / rate), end_ns, clock)
         if clock is not None:
             self._clock(clock, end_ns)
         if progress is not None:
             progress(1.0)
+
+    def _wait_until(self, due: int, log_ns: int, clock: Callable[[int], None] | None) -> int:
+        """Sleep until monotonic time ``due`` (ns), ticking ``/clock`` meanwhile; the time then.
+
+        Returns at once when ``due`` has passed (behind schedule). A clock tick
+        carries the bag time of the moment, at most ``log_ns`` (the next message's).
+        """
+        now_ns, sleep, period = self.now_ns, self.sleep, self.clock_period_ns
+        while True:
+            now = now_ns()
+            if clock is not None and now >= self._next_tick:
+                bag_now = self._start + round((now - self._t0) * self.rate)
+                self._clock(clock, min(bag_now, log_ns))
+                self._next_tick += period
+                if self._next_tick <= now:  # behind: ticks are not caught up, only the schedule
+                    self._next_tick = now + period
+            if now >= due:
+                return now
+            wake = due if clock is None else min(due, self._next_tick)
+            sleep((wake - now) / 1e9)

@@ -195,7 +195,7 @@ def test_interrupt_ends_cleanly(bag, domain_id, phase, sig):
     args = {
         "waiting": ("--wait-for-subscribers", "--wait-timeout", "600"),  # nobody subscribes
         "delay": ("--delay", "600"),
-        "playing": ("--rate", "0.1", "--wait-for-subscribers"),
+        "playing": ("--rate", "0.01", "--wait-for-subscribers"),
     }[phase]
     with Listener(domain_id) as ls:
         if phase == "playing":

@@ -240,3 +240,22 @@ def test_clock_cdr_matches_rosbags():
         sec, nsec = divmod(ns, 1_000_000_000)
         expected = ts.serialize_cdr(clock_t(clock=time_t(sec=sec, nanosec=nsec)), "rosgraph_msgs/msg/Clock")
         assert clock_cdr(ns) == bytes(expected)
+
+
+def test_pacer_pass_lasts_the_bags_span_when_the_topics_played_end_earlier():
+    clock = FakeTime()
+    pacer = Pacer(rate=2.0, clock_hz=10.0, now_ns=clock.now, sleep=clock.sleep)
+    msgs = _messages([0, 200])  # the bag goes on to 2 s
+    ticks: list[tuple[int, int]] = []
+    t0 = clock.t
+    pacer.play(
+        msgs,
+        msgs[0][1],
+        msgs[0][1] + 2_000_000_000,
+        lambda t, d: None,
+        lambda ns: ticks.append((clock.t, ns)),
+    )
+    assert clock.t - t0 == 1_000_000_000  # 2 s of bag at rate 2
+    assert ticks[-1] == (t0 + 1_000_000_000, msgs[0][1] + 2_000_000_000)
+    bag_times = [ns for _, ns in ticks]
+    assert bag_times == sorted(bag_times) and len(ticks) >= 10  # the clock went on after the last message

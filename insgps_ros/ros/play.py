@@ -309,6 +309,8 @@ def play(
         topics = plan_topics(reader, options.topics, options.remaps, warn=lambda line: _note(err, line))
         names = [t.name for t in topics]
         start_ns, end_ns = reader.start_ns, reader.end_ns
+        if options.loop and end_ns <= start_ns:
+            raise PlayError(f"{bag}: spans no time (one message?): nothing to --loop over")
         pacer = Pacer(options.rate, options.clock_hz, now_ns=now_ns)
         stats = pacer.stats
         for t in topics:
