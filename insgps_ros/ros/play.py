@@ -301,7 +301,8 @@ def play(
     Raises
     ------
     insgps_ros.bag.BagError, insgps_ros.playback.PlayError
-        Unusable input (one line), before anything is published.
+        Unusable input (one line), before anything is published; also corrupt
+        bag data met while playing (after the messages before it).
     """
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err
@@ -343,7 +344,10 @@ def play(
                 wall = time.monotonic() - t_start
                 if player is not None:
                     try:
-                        player.wait_acked()
+                        if not player.wait_acked():
+                            _note(
+                                err, f"warning: reliable messages not acknowledged within {ACK_TIMEOUT:g} s"
+                            )
                     except KeyboardInterrupt:
                         pass
                     finally:
