@@ -46,7 +46,8 @@ from rclpy.parameter import Parameter
 
 from insgps_ros.graph import params
 from insgps_ros.graph.params import ParameterError, Value
-from insgps_ros.ros.common import EXIT_BAD_PARAMETERS, SimShared, split_ros_args
+from insgps_ros.ros.args import split_ros_args
+from insgps_ros.ros.common import EXIT_BAD_PARAMETERS, SimShared
 from insgps_ros.ros.fusion_node import FusionNode
 from insgps_ros.ros.gps_sim_node import GpsSimNode
 from insgps_ros.ros.imu_sim_node import ImuSimNode
@@ -246,9 +247,9 @@ def _precheck(options: Options) -> None:
 def main(args: list[str] | None = None) -> int:
     """``ros2 run insgps_ros bringup [--params FILE] [--no-sim] [--scenario S] [--seed N] [--remap A:=B]``."""
     argv = list(sys.argv if args is None else args)
-    ros_args, own_args = split_ros_args(argv[1:])
+    own_args, ros_args = split_ros_args(argv[1:])
     logger = rclpy.logging.get_logger("bringup")
-    rclpy.init(args=argv[:1] + ros_args)
+    rclpy.init(args=argv[:1] + (["--ros-args", *ros_args] if ros_args else []))
     executor: Executor | None = None
     nodes: list[Node] = []
     try:

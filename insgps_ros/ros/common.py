@@ -65,7 +65,12 @@ INS_ODOM_IN_QOS = QoSProfile(
 )
 
 #: ``/clock`` as rclpy's and rclcpp's time sources subscribe it: best effort, keep last 1.
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+CLOCK_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
 #: Where ``imu_sim_node`` announces the stamp of scenario time zero to ``gps_sim_node``.
 START_TIME_TOPIC = "sim/start_time"
 #: Latched, so a simulator that starts later still gets it.
@@ -233,29 +238,6 @@ class SimShared:
             if key not in self._runs:
                 self._runs[key] = simulate(load_scenario(scenario), seed)
             return self._runs[key]
-
-
-def split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
-    """``argv`` (without the program name) split into ROS arguments and the program's own.
-
-    ROS arguments are those between ``--ros-args`` and ``--`` (or the end), as
-    many times as given, with their ``--ros-args`` markers. Only these go to
-    ``rclpy.init``: rcl reads any other argument containing ``:=`` as a
-    (deprecated) global remapping rule, so ``--remap FROM:=TO`` of the
-    program's own would be taken from it.
-    """
-    ros: list[str] = []
-    own: list[str] = []
-    inside = False
-    for arg in argv:
-        if arg == "--ros-args":
-            inside = True
-            ros.append(arg)
-        elif inside and arg == "--":
-            inside = False
-        else:
-            (ros if inside else own).append(arg)
-    return ros, own
 
 
 def spin_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:

@@ -114,8 +114,10 @@ def record(
     -------
     dict
         Messages written per topic.
+
+    ``ros_args`` are ROS arguments without the ``--ros-args`` marker (``-p use_sim_time:=true``).
     """
-    rclpy.init(args=["insgps", *ros_args])
+    rclpy.init(args=["insgps", *(["--ros-args", *ros_args] if ros_args else [])])
     counts: dict[str, int] = {}
     try:
         with BagWriter(out) as writer:
