@@ -116,6 +116,9 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
         "(default: all paper scenarios and harbour_patrol)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor errors (default: 0)")
+    p.add_argument(
+        "--no-live", action="store_true", help="offline replays only (no live bringup run over DDS)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -134,7 +137,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
         except (ValueError, TypeError, KeyError) as e:
             raise CliError(f"invalid scenario {name!r}: {e}") from None
     out = _writable_dir(args.out)
-    run_demo(out, names, seed=args.seed, show_progress=not args.no_progress)
+    from insgps_ros.demo import LIVE_SCENARIOS
+
+    live = () if args.no_live else LIVE_SCENARIOS
+    try:
+        run_demo(out, names, seed=args.seed, show_progress=not args.no_progress, live=live)
+    except RuntimeError as e:
+        raise CliError(str(e)) from None
     return 0
 
 

@@ -55,6 +55,8 @@ CHI2_2DOF_95 = -2.0 * math.log(0.05)
 
 #: Start of the statistics window (filter convergence), s.
 AFTER = 30.0
+#: Scenarios also run live (bringup over DDS, recorded from outside: :mod:`insgps_ros.demo_live`).
+LIVE_SCENARIOS: tuple[str, ...] = ("paper_planar",)
 
 
 def scenario_metadata(scenario: Scenario, seed: int) -> dict[str, Any]:
@@ -175,12 +177,15 @@ def format_table(summary: dict[str, Any]) -> str:
         f"{'outage max':>10} {'NEES_h':>7} {'in 95%':>7}"
     )
     lines = [head, "-" * len(head)]
-    for name, e in summary["scenarios"].items():
+    rows = [(name, e) for name, e in summary["scenarios"].items()]
+    rows += [(f"{name} live {e['live']['rate']:g}x", e["live"]) for name, e in rows if "live" in e]
+    for name, e in rows:
         f = e["fused"]
         outage = max(f["outage_max_h"], default=None)
         in95 = f.get("inside_95")
+        ins = e["ins"]["rms_h"] if "ins" in e else None
         lines.append(
-            f"{name:<21} {_fmt(e['ins']['rms_h'], 9)} {_fmt(e['gnss']['rms_h'], 9)} {_fmt(f['rms_h'], 9)} "
+            f"{name:<21} {_fmt(ins, 9)} {_fmt(e['gnss']['rms_h'], 9)} {_fmt(f['rms_h'], 9)} "
             f"{_fmt(f['max_h'], 9)} {_fmt(outage, 10)} {_fmt(f.get('nees_h_mean'), 7)} "
             f"{_fmt(100 * in95 if in95 is not None else None, 7)}"
         )
@@ -197,6 +202,7 @@ def run_demo(
     seed: int = 0,
     show_progress: bool = True,
     stdout: TextIO | None = None,
+    live: Sequence[str] = LIVE_SCENARIOS,
 ) -> dict[str, Any]:
     """Run scenarios end to end, write figures and ``summary.json``, print a table.
 
@@ -212,6 +218,10 @@ def run_demo(
         Progress bar per scenario on stderr when it is a terminal.
     stdout : text stream, optional
         Where the table goes; ``sys.stdout`` by default.
+    live : sequence of str
+        Of the ``scenarios``, those also run live: ``bringup`` over DDS at
+        :data:`insgps_ros.demo_live.RATE` x real time, recorded by an outside
+        subscriber (entry ``live`` of the scenario; needs rclpy).
 
     Returns
     -------
@@ -238,6 +248,11 @@ def run_demo(
     for source, scenario in zip(scenarios, loaded, strict=True):
         with Progress(1.0, scenario.name.ljust(width), enabled=show_progress) as progress:
             summary["scenarios"][scenario.name] = run_scenario(source, out_dir, seed, progress)
+    for source, scenario in zip(scenarios, loaded, strict=True):
+        if scenario.name in live or str(source) in live:
+            from insgps_ros.demo_live import run_live
+
+            summary["scenarios"][scenario.name]["live"] = run_live(source, out_dir, seed)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     out = sys.stdout if stdout is None else stdout
     print(format_table(summary), file=out)

@@ -575,10 +575,19 @@ class Listener:
         """``get_publishers_info_by_topic``: the publishers of ``topic`` this node has discovered."""
         return list(self.node.get_publishers_info_by_topic(topic))
 
+    def subscriptions_info(self, topic: str) -> list[Any]:
+        """``get_subscriptions_info_by_topic``: the subscriptions of ``topic`` this node has discovered."""
+        return list(self.node.get_subscriptions_info_by_topic(topic))
+
     def wait_for_graph(
-        self, topic: str, n: int = 1, timeout: float = DEFAULT_TIMEOUT, node: str | None = None
+        self,
+        topic: str,
+        n: int = 1,
+        timeout: float = DEFAULT_TIMEOUT,
+        node: str | None = None,
+        kind: str = "pub",
     ) -> list[Any]:
-        """Wait until ``n`` publishers of ``topic`` (of node ``node``, if given) are discovered.
+        """Wait until ``n`` publishers (``kind="sub"``: subscriptions) of ``topic`` are discovered.
 
         The DDS endpoint is discovered before the ROS node it belongs to (rmw
         reports ``_NODE_NAME_UNKNOWN_`` until then), so give ``node`` to check names.
@@ -586,11 +595,12 @@ class Listener:
         Returns
         -------
         list of rclpy.topic_endpoint_info.TopicEndpointInfo
-            The matching publishers (fewer than ``n`` on timeout).
+            The matching endpoints of node ``node`` (any node if None; fewer than ``n`` on timeout).
         """
+        infos = self.publishers_info if kind == "pub" else self.subscriptions_info
 
         def found() -> list[Any]:
-            return [i for i in self.publishers_info(topic) if node is None or i.node_name == node]
+            return [i for i in infos(topic) if node is None or i.node_name == node]
 
         _poll(lambda: len(found()) >= n, timeout)
         return found()

@@ -135,12 +135,16 @@ def test_clock_covers_the_bag_time_and_is_monotonic(bag, domain_id):
             (t, m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
             for t, m in ls.messages("/gps/fix")
         ]
-    assert stamps[0] == start and stamps[-1] == end, (stamps[:3], stamps[-3:], start, end)
+    # /clock is best effort (ClockQoS): on a loaded machine a tick may be lost, the ends with it.
+    tick = round(rate / hz * 1e9)  # bag time between two ticks, ns
+    ends = (stamps[:3], stamps[-3:], start, end)
+    assert stamps[0] <= start + 3 * tick and stamps[-1] >= end - 3 * tick, ends
     assert all(b >= a for a, b in itertools.pairwise(stamps)), "/clock went back"
     # playing takes at least (end - start) / rate of wall time: some ticks every period of it (loose)
     assert len(stamps) >= 0.25 * hz * (end - start) / 1e9 / rate, summary(proc)
     assert len(set(stamps)) > 10  # it moves with the bag, not just its ends
-    assert f"/clock {len(stamps)}" in summary(proc)  # every one published arrived
+    published = int(summary(proc).split("/clock ")[1].split(")")[0].split(";")[0])
+    assert 0.95 * published <= len(stamps) <= published
     assert len(fixes) == 9
 
 

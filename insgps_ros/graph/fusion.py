@@ -184,6 +184,7 @@ class FusionComponent:
         self._prev_ins: NavState | None = None  # last /ins/odom state as received (jump test)
         self._imu: deque[ImuSample] = deque()  # recent samples: levelling window and F
         self._early: deque[GnssFix] = deque()  # valid fixes stamped after the newest IMU sample
+        self._early_ins: deque[Odom] = deque()  # /ins/odom states stamped after the newest IMU sample
         self._fixes: deque[GnssFix] = deque()  # valid fixes waiting for their INS state
         #: Called with an :class:`EpochRecord` at alignment and every accepted update (smoother).
         self.recorder: Callable[[EpochRecord], None] | None = None
@@ -234,8 +235,11 @@ class FusionComponent:
             odom = self.ins.on_imu(s)
             if odom is not None:
                 out.extend(self._on_ins_state(odom_to_nav(odom), s))
-        elif self.aligned and s.t - self._last_ins_t > float(self.values["ins.timeout"]):
-            out.extend(self._diagnostics(s.t, force=False))
+        else:
+            while self._early_ins and self._early_ins[0].t <= s.t + STAMP_TOLERANCE:
+                out.extend(self.on_ins_odom(self._early_ins.popleft()))
+            if self.aligned and s.t - self._last_ins_t > float(self.values["ins.timeout"]):
+                out.extend(self._diagnostics(s.t, force=False))
         if not self.aligned:
             self.aligner.on_imu(s)  # (the aligner solves at fixes)
             out.extend(self._diagnostics(s.t, force=False))
@@ -322,12 +326,21 @@ class FusionComponent:
         return out
 
     def on_ins_odom(self, odom: Odom) -> FusionOutput:
-        """An ``/ins/odom`` state (external mode)."""
+        """An ``/ins/odom`` state (external mode).
+
+        The INS and the fusion both subscribe to the IMU, and either may get a
+        sample first: a state whose IMU sample has not come yet waits for it.
+        """
         if self.internal or not self.aligned:
+            return FusionOutput()
+        if not self._imu or self._imu[-1].t < odom.t - STAMP_TOLERANCE:
+            self._early_ins.append(odom)
+            while self._early_ins[0].t < odom.t - float(self.values["ins.buffer_length"]):
+                self._early_ins.popleft()  # the IMU stopped: those samples are not coming
             return FusionOutput()
         ins_nav = odom_to_nav(odom)
         sample = self._sample_at(ins_nav.t)
-        if sample is None:
+        if sample is None:  # its IMU sample was lost here, or was screened out
             return FusionOutput()
         self._detect_applied(ins_nav)
         self._ins_nav = ins_nav

@@ -48,6 +48,7 @@ from insgps_ros.graph import params
 from insgps_ros.graph.params import ParameterError, Value
 from insgps_ros.ros.args import split_ros_args
 from insgps_ros.ros.common import EXIT_BAD_PARAMETERS, SimShared
+from insgps_ros.ros.executor import LeanExecutor
 from insgps_ros.ros.fusion_node import FusionNode
 from insgps_ros.ros.gps_sim_node import GpsSimNode
 from insgps_ros.ros.imu_sim_node import ImuSimNode
@@ -75,7 +76,7 @@ class Options:
     overrides : mapping
         Parameter overrides for every node (win over the file), e.g.
         ``{"initial_heading": 45.0}``; ``use_sim_time`` is accepted.
-    executor : {"single", "multi"}
+    executor : {"lean", "single", "multi"}
         See :func:`make_executor`.
     rate : float
         With the simulators: ``imu_sim_node`` publishes ``/clock`` at this many
@@ -88,7 +89,7 @@ class Options:
     seed: int | None = None
     remaps: tuple[str, ...] = ()
     overrides: Mapping[str, Value] = field(default_factory=dict)
-    executor: str = "single"
+    executor: str = "lean"
     rate: float = 0.0
 
 
@@ -156,23 +157,27 @@ def build_nodes(options: Options, context: Context | None = None) -> list[Node]:
     return nodes
 
 
-def make_executor(kind: str = "single", context: Context | None = None) -> Executor:
-    """The executor for the graph: ``single`` (default) or ``multi`` threaded.
+def make_executor(kind: str = "lean", context: Context | None = None) -> Executor:
+    """The executor for the graph: ``lean`` (default), or rclpy's ``single`` or ``multi`` threaded.
 
     All the nodes' callbacks are Python and share one GIL, so threads add no
     parallelism, only hand-over cost: measured with Jazzy (rclpy 7.1) on this
     graph (paper_planar, 2 cores), the single-threaded executor used 40 % of a
     core and delivered every IMU sample; the multi-threaded one used 70 %, dropped
     10-15 % of the best-effort IMU samples at the subscribers and lost
-    corrections. Each node's callbacks are mutually exclusive either way
-    (rclpy's default callback group), as the components require.
+    corrections. :class:`~insgps_ros.ros.executor.LeanExecutor` does the
+    single-threaded executor's job at about half its cost per message. Each
+    node's callbacks are mutually exclusive with all of them (rclpy's default
+    callback group), as the components require.
     """
     ctx = context if context is not None else rclpy.get_default_context()
+    if kind == "lean":
+        return LeanExecutor(context=ctx)
     if kind == "multi":
         return MultiThreadedExecutor(context=ctx)
     if kind == "single":
         return SingleThreadedExecutor(context=ctx)
-    raise ValueError(f"executor must be single or multi, got {kind!r}")
+    raise ValueError(f"executor must be lean, single or multi, got {kind!r}")
 
 
 def _rate(text: str) -> float:
@@ -216,7 +221,10 @@ def parse_args(argv: Sequence[str]) -> Options:
         help="simulate at R x real time on a /clock that imu_sim_node publishes (every node on it)",
     )
     ap.add_argument(
-        "--executor", choices=("single", "multi"), default="single", help="rclpy executor (default: single)"
+        "--executor",
+        choices=("lean", "single", "multi"),
+        default="lean",
+        help="executor: lean (default; insgps_ros.ros.executor), or rclpy's single or multi threaded",
     )
     ns = ap.parse_args(list(argv))
     if ns.no_sim and (ns.scenario is not None or ns.seed is not None or ns.rate > 0.0):

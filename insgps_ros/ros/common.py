@@ -25,15 +25,19 @@ from typing import Any
 import rclpy
 import rclpy.logging
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.subscription import Subscription
 
 from insgps_ros.graph.msgs import DIAG_ERROR, DIAG_WARN, MsgTypes, ns_to_t
 from insgps_ros.graph.params import ParameterError, Value, check_value
 from insgps_ros.ros import schema
+from insgps_ros.ros.executor import LeanExecutor
 from insgps_ros.sim.scenario import SimulatedRun, load_scenario, simulate
 
 #: Sensor inputs (and the simulated sensors' outputs): best effort, so best-effort and reliable
@@ -80,6 +84,13 @@ START_TIME_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
+
+#: No default QoS-event handlers (the "incompatible QoS" / "incompatible type" warnings) on the
+#: graph's own publishers and its internal subscriptions: rclpy's executor visits every handler on
+#: every wait, and at the IMU rate that costs more than the navigation. The sensor-input
+#: subscriptions keep theirs: a driver offering an incompatible QoS is reported.
+QUIET_PUB = PublisherEventCallbacks(use_default_callbacks=False)
+QUIET_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
 
 #: Exit status of a node whose parameters are unusable.
 EXIT_BAD_PARAMETERS = 2
@@ -188,6 +199,22 @@ class ComponentNode(Node):
             self.destroy_node()
             raise
 
+    def output(self, msg_type: Any, topic: str, qos: QoSProfile) -> Publisher:
+        """A publisher of the graph, without default QoS-event handlers (:data:`QUIET_PUB`)."""
+        return self.create_publisher(msg_type, topic, qos, event_callbacks=QUIET_PUB)
+
+    def internal_input(
+        self, msg_type: Any, topic: str, callback: Callable[[Any], None], qos: QoSProfile, raw: bool = True
+    ) -> Subscription:
+        """A subscription to the graph's own topic (raw CDR by default), without QoS-event handlers."""
+        return self.create_subscription(msg_type, topic, callback, qos, raw=raw, event_callbacks=QUIET_SUB)
+
+    def fail(self, line: str) -> ParameterError:
+        """Log ``line`` (unusable parameters), destroy the node; the exception for the caller to raise."""
+        self.get_logger().error(line)
+        self.destroy_node()
+        return ParameterError(line)
+
     def float_param(self, name: str) -> float:
         """A validated float parameter."""
         return schema.as_float(self.values, name)
@@ -232,11 +259,24 @@ class SimShared:
         self._runs: dict[tuple[str, int], SimulatedRun] = {}
 
     def run(self, scenario: str, seed: int) -> SimulatedRun:
-        """The simulated run of ``scenario`` (name or path) and ``seed``."""
+        """The simulated run of ``scenario`` (name or path) and ``seed``.
+
+        Raises
+        ------
+        ParameterError
+            No such scenario, or an invalid one (one line naming the parameter).
+        """
         with self._lock:
             key = (scenario, seed)
             if key not in self._runs:
-                self._runs[key] = simulate(load_scenario(scenario), seed)
+                try:
+                    sc = load_scenario(scenario)
+                except FileNotFoundError as exc:
+                    raise ParameterError(f"parameter 'scenario': {exc}") from None
+                except (ValueError, TypeError, KeyError, OSError) as exc:
+                    line = f"parameter 'scenario': invalid scenario {scenario!r}: {exc}"
+                    raise ParameterError(line) from None
+                self._runs[key] = simulate(sc, seed)
             return self._runs[key]
 
 
@@ -253,7 +293,9 @@ def spin_node(factory: Callable[[], Node], args: list[str] | None = None) -> int
     status = 0
     try:
         node = factory()
-        rclpy.spin(node)
+        executor = LeanExecutor()
+        executor.add_node(node)
+        executor.spin()
     except ParameterError:
         status = EXIT_BAD_PARAMETERS
     except (KeyboardInterrupt, ExternalShutdownException):

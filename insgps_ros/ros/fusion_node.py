@@ -41,7 +41,7 @@ from insgps_ros.graph.msgs import (
     odom_to_msg,
     velocity_from_msg,
 )
-from insgps_ros.graph.params import FUSION, ParameterError
+from insgps_ros.graph.params import FUSION
 from insgps_ros.ros.common import (
     CORRECTION_QOS,
     INS_ODOM_IN_QOS,
@@ -76,19 +76,17 @@ class FusionNode(ComponentNode):
         super().__init__(FUSION, **kwargs)
         self.fusion = FusionComponent(self.values)
         self.types = msg_types()
-        self.pub_odom = self.create_publisher(Odometry, "odometry/filtered", OUTPUT_QOS)
-        self.pub_fix = self.create_publisher(NavSatFix, "gps/filtered", OUTPUT_QOS)
-        self.pub_reset = self.create_publisher(Odometry, "ins/reset", CORRECTION_QOS)
-        self.pub_bias = self.create_publisher(Imu, "ins/imu_bias", CORRECTION_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
+        self.pub_odom = self.output(Odometry, "odometry/filtered", OUTPUT_QOS)
+        self.pub_fix = self.output(NavSatFix, "gps/filtered", OUTPUT_QOS)
+        self.pub_reset = self.output(Odometry, "ins/reset", CORRECTION_QOS)
+        self.pub_bias = self.output(Imu, "ins/imu_bias", CORRECTION_QOS)
+        self.pub_diag = self.output(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
         self.tf: Any = None
         if self.bool_param("publish_tf"):
             try:  # only when asked: tf2_ros is the one ROS package the graph can do without
                 from tf2_ros import TransformBroadcaster
             except ImportError as exc:
-                self.get_logger().error(f"parameter 'publish_tf': true needs tf2_ros ({exc})")
-                self.destroy_node()
-                raise ParameterError(f"parameter 'publish_tf': true needs tf2_ros ({exc})") from None
+                raise self.fail(f"parameter 'publish_tf': true needs tf2_ros ({exc})") from None
             self.tf = TransformBroadcaster(self)
         # The IMU-rate traffic is raw CDR both ways (msgs' codecs): no rclpy message objects.
         self.create_subscription(Imu, self.str_param("imu_topic"), self._on_imu, SENSOR_QOS, raw=True)
@@ -103,7 +101,7 @@ class FusionNode(ComponentNode):
             self.create_subscription(vel_type, vel_topic, self._on_velocity, SENSOR_QOS)
         mode = self.str_param("ins.mode")
         if mode == "external":
-            self.create_subscription(Odometry, "ins/odom", self._on_ins_odom, INS_ODOM_IN_QOS, raw=True)
+            self.internal_input(Odometry, "ins/odom", self._on_ins_odom, INS_ODOM_IN_QOS)
         # Node-clock arrival times (ns) of the IMU and /ins/odom: staleness is measured on arrival.
         self._imu_arrival: int | None = None
         self._ins_arrival: int | None = None

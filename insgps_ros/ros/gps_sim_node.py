@@ -27,7 +27,7 @@ from sensor_msgs.msg import NavSatFix
 
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.msgs import fix_to_cdr, stamp_to_t
-from insgps_ros.graph.params import GPS_SIM
+from insgps_ros.graph.params import GPS_SIM, ParameterError
 from insgps_ros.ros.common import (
     SENSOR_QOS,
     START_TIME_QOS,
@@ -52,13 +52,16 @@ class GpsSimNode(ComponentNode):
     def __init__(self, shared: SimShared | None = None, **kwargs: Any) -> None:
         super().__init__(GPS_SIM, **kwargs)
         self.shared = shared if shared is not None else SimShared()
-        self.run = self.shared.run(self.str_param("scenario"), self.int_param("seed"))
+        try:
+            self.run = self.shared.run(self.str_param("scenario"), self.int_param("seed"))
+        except ParameterError as exc:
+            raise self.fail(str(exc)) from None
         self.sim: GpsSimComponent | None = None
         start = self.float_param("sim.start_time")
         self.t0: float | None = None if math.isnan(start) else start
         if self.t0 is None:
-            self.create_subscription(Time, START_TIME_TOPIC, self._on_start_time, START_TIME_QOS)
-        self.pub_fix = self.create_publisher(NavSatFix, self.str_param("gnss_topic"), SENSOR_QOS)
+            self.internal_input(Time, START_TIME_TOPIC, self._on_start_time, START_TIME_QOS, raw=False)
+        self.pub_fix = self.output(NavSatFix, self.str_param("gnss_topic"), SENSOR_QOS)
         rate = float(self.run.scenario.gnss.rate_hz)
         self.timer = self.create_timer(1.0 / rate, self._tick)
         self.get_logger().info(

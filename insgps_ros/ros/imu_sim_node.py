@@ -39,7 +39,7 @@ from sensor_msgs.msg import Imu
 
 from insgps_ros.graph.imu_sim import ImuSimComponent
 from insgps_ros.graph.msgs import imu_to_cdr, ns_to_t, odom_to_cdr, t_to_ns
-from insgps_ros.graph.params import IMU_SIM
+from insgps_ros.graph.params import IMU_SIM, ParameterError
 from insgps_ros.ros.common import (
     CLOCK_QOS,
     OUTPUT_QOS,
@@ -51,8 +51,10 @@ from insgps_ros.ros.common import (
     spin_node,
 )
 
-#: Shortest tick of the release timer with ``sim.rate``, s of wall time.
-MIN_TICK = 0.002
+#: Shortest tick of the release timer with ``sim.rate``, s of wall time: ``/clock`` at 100 Hz at most
+#: (every node with ``use_sim_time`` takes each ``/clock`` message in a callback), several IMU
+#: samples per tick above 1x.
+MIN_TICK = 0.01
 #: Wall time between the first subscriber of ``/imu/data`` and the scenario start, s.
 START_GRACE = 1.0
 #: Longest wait for a subscriber before the scenario starts anyway, s of wall time.
@@ -73,18 +75,21 @@ class ImuSimNode(ComponentNode):
     def __init__(self, shared: SimShared | None = None, **kwargs: Any) -> None:
         super().__init__(IMU_SIM, **kwargs)
         self.shared = shared if shared is not None else SimShared()
-        self.run = self.shared.run(self.str_param("scenario"), self.int_param("seed"))
+        try:
+            self.run = self.shared.run(self.str_param("scenario"), self.int_param("seed"))
+        except ParameterError as exc:
+            raise self.fail(str(exc)) from None
         self.sim: ImuSimComponent | None = None
-        self.pub_imu = self.create_publisher(Imu, self.str_param("imu_topic"), SENSOR_QOS)
-        self.pub_truth = self.create_publisher(Odometry, "ground_truth/odom", OUTPUT_QOS)
-        self.pub_start = self.create_publisher(Time, START_TIME_TOPIC, START_TIME_QOS)
+        self.pub_imu = self.output(Imu, self.str_param("imu_topic"), SENSOR_QOS)
+        self.pub_truth = self.output(Odometry, "ground_truth/odom", OUTPUT_QOS)
+        self.pub_start = self.output(Time, START_TIME_TOPIC, START_TIME_QOS)
         imu_rate = float(self.run.scenario.profile.rate)
         self.rate = self.float_param("sim.rate")
         self._clock_origin: tuple[int, int] | None = None  # (monotonic ns, clock ns) with sim.rate
         self._created = time.monotonic()
         self._subscribed: float | None = None  # wall time the first subscriber was seen
         if self.rate > 0.0:
-            self.pub_clock = self.create_publisher(ClockMsg, "/clock", CLOCK_QOS)
+            self.pub_clock = self.output(ClockMsg, "/clock", CLOCK_QOS)
             period = max(1.0 / (imu_rate * self.rate), MIN_TICK)
             self.timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         else:

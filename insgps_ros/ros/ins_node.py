@@ -50,14 +50,15 @@ class InsNode(ComponentNode):
         self.free = self.bool_param("ins.free")
         self.ins = InsComponent.from_params(self.values)
         odom_topic = FREE_ODOM_TOPIC if self.free else "ins/odom"
-        self.pub_odom = self.create_publisher(Odometry, odom_topic, OUTPUT_QOS)
+        self.pub_odom = self.output(Odometry, odom_topic, OUTPUT_QOS)
         # Raw CDR in and out (msgs' codecs): no rclpy message objects at the IMU rate.
         self.create_subscription(Imu, self.str_param("imu_topic"), self._on_imu, SENSOR_QOS, raw=True)
         reset_topic = FREE_RESET_TOPIC if self.free else "ins/reset"
-        self.create_subscription(Odometry, reset_topic, self._on_reset, CORRECTION_QOS, raw=True)
+        self.internal_input(Odometry, reset_topic, self._on_reset, CORRECTION_QOS)
         if not self.free:
-            self.create_subscription(Imu, "ins/imu_bias", self._on_bias, CORRECTION_QOS, raw=True)
+            self.internal_input(Imu, "ins/imu_bias", self._on_bias, CORRECTION_QOS)
         self._stale_logged = 0
+        self._missing_logged = 0
         self.get_logger().info(
             ("free INS: " if self.free else "")
             + f"waiting for the initial state on {self.resolve_topic_name(reset_topic)}"
@@ -67,6 +68,13 @@ class InsNode(ComponentNode):
         odom = self.ins.on_imu(imu_from_cdr(data))
         if odom is not None:
             self.pub_odom.publish(odom_to_cdr(odom))
+        missing = self.ins.gate.missing
+        if missing > self._missing_logged:
+            self._missing_logged = missing
+            self.get_logger().warning(
+                f"{missing} IMU samples missing (from the stamps): input queue overflow or driver",
+                throttle_duration_sec=5.0,
+            )
 
     def _on_reset(self, data: bytes) -> None:
         was_initialised = self.ins.initialised

@@ -1,10 +1,13 @@
 """``insgps record``: what an outside subscriber receives, into a rosbag2 MCAP bag (``ros2 bag record``).
 
 For machines without the ROS 2 CLI, and for the live tests and the demo: the
-topics are found on the graph (their types from discovery), subscribed raw
-(CDR bytes, no message objects) and written as received, each with the log
-time of its arrival on the node clock and the QoS its publishers offer (best
-effort if any publisher is, else reliable). The bag is closed and readable
+package's own topics (:data:`KNOWN_TOPICS`) are subscribed at once, so that
+nothing is lost while the graph starts; other topics when they are found on
+the graph (their types from discovery). Subscriptions are raw (CDR bytes,
+no message objects), reliable where the topic is published reliable (nothing
+is dropped when this process falls behind; ``ros2 bag record`` does the
+same), best effort otherwise; messages are written as received, with the log
+time of their arrival on the node clock and that QoS. The bag is closed and readable
 however the recording ends: ``--duration``, ``--idle`` (seconds without a
 message once every topic has been seen), or Ctrl-C.
 
@@ -20,22 +23,29 @@ from pathlib import Path
 
 import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from insgps_ros.bag import BagWriter
+from insgps_ros.replay import OUTPUT_TOPICS, SIM_TOPICS
+from insgps_ros.ros.executor import LeanExecutor
 
+#: The package's topics: name -> (type, offered QoS), subscribed without waiting for discovery.
+KNOWN_TOPICS: dict[str, tuple[str, str]] = {**SIM_TOPICS, **OUTPUT_TOPICS}
 #: Topics never recorded with ``--all`` (every node has them).
 NOT_ALL = ("/rosout", "/parameter_events")
-#: The recording subscription: best effort reaches reliable and best-effort publishers alike; deep
-#: enough for a second of a 1 kHz topic.
-RECORD_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1000,
-    reliability=ReliabilityPolicy.BEST_EFFORT,
-    durability=DurabilityPolicy.VOLATILE,
-)
+#: The recording subscriptions by the offered QoS ("reliable" or "sensor"), deep enough for a
+#: second of a 1 kHz topic.
+RECORD_QOS = {
+    qos: QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=1000,
+        reliability=ReliabilityPolicy.RELIABLE if qos == "reliable" else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+    for qos in ("reliable", "sensor")
+}
 
 
 class Recorder(Node):
@@ -60,6 +70,9 @@ class Recorder(Node):
         self.last_arrival = time.monotonic()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._discovery = self.create_timer(0.1, self._discover, clock=steady)
+        for name in topics:
+            if name in KNOWN_TOPICS:
+                self._subscribe(name, *KNOWN_TOPICS[name])
         self._discover()
 
     @property
@@ -75,14 +88,17 @@ class Recorder(Node):
             if not infos:
                 continue
             best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos)
-            self.writer.add_topic(name, types[0], "sensor" if best_effort else "reliable")
-            self.counts[name] = 0
-            self.create_subscription(
-                self._type_of(types[0]), name, self._callback(name), RECORD_QOS, raw=True
-            )
-            self.waiting.discard(name)
+            self._subscribe(name, types[0], "sensor" if best_effort else "reliable")
         if self.complete:
             self._discovery.cancel()
+
+    def _subscribe(self, name: str, msgtype: str, qos: str) -> None:
+        self.writer.add_topic(name, msgtype, qos)
+        self.counts[name] = 0
+        msg_type = self._type_of(msgtype)
+        self.create_subscription(msg_type, name, self._callback(name), RECORD_QOS[qos], raw=True)
+        self.waiting.discard(name)
+        self.get_logger().info(f"recording {name} ({msgtype})")
 
     @staticmethod
     def _type_of(name: str) -> type:
@@ -122,7 +138,7 @@ def record(
     try:
         with BagWriter(out) as writer:
             node = Recorder(writer, topics)
-            executor = SingleThreadedExecutor()
+            executor = LeanExecutor()
             executor.add_node(node)
             t_end = time.monotonic() + duration if duration is not None else None
             try:

@@ -1,0 +1,199 @@
+"""What live transport does to the inputs, without ROS: arrival order, late fixes, lost samples, stamps.
+
+DDS gives no order between two topics, so a fix may reach the fusion before
+or after the IMU sample of its stamp, or a few samples late; a best-effort
+queue may lose samples; float seconds cannot hold a Unix-time stamp to the
+nanosecond. The component must give the offline result in every case.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from insgps_ros.bag import BagReader
+from insgps_ros.graph.fusion import FusionComponent
+from insgps_ros.graph.inputs import ImuGate, StampSkew
+from insgps_ros.graph.ins import InsComponent
+from insgps_ros.graph.msgs import (
+    STAMPS,
+    ImuSample,
+    fix_from_msg,
+    imu_from_cdr,
+    imu_from_msg,
+    imu_to_cdr,
+    ns_to_t,
+    t_to_ns,
+)
+from insgps_ros.graph.params import FUSION, INS, load_params
+from insgps_ros.replay import SIM_PARAMS_FILE, simulate_bag
+
+
+@pytest.fixture(scope="module")
+def planar(tmp_path_factory) -> tuple[list, Path]:
+    """30 s of paper_planar: its messages in log order (IMU first at equal stamps) and its parameters."""
+    bag = simulate_bag("paper_planar", tmp_path_factory.mktemp("arrival") / "bag", seed=1, duration=30.0)
+    msgs = []
+    with BagReader(bag) as r:
+        for topic, _, m in r.messages(["/imu/data", "/gps/fix"]):
+            msgs.append(("imu", imu_from_msg(m)) if topic == "/imu/data" else ("fix", fix_from_msg(m)))
+    return msgs, bag / SIM_PARAMS_FILE
+
+
+def _delayed(msgs: list, delay: int) -> list:
+    """The messages with every fix ``delay`` IMU samples late (-1: before the IMU sample of its stamp)."""
+    out: list = []
+    late: list = []  # [samples still to come, message]
+    for kind, m in msgs:
+        if kind == "fix" and delay < 0:
+            i = next((j for j in range(len(out) - 1, -1, -1) if out[j][1].t < m.t - 1e-6), -1)
+            out.insert(i + 1, (kind, m))
+        elif kind == "fix":
+            late.append([delay, (kind, m)])
+        else:
+            out.append((kind, m))
+            for item in late:
+                item[0] -= 1
+        while late and late[0][0] <= 0:
+            out.append(late.pop(0)[1])
+    return out
+
+
+def _run(msgs: list, params: Path, mode: str, ins_first: bool = False) -> dict[int, np.ndarray]:
+    """Fused position per IMU sample index, the graph wired as the live one (external: INS component).
+
+    ``ins_first``: the INS gets each IMU sample and its state reaches the fusion before the fusion's
+    own copy of the sample does (they subscribe to the same topic in two processes).
+    """
+    values = load_params(params, FUSION)
+    values["ins.mode"] = mode
+    fusion = FusionComponent(values)
+    ins = InsComponent.from_params(load_params(params, INS), free=False) if mode == "external" else None
+    out: dict[int, np.ndarray] = {}
+
+    def emit(o) -> None:
+        for odom in o.odom:
+            out[round(odom.t * 100)] = odom.position
+        if ins is not None:
+            for reset, bias in zip(o.reset, o.bias, strict=True):
+                ins.on_bias(bias)
+                ins.on_reset(reset)
+
+    for kind, m in msgs:
+        if kind == "fix":
+            emit(fusion.on_fix(m))
+            continue
+        odom = ins.on_imu(m) if ins is not None else None
+        if ins_first and odom is not None:
+            emit(fusion.on_ins_odom(odom))
+        emit(fusion.on_imu(m))
+        if not ins_first and odom is not None:
+            emit(fusion.on_ins_odom(odom))
+    return out
+
+
+@pytest.mark.parametrize("mode", ["internal", "external"])
+def test_a_fix_before_or_after_the_imu_sample_of_its_stamp_gives_the_same_output(planar, mode):
+    msgs, params = planar
+    imu_first = _run(msgs, params, mode)
+    fix_first = _run(_delayed(msgs, -1), params, mode)
+    assert imu_first.keys() == fix_first.keys() and len(imu_first) > 2500
+    diff = max(float(np.linalg.norm(imu_first[k] - fix_first[k])) for k in imu_first)
+    assert diff == 0.0
+
+
+def test_an_ins_state_before_its_imu_sample_waits_for_it(planar):
+    msgs, params = planar
+    fusion_first = _run(msgs, params, "external")
+    ins_first = _run(msgs, params, "external", ins_first=True)
+    assert fusion_first.keys() == ins_first.keys()
+    assert max(float(np.linalg.norm(fusion_first[k] - ins_first[k])) for k in fusion_first) == 0.0
+
+
+@pytest.mark.parametrize("mode", ["internal", "external"])
+def test_a_late_fix_is_fused_at_its_epoch(planar, mode):
+    """Three samples late: only the outputs in between differ (published before the fix could be fused)."""
+    msgs, params = planar
+    on_time = _run(msgs, params, mode)
+    late = _run(_delayed(msgs, 3), params, mode)
+    assert on_time.keys() == late.keys()
+    k = np.array(sorted(on_time))
+    d = np.array([np.linalg.norm(on_time[i] - late[i]) for i in k])
+    between = (k % 100 >= 1) & (k % 100 <= 3)  # fixes at whole seconds, fused 3 samples later
+    assert np.max(d[~between]) < 0.02, np.max(d[~between])
+    assert np.median(d) < 0.01  # the update used the covariance three samples later
+
+
+def test_missing_imu_samples_are_counted_from_the_stamps():
+    gate = ImuGate()
+    rng = np.random.default_rng(0)
+    t, kept = 0.0, 0
+    lost = 0
+    for k in range(2000):
+        t = k * 0.005 + rng.normal(0.0, 2e-4)  # 200 Hz with driver jitter
+        if (500 <= k < 600 and k % 3 == 0) or 1200 <= k < 1231:
+            lost += 1
+            continue
+        assert gate.check(ImuSample(t, np.zeros(3), np.zeros(3))) == "ok"
+        kept += 1
+    assert gate.missing == lost
+    assert gate.interval == pytest.approx(0.005, rel=0.02)
+    # A rate that halves for good is taken as the new rate after a few intervals.
+    before = gate.missing
+    for k in range(100):
+        gate.check(ImuSample(t + 0.01 * (k + 1), np.zeros(3), np.zeros(3)))
+    assert gate.missing - before == 20
+    assert gate.interval == pytest.approx(0.01, rel=0.02)
+
+
+def test_lost_samples_show_in_the_diagnostics(planar):
+    msgs, params = planar
+    values = load_params(params, FUSION)
+    values["ins.mode"] = "internal"
+    fusion = FusionComponent(values)
+    drop = {k for k in range(1000, 1400) if k % 4 == 0}
+    reports = []
+    imu_k = 0
+    for kind, m in msgs:
+        if kind == "imu":
+            imu_k += 1
+            if imu_k in drop:
+                continue
+            out = fusion.on_imu(m)
+        else:
+            out = fusion.on_fix(m)
+        reports += [s for _, statuses in out.diagnostics for s in statuses]
+    assert reports[-1].values["imu_samples_missing"] == str(len(drop))
+    warned = [s for s in reports if "IMU samples missing" in s.message]
+    assert warned and all(s.level == 1 for s in warned)
+    assert reports[-1].level == 0  # and back to OK once the loss has been reported
+
+
+def test_stamps_survive_float_seconds_to_the_nanosecond():
+    ns = 1_797_365_701_123_456_789  # Unix time in 2026: a float step is 238 ns here
+    sample = imu_from_cdr(_cdr_at(ns))
+    assert round(sample.t * 1e9) != ns  # arithmetic alone misses it by tens of ns...
+    assert t_to_ns(sample.t) == ns  # ...the stamp book does not
+    assert ns_to_t(ns) == sample.t
+    assert STAMPS.get(sample.t) == ns
+    assert t_to_ns(12.5) == 12_500_000_000  # times no message carried are rounded
+    with pytest.raises(ValueError):
+        t_to_ns(math.nan)
+
+
+def _cdr_at(ns: int) -> bytes:
+    data = bytearray(imu_to_cdr(ImuSample(0.0, np.zeros(3), np.zeros(3), None, "imu_link")))
+    sec, nanosec = divmod(ns, 1_000_000_000)
+    data[4:12] = sec.to_bytes(4, "little") + nanosec.to_bytes(4, "little")
+    return bytes(data)
+
+
+def test_a_stamp_far_from_the_clock_is_reported_once():
+    skew = StampSkew()
+    assert skew.check("/imu/data", 100.0, 102.0) is None
+    line = skew.check("/imu/data", 10.0, 1.8e9)
+    assert line is not None and "/imu/data" in line and "--clock" in line
+    assert skew.check("/imu/data", 10.0, 1.8e9) is None
