@@ -26,8 +26,18 @@ from insgps_ros.analysis import Solution, error_stats
 from insgps_ros.report import plot_errors, solutions_from_bag
 from insgps_ros.sim.scenario import load_scenario
 
-#: What the outside subscriber records.
-RECORDED = ("/odometry/filtered", "/gps/filtered", "/ground_truth/odom", "/gps/fix", "/diagnostics")
+#: What the outside subscriber records: the inputs too, so the live bag replays offline.
+RECORDED = (
+    "/imu/data",
+    "/gps/fix",
+    "/ground_truth/odom",
+    "/odometry/filtered",
+    "/gps/filtered",
+    "/diagnostics",
+    "/sim/start_time",
+)
+#: Subscribers of /imu/data the scenario waits for: the INS, the free INS, the fusion, the recorder.
+SUBSCRIBERS = 4
 #: Default speed of the live run (x real time, on the simulator's /clock).
 RATE = 4.0
 
@@ -77,6 +87,17 @@ def _imu_samples_missing(bag: Path) -> int | None:
     return None if last is None else int(last)
 
 
+def _start_time(bag: Path) -> float:
+    """The stamp of scenario time zero, from ``/sim/start_time``, s."""
+    from insgps_ros.bag import BagReader
+    from insgps_ros.graph.msgs import stamp_to_t
+
+    with BagReader(bag) as r:
+        for _, _, msg in r.messages(["/sim/start_time"]):
+            return stamp_to_t(msg)
+    raise RuntimeError(f"{bag}: no /sim/start_time received")
+
+
 def run_live(
     source: str | Path, out_dir: Path, seed: int = 0, rate: float = RATE, after: float = 30.0
 ) -> dict[str, Any]:
@@ -106,12 +127,15 @@ def run_live(
     env = _env()
     rec_log, run_log = bag.parent / f"{name}_live_record.log", bag.parent / f"{name}_live_bringup.log"
     record_cmd = [_script("insgps"), "record", "--out", str(bag), *RECORDED, "--idle", "5"]
-    bringup_cmd = [_script("bringup"), "--scenario", str(source), "--seed", str(seed), "--rate", f"{rate:g}"]
+    bringup_cmd = [
+        _script("bringup"), "--scenario", str(source), "--seed", str(seed), "--rate", f"{rate:g}",
+        "--ros-args", "-p", f"sim.wait_for_subscribers:={SUBSCRIBERS}",
+    ]  # fmt: skip
     with open(rec_log, "wb") as rl, open(run_log, "wb") as bl:
         recorder = subprocess.Popen(record_cmd, stdout=rl, stderr=subprocess.STDOUT, env=env)
         bringup = None
         try:
-            if not _wait_for(rec_log, f"recording {RECORDED[2]}", recorder, 60.0):
+            if not _wait_for(rec_log, f"recording {RECORDED[-1]}", recorder, 60.0):
                 raise RuntimeError(f"insgps record did not start: see {rec_log}")
             bringup = subprocess.Popen(bringup_cmd, stdout=bl, stderr=subprocess.STDOUT, env=env)
             limit = scenario.profile.duration / rate + 120.0
@@ -126,7 +150,7 @@ def run_live(
     b = solutions_from_bag(bag, scenario.lever_arm_b)
     if b.truth_t is None:
         raise RuntimeError(f"{bag}: no /ground_truth/odom received")
-    t0 = float(b.truth_t[0]) - 1.0 / float(scenario.profile.rate)  # the stamp of scenario time zero
+    t0 = _start_time(bag)
     shifted = {k: Solution(s.name, s.t - t0, s.p_enu, s.error_enu, s.cov_enu) for k, s in b.solutions.items()}
     outages = scenario.gnss.outages
     figure = f"{name}_live_errors.png"

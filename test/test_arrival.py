@@ -197,3 +197,75 @@ def test_a_stamp_far_from_the_clock_is_reported_once():
     line = skew.check("/imu/data", 10.0, 1.8e9)
     assert line is not None and "/imu/data" in line and "--clock" in line
     assert skew.check("/imu/data", 10.0, 1.8e9) is None
+
+
+def _transport(msgs: list, params: Path, seed: int, max_latency: float) -> tuple[dict, FusionComponent]:
+    """The external-mode graph with random transport latencies (FIFO per topic), as DDS gives them.
+
+    Every link (IMU -> INS, IMU -> fusion, fix -> fusion, /ins/odom -> fusion, corrections -> INS)
+    delays each message by a random time up to ``max_latency`` s of stamp time, keeping the order
+    within a link. Returns the fused positions per sample index and the fusion.
+    """
+    import heapq
+
+    rng = np.random.default_rng(seed)
+    values = load_params(params, FUSION)
+    values["ins.mode"] = "external"
+    fusion = FusionComponent(values)
+    ins = InsComponent.from_params(load_params(params, INS), free=False)
+    queue: list = []  # (delivery time, sequence, link, message)
+    last: dict[str, float] = {}
+    seq = [0]
+    out: dict[int, np.ndarray] = {}
+
+    def send(link: str, t: float, msg: object) -> None:
+        due = max(t + rng.uniform(0.0, max_latency), last.get(link, -np.inf))  # FIFO per link
+        last[link] = due
+        seq[0] += 1
+        heapq.heappush(queue, (due, seq[0], link, msg))
+
+    def emit(o) -> None:
+        for odom in o.odom:
+            out[round(odom.t * 100)] = odom.position
+        for reset, bias in zip(o.reset, o.bias, strict=True):
+            send("correction", reset.t, (reset, bias))
+
+    def deliver_until(t: float) -> None:
+        while queue and queue[0][0] <= t:
+            _, _, link, msg = heapq.heappop(queue)
+            if link == "imu->ins":
+                odom = ins.on_imu(msg)
+                if odom is not None:
+                    send("odom", msg.t, odom)
+            elif link == "imu->fusion":
+                emit(fusion.on_imu(msg))
+            elif link == "fix":
+                emit(fusion.on_fix(msg))
+            elif link == "odom":
+                emit(fusion.on_ins_odom(msg))
+            else:
+                ins.on_bias(msg[1])
+                ins.on_reset(msg[0])
+
+    for kind, m in msgs:
+        deliver_until(m.t)
+        if kind == "imu":
+            send("imu->ins", m.t, m)
+            send("imu->fusion", m.t, m)
+        else:
+            send("fix", m.t, m)
+    deliver_until(np.inf)
+    return out, fusion
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_transport_latencies_leave_the_closed_loop_exact(planar, seed):
+    """Up to 30 ms on every link, in any interleaving: no correction taken for lost, outputs as offline."""
+    msgs, params = planar
+    offline = _run(msgs, params, "external")
+    live, fusion = _transport(msgs, params, seed, max_latency=0.03)
+    assert fusion.counters.corrections_lost == 0
+    assert offline.keys() == live.keys()
+    k = np.array(sorted(offline))
+    d = np.array([np.linalg.norm(offline[i] - live[i]) for i in k])
+    assert np.median(d) < 0.01 and np.mean(d > 0.05) < 0.05, (np.median(d), np.mean(d > 0.05))

@@ -187,6 +187,12 @@ PARAMETERS: tuple[Param, ...] = (
         (IMU_SIM, GPS_SIM),
     ),
     Param(
+        "sim.wait_for_subscribers",
+        1,
+        "the scenario starts once /imu/data has this many subscribers (and 1 s more)",
+        (IMU_SIM,),
+    ),
+    Param(
         "sim.rate",
         0.0,
         "x real time: imu_sim_node publishes /clock at this rate (run every node with use_sim_time); "

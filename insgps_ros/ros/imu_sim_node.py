@@ -5,10 +5,11 @@ rate releases the samples whose stamp has come. ``/imu/data`` is published
 with sensor-data QoS, ``/ground_truth/odom`` reliable.
 
 Time. Scenario time zero is stamp ``sim.start_time`` if set, else the node's
-clock when the scenario starts: once ``/imu/data`` has a subscriber, and
-:data:`START_GRACE` s of wall time more for the other subscribers to be
-matched (so nothing of the scenario's start is lost to discovery; at most
-:data:`START_WAIT` s after the node started, subscribers or not). The node
+clock when the scenario starts: once ``/imu/data`` has
+``sim.wait_for_subscribers`` subscribers, and :data:`START_GRACE` s of wall
+time more for the others to be matched (so nothing of the scenario's start is
+lost to discovery; at most :data:`START_WAIT` s after the node started,
+subscribers or not). The node
 publishes that stamp on ``/sim/start_time`` (reliable, transient local), so a
 ``gps_sim_node`` in another process, started before or after it, stamps its
 fixes on the same time line. With ``sim.rate: R > 0`` the node is the clock:
@@ -136,12 +137,16 @@ class ImuSimNode(ComponentNode):
     def _ready(self) -> bool:
         """True once the scenario may start (see the module docstring)."""
         wall = time.monotonic()
-        if self._subscribed is None and self.pub_imu.get_subscription_count() > 0:
+        wanted = max(self.int_param("sim.wait_for_subscribers"), 1)
+        if self._subscribed is None and self.pub_imu.get_subscription_count() >= wanted:
             self._subscribed = wall
         if self._subscribed is not None:
             return wall - self._subscribed >= START_GRACE
         if wall - self._created >= START_WAIT:
-            self.get_logger().warning(f"no subscriber of /imu/data after {START_WAIT:g} s: starting anyway")
+            self.get_logger().warning(
+                f"{self.pub_imu.get_subscription_count()} of {wanted} subscribers of /imu/data after "
+                f"{START_WAIT:g} s: starting anyway"
+            )
             return True
         return False
 

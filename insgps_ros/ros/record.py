@@ -32,19 +32,23 @@ from insgps_ros.replay import OUTPUT_TOPICS, SIM_TOPICS
 from insgps_ros.ros.executor import LeanExecutor
 
 #: The package's topics: name -> (type, offered QoS), subscribed without waiting for discovery.
-KNOWN_TOPICS: dict[str, tuple[str, str]] = {**SIM_TOPICS, **OUTPUT_TOPICS}
+KNOWN_TOPICS: dict[str, tuple[str, str]] = {
+    **SIM_TOPICS,
+    **OUTPUT_TOPICS,
+    "/sim/start_time": ("builtin_interfaces/msg/Time", "latched"),
+}
 #: Topics never recorded with ``--all`` (every node has them).
 NOT_ALL = ("/rosout", "/parameter_events")
-#: The recording subscriptions by the offered QoS ("reliable" or "sensor"), deep enough for a
-#: second of a 1 kHz topic.
+#: The recording subscriptions by the offered QoS: "reliable", "sensor" (best effort), deep enough
+#: for a second of a 1 kHz topic; "latched" (reliable, transient local: what was published before).
 RECORD_QOS = {
     qos: QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=1000,
-        reliability=ReliabilityPolicy.RELIABLE if qos == "reliable" else ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.VOLATILE,
+        reliability=ReliabilityPolicy.BEST_EFFORT if qos == "sensor" else ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if qos == "latched" else DurabilityPolicy.VOLATILE,
     )
-    for qos in ("reliable", "sensor")
+    for qos in ("reliable", "sensor", "latched")
 }
 
 
@@ -93,7 +97,7 @@ class Recorder(Node):
             self._discovery.cancel()
 
     def _subscribe(self, name: str, msgtype: str, qos: str) -> None:
-        self.writer.add_topic(name, msgtype, qos)
+        self.writer.add_topic(name, msgtype, "reliable" if qos == "latched" else qos)
         self.counts[name] = 0
         msg_type = self._type_of(msgtype)
         self.create_subscription(msg_type, name, self._callback(name), RECORD_QOS[qos], raw=True)
