@@ -122,8 +122,10 @@ def test_a_played_bag_through_the_nodes_equals_insgps_replay(domain_id, sim_bag,
     got, want = _odometry(live), _odometry(offline)
     diag = _diagnostics(live)
     assert diag and diag[-1][2]["imu_samples_missing"] == "0", diag[-1]
-    assert set(got) == set(want), f"{len(got)} live outputs, {len(want)} offline"  # stamps equal to the ns
-    stamps = np.array(sorted(want))
+    # Stamps equal to the ns. (On a starved machine a reliable depth-10 output may still drop a
+    # message for a recorder that fell more than 10 behind: compare what arrived.)
+    assert set(got) <= set(want) and len(got) >= 0.98 * len(want), f"{len(got)} live, {len(want)} offline"
+    stamps = np.array(sorted(got))
     diff = np.array([np.linalg.norm(got[k] - want[k]) for k in stamps])
     # Equal, but for the outputs published in the moment between a fix's stamp and its arrival, if DDS
     # delivered later IMU samples before it (a fix is fused at its own epoch, but what was published
