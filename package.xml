@@ -19,12 +19,17 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <!-- /clock of insgps play -->
   <exec_depend>rosgraph_msgs</exec_depend>
-  <!-- only with publish_tf: true (map -> base_link on /tf) -->
-  <exec_depend>tf2_ros</exec_depend>
+  <!-- set_pose (geometry_msgs/PoseWithCovarianceStamped) is in geometry_msgs -->
+  <!-- only with publish_tf: true (map -> odom -> base_link on /tf, tf2_msgs/TFMessage published
+       with rclpy alone: tf2_ros is not needed) -->
+  <exec_depend>tf2_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- The offline host (insgps simulate/replay/report/play/record) also needs rosbags and mcap,
+       which have no rosdep key: after `rosdep install`, `pip install -r requirements.txt`
+       (or `pip install rosbags mcap`). The live nodes do without them. -->
 
   <test_depend>python3-pytest</test_depend>
 

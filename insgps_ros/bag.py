@@ -53,8 +53,10 @@ from rosbags.typesys.store import Typestore
 from insgps_ros.graph.msgs import MSG_TO_CDR, MsgTypes
 
 __all__ = [
+    "QOS_LATCHED",
     "QOS_RELIABLE",
     "QOS_SENSOR",
+    "QOS_TF",
     "BagError",
     "BagMessage",
     "BagReader",
@@ -82,7 +84,12 @@ QOS_SENSOR = Qos(
 #: Reliable output QoS: reliable, volatile, keep last 10.
 QOS_RELIABLE = QOS_SENSOR._replace(depth=10, reliability=QosReliability.RELIABLE)
 
-_QOS_BY_NAME = {"sensor": QOS_SENSOR, "reliable": QOS_RELIABLE}
+#: Latched (``/datum``): reliable, transient local, keep last 1.
+QOS_LATCHED = QOS_RELIABLE._replace(depth=1, durability=QosDurability.TRANSIENT_LOCAL)
+#: ``/tf`` as tf2_ros's TransformBroadcaster offers it: reliable, volatile, keep last 100.
+QOS_TF = QOS_RELIABLE._replace(depth=100)
+
+_QOS_BY_NAME = {"sensor": QOS_SENSOR, "reliable": QOS_RELIABLE, "latched": QOS_LATCHED, "tf": QOS_TF}
 
 
 class BagError(Exception):
@@ -333,11 +340,13 @@ class BagWriter:
             Topic name, e.g. ``/imu/data``.
         msgtype : str
             ROS 2 type name, e.g. ``sensor_msgs/msg/Imu``.
-        qos : {"sensor", "reliable"} or rosbags.interfaces.Qos, optional
+        qos : {"sensor", "reliable", "latched", "tf"} or rosbags.interfaces.Qos, optional
             Offered QoS profile recorded in the metadata, which ``ros2 bag play``
             publishes with: ``"sensor"`` = best effort, volatile, keep last 5
             (sensor inputs); ``"reliable"`` = reliable, volatile, keep last 10
-            (outputs). Default ``"sensor"``.
+            (outputs); ``"latched"`` = reliable, transient local, keep last 1
+            (``/datum``); ``"tf"`` = reliable, volatile, keep last 100 (``/tf``).
+            Default ``"sensor"``.
 
         Raises
         ------
@@ -347,7 +356,7 @@ class BagWriter:
         """
         if isinstance(qos, str):
             if qos not in _QOS_BY_NAME:
-                raise BagError(f"unknown QoS {qos!r} for {name}; use 'sensor' or 'reliable'")
+                raise BagError(f"unknown QoS {qos!r} for {name}; use one of {', '.join(_QOS_BY_NAME)}")
             qos = _QOS_BY_NAME[qos]
         if name in self._conns:
             conn, old_qos = self._conns[name]

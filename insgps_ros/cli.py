@@ -362,7 +362,7 @@ def _report_args(p: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="FILE",
-        help="parameter file of the replay (for gnss.lever_arm)",
+        help="parameter file of the replay (for gnss.lever_arm; default: the one replay left in BAG)",
     )
 
 
@@ -373,17 +373,24 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     from insgps_ros.bag import BagError
     from insgps_ros.graph.params import ParameterError, load_params
+    from insgps_ros.replay import SIM_PARAMS_FILE
     from insgps_ros.report import report_bag
 
     try:
-        values = load_params(args.params)
+        # The replay leaves the parameters it ran with next to its output: the lever arm and the
+        # GNSS topic then match without --params (the datum comes from the bag's /datum).
+        own = args.bag / SIM_PARAMS_FILE if args.bag.is_dir() else None
+        use_own = args.params is None and own is not None and own.is_file()
+        values = load_params(own if use_own else args.params)
         out = _writable_dir(args.out or args.bag.with_name(args.bag.name + "_report"))
         lever = values["gnss.lever_arm"]
         stats = report_bag(args.bag, out, lever, gnss_topic=str(values["gnss_topic"]))  # type: ignore[arg-type]
     except (BagError, ParameterError, ValueError) as e:
         raise CliError(str(e)) from None
     rows = {k: v for k, v in stats.items() if isinstance(v, dict) and "rms_h" in v}
-    print(json.dumps(rows, indent=2) if rows else "no /ground_truth/odom: figures only")
+    if "fused_vs_fixes" in stats:
+        rows["fused_vs_fixes"] = stats["fused_vs_fixes"]
+    print(json.dumps(rows, indent=2) if rows else "no /ground_truth/odom and no fused output: figures only")
     print(f"figures in {out}")
     return 0
 

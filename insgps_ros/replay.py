@@ -32,6 +32,8 @@ from insgps_ros.graph.msgs import (
     MSGTYPE_IMU,
     MSGTYPE_NAVSATFIX,
     MSGTYPE_ODOMETRY,
+    MSGTYPE_POSE_COV_STAMPED,
+    MSGTYPE_TF,
     ImuSample,
     Odom,
     diagnostics_to_msg,
@@ -43,7 +45,9 @@ from insgps_ros.graph.msgs import (
     imu_to_msg,
     odom_to_cdr,
     odom_to_msg,
+    pose_from_msg,
     t_to_ns,
+    tf_to_msg,
     velocity_from_msg,
 )
 from insgps_ros.graph.params import FUSION, INS, load_params
@@ -54,6 +58,8 @@ from insgps_ros.sim.scenario import load_scenario, matching_parameters, simulate
 OUTPUT_TOPICS: dict[str, tuple[str, str]] = {
     "/odometry/filtered": (MSGTYPE_ODOMETRY, "reliable"),
     "/gps/filtered": (MSGTYPE_NAVSATFIX, "reliable"),
+    "/odometry/gps": (MSGTYPE_ODOMETRY, "reliable"),
+    "/datum": (MSGTYPE_NAVSATFIX, "latched"),
     "/ins/odom": (MSGTYPE_ODOMETRY, "reliable"),
     "/ins_free/odom": (MSGTYPE_ODOMETRY, "reliable"),
     "/ins/reset": (MSGTYPE_ODOMETRY, "reliable"),
@@ -66,8 +72,13 @@ SIM_TOPICS: dict[str, tuple[str, str]] = {
     "/gps/fix": (MSGTYPE_NAVSATFIX, "sensor"),
     "/ground_truth/odom": (MSGTYPE_ODOMETRY, "reliable"),
 }
-#: Name of the parameter file ``simulate`` writes into the bag directory.
+#: Name of the parameter file ``simulate`` writes into the bag directory, and ``replay`` into its
+#: output (the parameters it ran with: ``insgps report`` reads them from there).
 SIM_PARAMS_FILE = "insgps_params.yaml"
+#: ``/tf`` in the output when ``publish_tf`` is set.
+TF_TOPIC = ("/tf", MSGTYPE_TF, "tf")
+#: A ``set_pose`` topic in the input bag (geometry_msgs/PoseWithCovarianceStamped) is applied.
+SET_POSE_TOPIC = "/set_pose"
 
 
 # ---------------------------------------------------------------------------------------- simulate
@@ -130,6 +141,12 @@ def simulate_bag(
     header = f"# insgps_ros parameters matching the simulated scenario {sc.name!r} (seed {seed}).\n"
     (out / SIM_PARAMS_FILE).write_text(header + yaml.safe_dump({"/**": {"ros__parameters": params}}))
     return out
+
+
+def write_params(path: Path, values: dict, what: str) -> None:
+    """A ROS 2 parameter file (``/**``) with ``values`` (every schema key), e.g. next to a replay's output."""
+    body = {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in values.items()}
+    path.write_text(f"# insgps_ros: {what}.\n" + yaml.safe_dump({"/**": {"ros__parameters": body}}))
 
 
 # ------------------------------------------------------------------------------------------ replay
@@ -239,17 +256,24 @@ def replay_bag(
         if smoothing is not None:
             progress = smoothing.forward_progress
         total = max(reader.message_count(), 1)
+        # The inputs are copied, but for what this replay writes itself (a replay of an output bag).
+        produced = {*OUTPUT_TOPICS, TF_TOPIC[0]}
+        copied = {name: msgtype for name, msgtype in topics.items() if name not in produced}
         with BagWriter(out, compress=compress) as w:
-            for name, msgtype in topics.items():
+            for name, msgtype in copied.items():
                 w.add_topic(name, msgtype, "sensor" if name in (imu_topic, gnss_topic) else "reliable")
             for name, (msgtype, qos) in OUTPUT_TOPICS.items():
                 w.add_topic(name, msgtype, qos)
+            if values["publish_tf"]:
+                w.add_topic(*TF_TOPIC)
+            set_pose = SET_POSE_TOPIC if topics.get(SET_POSE_TOPIC) == MSGTYPE_POSE_COV_STAMPED else None
             if smoothing is not None:
                 smoothing.add_topics(w)
             graph.writer = w
             try:
                 for n, (topic, stamp_ns, msg) in enumerate(reader.messages()):
-                    w.write(topic, msg, stamp_ns)
+                    if topic in copied:
+                        w.write(topic, msg, stamp_ns)
                     if topic == imu_topic:
                         graph.imu(imu_from_msg(msg))
                     elif topic == gnss_topic:
@@ -257,6 +281,8 @@ def replay_bag(
                         graph.emit(graph.fusion.on_fix(fix_from_msg(msg)))
                     elif topic == vel_topic:
                         graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
+                    elif topic == set_pose:
+                        graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
                     if progress is not None and n % 2000 == 0:
                         progress(n / total)
             except KeyboardInterrupt:
@@ -264,8 +290,11 @@ def replay_bag(
             if smoothing is not None:
                 smoothing.run(w, bag, summary)
             summary.written = {name: w.message_count(name) for name in OUTPUT_TOPICS}
+            if values["publish_tf"]:
+                summary.written[TF_TOPIC[0]] = w.message_count(TF_TOPIC[0])
             if smoothing is not None:
                 summary.written |= {name: w.message_count(name) for name in smoothing.topics}
+        write_params(Path(out) / SIM_PARAMS_FILE, values, f"the parameters insgps replay of {bag} ran with")
     summary.wall_time = time.perf_counter() - t_start
     if log is not None:
         for level, line in graph.log:
@@ -322,6 +351,12 @@ class _Graph:
             w.write_cdr("/gps/filtered", fix_to_cdr(f), t_to_ns(f.t))
         for t, statuses in out.diagnostics:
             w.write("/diagnostics", diagnostics_to_msg(types, t, statuses), t_to_ns(t))
+        for o in out.gps_odom:
+            self._write("/odometry/gps", o)
+        for d in out.datum:
+            w.write_cdr("/datum", fix_to_cdr(d), t_to_ns(d.t))
+        if out.tf:
+            w.write(TF_TOPIC[0], tf_to_msg(types, out.tf), t_to_ns(out.tf[0].t))
         for reset, bias in zip(out.reset, out.bias, strict=True):
             w.write_cdr("/ins/reset", odom_to_cdr(reset), t_to_ns(reset.t))
             w.write_cdr("/ins/imu_bias", imu_to_cdr(bias), t_to_ns(bias.t))

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -129,6 +129,20 @@ def _fit_ratio(lo: NDArray, hi: NDArray, ratio: float) -> tuple[NDArray, NDArray
     return c - half, c + half
 
 
+def clipped_note(sol: Solution, fused: Solution | None) -> str:
+    """Legend note of a track that leaves the plot: its largest error, else its distance from fused."""
+    err = np.hypot(sol.error_enu[:, 0], sol.error_enu[:, 1])
+    if np.any(np.isfinite(err)):
+        return f"clipped; error up to {_metres(float(np.nanmax(err)))}"
+    if fused is not None and len(fused.t) > 1 and len(sol.t):
+        ref = np.stack([np.interp(sol.t, fused.t, fused.p_enu[:, i]) for i in range(2)], axis=-1)
+        inside = (sol.t >= fused.t[0]) & (sol.t <= fused.t[-1])
+        if np.any(inside):
+            off = np.hypot(*(sol.p_enu[inside, :2] - ref[inside]).T)
+            return f"clipped; up to {_metres(float(np.max(off)))} from INS+GPS"
+    return "clipped"
+
+
 def _draw_tracks(
     ax: Axes,
     truth: NDArray,
@@ -171,8 +185,7 @@ def _draw_tracks(
         p = sol.p_enu[:, :2]
         if key == "ins" or sol.name == "ins":
             if np.any((p < lo) | (p > hi)):
-                worst = float(np.max(np.hypot(sol.error_enu[:, 0], sol.error_enu[:, 1])))
-                style["label"] = f"{style['label']} (clipped; error up to {_metres(worst)})"
+                style["label"] = f"{style['label']} ({clipped_note(sol, solutions.get('fused'))})"
         if key == "gnss" and len(p) > 400:  # long runs: lighter dots so the tracks stay visible
             style |= {"ms": 2.5, "alpha": 0.6}
         zorder = {"gnss": 3, "fused": 4}.get(key, 2.5)
@@ -733,12 +746,72 @@ class BagSolutions:
         (``/odometry/smoothed``), in the ``map`` frame; errors are NaN without truth.
     outages : tuple of (start, end)
         GNSS gaps longer than 2.5 fix intervals, s.
+    against_fixes : dict
+        :func:`against_fixes`: the fused track against the fixes (no truth needed).
     """
 
     truth_t: NDArray | None
     truth_enu: NDArray | None
     solutions: dict[str, Solution]
     outages: tuple[tuple[float, float], ...]
+    against_fixes: dict[str, float] = field(default_factory=dict)
+
+
+def against_fixes(fused: list, fixes: list, frame: Any, lever_arm_b: Sequence[float]) -> dict[str, float]:
+    """The fused solution against the GNSS fixes: what a recording without truth can tell.
+
+    For every valid fix from the first fused output on: the horizontal distance
+    between the fix and the fused antenna position (the output at the fix's
+    stamp or just before it, which is the state before the fix is fused, moved
+    by the lever arm), and whether it lies within 3 sigma of the fix's stated
+    horizontal covariance (``sqrt`` of its larger horizontal variance).
+
+    Returns
+    -------
+    dict
+        ``n``, ``median_h``, ``p95_h``, ``max_h`` (m), ``inside_3sigma`` (fraction,
+        NaN if no fix states a covariance); empty without fused output or fixes.
+    """
+    from insgps_ros.graph.msgs import COVARIANCE_TYPE_UNKNOWN
+    from insgps_ros.nav.earth import geodetic_to_ecef
+    from insgps_ros.nav.rotation import quat_to_dcm
+
+    if not fused:
+        return {}
+    t_f = np.array([o.t for o in fused])
+    lever = np.asarray(lever_arm_b, float)
+    d_h, inside = [], []
+    for f in fixes:
+        if not f.is_valid() or f.t < t_f[0]:
+            continue
+        o = fused[int(np.searchsorted(t_f, f.t + 1e-9, side="right")) - 1]
+        ant = o.position + quat_to_dcm(o.orientation_xyzw) @ lever
+        d = frame.position(geodetic_to_ecef(f.lat_rad, f.lon_rad, f.alt_m)) - ant
+        dist = float(np.hypot(d[0], d[1]))
+        d_h.append(dist)
+        if f.cov_type != COVARIANCE_TYPE_UNKNOWN:
+            sigma = float(np.sqrt(max(f.cov_enu[0, 0], f.cov_enu[1, 1])))
+            inside.append(dist <= 3.0 * sigma)
+    if not d_h:
+        return {}
+    a = np.array(d_h)
+    return {
+        "n": len(a),
+        "median_h": float(np.median(a)),
+        "p95_h": float(np.percentile(a, 95)),
+        "max_h": float(np.max(a)),
+        "inside_3sigma": float(np.mean(inside)) if inside else float("nan"),
+    }
+
+
+def _datum_of(datums: list) -> Any:
+    """The map frame from the bag's ``/datum`` (the first message), or None without one."""
+    from insgps_ros.graph.frames import MapFrame
+
+    if not datums:
+        return None
+    d = datums[0]
+    return MapFrame.at(d.lat_rad, d.lon_rad, d.alt_m)
 
 
 def _map_frame_of(fused: list, fixes: list):
@@ -779,7 +852,7 @@ def solutions_from_bag(
         "/ins_free/odom": [],
         "/ground_truth/odom": [],
     }
-    fixes: dict[str, list] = {gnss_topic: [], "/gps/filtered": []}
+    fixes: dict[str, list] = {gnss_topic: [], "/gps/filtered": [], "/datum": []}
     with BagReader(bag) as reader:
         present = reader.topics()
         wanted = [t for t in [*odoms, *fixes] if t in present]
@@ -793,7 +866,9 @@ def solutions_from_bag(
         raise ValueError(
             f"{bag}: no /odometry/filtered output (not a replay output, or the filter never aligned)"
         )
-    frame = _map_frame_of(fused, fixes["/gps/filtered"])
+    # The map frame is the bag's own (/datum, written by replay and the live fusion_node); older
+    # bags: recovered from the fused output.
+    frame = _datum_of(fixes["/datum"]) or _map_frame_of(fused, fixes["/gps/filtered"])
 
     truth = odoms["/ground_truth/odom"]
     truth_t = np.array([o.t for o in truth]) if truth else None
@@ -835,7 +910,8 @@ def solutions_from_bag(
         gaps = np.diff(tf)
         nominal = float(np.median(gaps))
         outages = tuple((float(tf[i]), float(tf[i + 1])) for i in np.flatnonzero(gaps > 2.5 * nominal))
-    return BagSolutions(truth_t, truth_enu, sols, outages)
+    checked = against_fixes(fused, fixes[gnss_topic], frame, lever)
+    return BagSolutions(truth_t, truth_enu, sols, outages, checked)
 
 
 def report_bag(
@@ -865,6 +941,8 @@ def report_bag(
     shifted = {k: Solution(s.name, s.t - t0, s.p_enu, s.error_enu, s.cov_enu) for k, s in b.solutions.items()}
     outages = tuple((a - t0, c - t0) for a, c in b.outages)
     stats: dict[str, Any] = {"bag": str(bag), "outages": [list(o) for o in outages], "t0": t0}
+    if b.against_fixes:
+        stats["fused_vs_fixes"] = b.against_fixes
     if b.truth_enu is not None:
         for key, sol in shifted.items():
             stats[key] = error_stats(sol, outages, after=after)

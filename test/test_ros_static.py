@@ -241,9 +241,11 @@ def _class_init(tree: ast.Module) -> tuple[ast.ClassDef, ast.FunctionDef]:
 def test_node_module_hosts_its_schema_node(stem):
     """The node class is a ComponentNode created with its schema name (which declares params.declared)."""
     tree = _tree(ROS_DIR / f"{stem}.py")
+    # Module-level imports, also those inside the ``with quiet_interrupt():`` block.
+    top = [m for n in tree.body for m in (n.body if isinstance(n, ast.With) else [n])]
     from_params = {
         alias.asname or alias.name: alias.name
-        for n in tree.body
+        for n in top
         if isinstance(n, ast.ImportFrom) and n.module == "insgps_ros.graph.params"
         for alias in n.names
     }

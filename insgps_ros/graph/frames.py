@@ -1,10 +1,17 @@
-"""Navigation state <-> plain messages, and the local ``map`` frame (REP-105).
+"""Navigation state <-> plain messages, and the REP-105 frames ``earth``, ``map``, ``odom``, ``base_link``.
 
-* ``/ins/odom`` and ``/ins/reset``: frame ``earth`` (ECEF), child ``imu_link``;
-  pose = ECEF position and ``C_b_e``; twist = velocity relative to the Earth
-  and angular rate relative to the Earth, both resolved in the body frame.
+* ``/ins/odom`` and ``/ins/reset``: frame ``earth`` (ECEF), child ``base_link``
+  (the body frame: the IMU's axes after the mounting rotation
+  ``imu.mounting_rpy``, origin at the IMU); pose = ECEF position and
+  ``C_b_e``; twist = velocity relative to the Earth and angular rate relative
+  to the Earth, both resolved in the body frame.
 * ``/odometry/filtered``: frame ``map`` (ENU, origin and axes at the datum),
   child ``base_link``; twist in ``base_link``.
+* ``/odometry/gps``: the fix in ``map`` as Odometry, child ``base_link`` (the
+  antenna's position moved to the body origin by the lever arm).
+* ``/tf``: ``map -> odom -> base_link`` (:class:`OdomFrame`): ``odom`` is
+  continuous (the fused velocity integrated), ``map -> odom`` carries the
+  GNSS corrections.
 * ``/ins/imu_bias``: ``linear_acceleration`` = accelerometer bias (m/s^2),
   ``angular_velocity`` = gyro bias (rad/s), body frame.
 """
@@ -16,17 +23,32 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from insgps_ros.graph.msgs import COVARIANCE_TYPE_KNOWN, STATUS_FIX, GnssFix, ImuSample, Odom
+from insgps_ros.graph.msgs import (
+    COVARIANCE_TYPE_KNOWN,
+    COVARIANCE_TYPE_UNKNOWN,
+    SERVICE_GPS,
+    STATUS_FIX,
+    GnssFix,
+    ImuSample,
+    Odom,
+    Transform,
+)
 from insgps_ros.nav.earth import OMEGA_IE, C_e_n, C_e_n_rows, ecef_to_geodetic_xyz, geodetic_to_ecef
 from insgps_ros.nav.rotation import dcm_to_quat_rows, quat_to_dcm
 from insgps_ros.nav.strapdown import NavState
 
 EARTH_FRAME = "earth"
+#: Frame of the IMU's own axes (``/imu/data``, REP-145).
 IMU_FRAME = "imu_link"
+#: The body frame the navigation state is of (REP-103 FLU, origin at the IMU), by default.
+BODY_FRAME = "base_link"
+#: Variance given to what ``/odometry/gps`` does not measure (orientation, twist): "unknown".
+UNKNOWN_VARIANCE = 1.0e9
+_IDENTITY = np.array((0.0, 0.0, 0.0, 1.0))
 
 
-def nav_to_odom(nav: NavState, w_ib_b: NDArray | None = None, child_frame_id: str = IMU_FRAME) -> Odom:
-    """An ECEF navigation state as ``/ins/odom`` (frame ``earth``)."""
+def nav_to_odom(nav: NavState, w_ib_b: NDArray | None = None, child_frame_id: str = BODY_FRAME) -> Odom:
+    """An ECEF navigation state as ``/ins/odom`` (frame ``earth``, child the body frame)."""
     rows = nav.C_b_e.tolist()
     c20, c21, c22 = rows[2]
     if w_ib_b is None:
@@ -74,9 +96,9 @@ def _floats3(a: NDArray) -> list[float]:
     return np.asarray(a, dtype=float).reshape(3).tolist()
 
 
-def bias_to_imu(t: float, b_a: NDArray, b_g: NDArray) -> ImuSample:
-    """Bias estimates as the ``/ins/imu_bias`` message's plain data."""
-    return ImuSample(t=t, f_ib_b=np.array(b_a, float), w_ib_b=np.array(b_g, float), frame_id=IMU_FRAME)
+def bias_to_imu(t: float, b_a: NDArray, b_g: NDArray, frame_id: str = BODY_FRAME) -> ImuSample:
+    """Bias estimates (in the body frame) as the ``/ins/imu_bias`` message's plain data."""
+    return ImuSample(t=t, f_ib_b=np.array(b_a, float), w_ib_b=np.array(b_g, float), frame_id=frame_id)
 
 
 @dataclass(frozen=True)
@@ -93,6 +115,8 @@ class MapFrame:
 
     r0_e: NDArray
     C_e_map: NDArray
+    #: The datum: geodetic latitude, longitude (rad) and ellipsoidal height (m) of the origin.
+    lla: tuple[float, float, float] = field(default=(np.nan, np.nan, np.nan), compare=False)
     #: ``[dr_e, dv_e, psi_e]`` covariance -> map pose covariance (rows x, y, z, rotX, rotY, rotZ).
     _R_pose: NDArray = field(init=False, repr=False, compare=False)
 
@@ -105,7 +129,60 @@ class MapFrame:
     @classmethod
     def at(cls, lat: float, lon: float, alt: float) -> MapFrame:
         """Datum at geodetic ``lat, lon`` (rad) and ``alt`` (m)."""
-        return cls(geodetic_to_ecef(lat, lon, alt), C_e_n(lat, lon))
+        return cls(geodetic_to_ecef(lat, lon, alt), C_e_n(lat, lon), (float(lat), float(lon), float(alt)))
+
+    @classmethod
+    def at_deg(cls, datum: list[float] | tuple[float, ...]) -> MapFrame:
+        """Datum ``[lat_deg, lon_deg, alt_m]`` (the ``datum`` parameter)."""
+        lat, lon, alt = (float(v) for v in datum)
+        return cls.at(np.radians(lat), np.radians(lon), alt)
+
+    def datum_fix(self, t: float, frame_id: str, service: int = SERVICE_GPS) -> GnssFix:
+        """The datum as ``/datum`` (sensor_msgs/NavSatFix, latched): where the map origin is."""
+        lat, lon, alt = self.lla
+        cov = np.zeros((3, 3))
+        return GnssFix(t, lat, lon, alt, cov, COVARIANCE_TYPE_UNKNOWN, STATUS_FIX, service, frame_id)
+
+    def gps_odom(
+        self, fix: GnssFix, cov_enu: NDArray, C_b_e: NDArray, lever_b: NDArray, base_frame: str, frame: str
+    ) -> Odom:
+        """``/odometry/gps``: a fix in the map frame, as robot_localization's navsat_transform gives it.
+
+        The antenna position is moved to the body origin with the lever arm and
+        the current attitude (``C_b_e``); the position covariance is the fix's
+        (ENU at the fix) turned into the map axes. Orientation (identity) and
+        twist (zero) are not measured: their variances are :data:`UNKNOWN_VARIANCE`.
+
+        Parameters
+        ----------
+        fix : GnssFix
+            A valid fix (antenna).
+        cov_enu : ndarray, shape (3, 3)
+            The covariance the filter uses for it, m^2.
+        C_b_e : ndarray, shape (3, 3)
+            Body-to-ECEF attitude.
+        lever_b : ndarray, shape (3,)
+            IMU origin -> antenna in the body frame, m.
+        base_frame, frame : str
+            Child and parent frame ids.
+        """
+        r_ant = geodetic_to_ecef(fix.lat_rad, fix.lon_rad, fix.alt_m)
+        r_body = r_ant - C_b_e @ np.asarray(lever_b, float)
+        R = self.C_e_map @ C_e_n(fix.lat_rad, fix.lon_rad).T  # ENU at the fix -> map axes
+        pose_cov = np.zeros((6, 6))
+        pose_cov[:3, :3] = R @ cov_enu @ R.T
+        pose_cov[3:, 3:] = UNKNOWN_VARIANCE * np.eye(3)
+        return Odom(
+            t=fix.t,
+            frame_id=frame,
+            child_frame_id=base_frame,
+            position=self.position(r_body),
+            orientation_xyzw=_IDENTITY.copy(),
+            linear=np.zeros(3),
+            angular=np.zeros(3),
+            pose_cov=pose_cov,
+            twist_cov=UNKNOWN_VARIANCE * np.eye(6),
+        )
 
     def position(self, r_e: NDArray) -> NDArray:
         """ECEF position -> map coordinates, m."""
@@ -154,8 +231,11 @@ class MapFrame:
         )
 
 
-def nav_to_fix(nav: NavState, P_r_e: NDArray, frame_id: str) -> GnssFix:
-    """``/gps/filtered``: geodetic position of the IMU origin with its ENU covariance (KNOWN)."""
+def nav_to_fix(nav: NavState, P_r_e: NDArray, frame_id: str, service: int = SERVICE_GPS) -> GnssFix:
+    """``/gps/filtered``: geodetic position of the IMU origin with its ENU covariance (KNOWN).
+
+    ``service`` is the GNSS services of the fixes fused (``NavSatStatus.SERVICE_*`` bits).
+    """
     lat, lon, alt = ecef_to_geodetic_xyz(*nav.r_e.tolist())
     C = np.array(C_e_n_rows(lat, lon))
     return GnssFix(
@@ -166,6 +246,49 @@ def nav_to_fix(nav: NavState, P_r_e: NDArray, frame_id: str) -> GnssFix:
         cov_enu=C @ P_r_e @ C.T,
         cov_type=COVARIANCE_TYPE_KNOWN,
         status=STATUS_FIX,
-        service=0,
+        service=service,
         frame_id=frame_id,
     )
+
+
+class OdomFrame:
+    """The ``odom`` frame of REP-105 for a GNSS-aided INS: continuous, drifting; ``map -> odom`` jumps.
+
+    ``/odometry/filtered`` (the pose in ``map``) jumps a little at every GNSS
+    correction. ``odom -> base_link`` here is the fused velocity integrated
+    (trapezoidal, in the map axes, from the first output, where ``odom`` and
+    ``map`` coincide): between corrections it is the map pose moved by a
+    constant (the INS integrates position with the same rule), and at a
+    correction it does not jump. ``map -> odom`` is a translation (the
+    corrections summed; ``odom`` keeps the map's ENU axes), so
+    ``map -> odom -> base_link`` is exactly the map pose, and the orientation
+    of ``odom -> base_link`` is the fused one (attitude corrections are tiny).
+
+    Parameters
+    ----------
+    map_frame, odom_frame, base_frame : str
+        Frame ids.
+    """
+
+    def __init__(self, map_frame: str, odom_frame: str, base_frame: str) -> None:
+        self.frames = (map_frame, odom_frame, base_frame)
+        self.t: float | None = None
+        self.p_odom = np.zeros(3)
+        self._v_map = np.zeros(3)
+
+    def update(self, o: Odom) -> list[Transform]:
+        """``map -> odom`` and ``odom -> base_link`` at a ``/odometry/filtered`` output ``o``."""
+        map_frame, odom_frame, base_frame = self.frames
+        v_map = quat_to_dcm(o.orientation_xyzw) @ np.asarray(o.linear, float)
+        if self.t is None:
+            self.p_odom = np.array(o.position, float)
+        elif o.t > self.t:
+            self.p_odom = self.p_odom + 0.5 * (o.t - self.t) * (self._v_map + v_map)
+        if self.t is None or o.t > self.t:
+            self.t, self._v_map = o.t, v_map
+        q = np.asarray(o.orientation_xyzw, float)
+        offset = np.asarray(o.position, float) - self.p_odom
+        return [
+            Transform(o.t, map_frame, odom_frame, offset, _IDENTITY.copy()),
+            Transform(o.t, odom_frame, base_frame, self.p_odom.copy(), q.copy()),
+        ]

@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from insgps_ros.graph.align import Aligner
-from insgps_ros.graph.frames import MapFrame, bias_to_imu, nav_to_fix, nav_to_odom, odom_to_nav
+from insgps_ros.graph.frames import MapFrame, OdomFrame, bias_to_imu, nav_to_fix, nav_to_odom, odom_to_nav
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting, fix_problem
 from insgps_ros.graph.ins import STAMP_TOLERANCE, InsComponent
 from insgps_ros.graph.msgs import (
@@ -47,21 +47,26 @@ from insgps_ros.graph.msgs import (
     DIAG_ERROR,
     DIAG_OK,
     DIAG_WARN,
+    SERVICE_GPS,
     DiagStatus,
     GnssFix,
     GnssVelocity,
     ImuSample,
     Odom,
+    PoseStamped,
+    Transform,
 )
 from insgps_ros.graph.params import Value, imu_noise
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
 from insgps_ros.nav.ekf import BA, BG, DR, DV, PSI, ErrorStateEKF, GnssErrorProcess, velocity_measurement
 from insgps_ros.nav.loosely_coupled import FilterConfig, fuse_position
-from insgps_ros.nav.rotation import dcm_to_euler, dcm_to_rotvec
+from insgps_ros.nav.rotation import dcm_to_euler, dcm_to_rotvec, quat_to_dcm
 from insgps_ros.nav.strapdown import NavState, mechanise
 
 #: A position jump between consecutive /ins/odom states larger than this means a correction, m.
 JUMP_THRESHOLD = 1e-6
+#: GNSS age beyond which the diagnostics report an outage, s.
+OUTAGE_AFTER = 2.0
 
 
 @dataclass
@@ -74,10 +79,13 @@ class FusionOutput:
     bias: list[ImuSample] = field(default_factory=list)  # /ins/imu_bias
     diagnostics: list[tuple[float, list[DiagStatus]]] = field(default_factory=list)  # /diagnostics
     log: list[tuple[int, str]] = field(default_factory=list)  # (level, line) for the host's logger
+    gps_odom: list[Odom] = field(default_factory=list)  # /odometry/gps
+    datum: list[GnssFix] = field(default_factory=list)  # /datum (latched)
+    tf: list[Transform] = field(default_factory=list)  # /tf (publish_tf)
 
     def extend(self, other: FusionOutput) -> None:
         """Append another output's messages."""
-        for name in ("odom", "fix", "reset", "bias", "diagnostics", "log"):
+        for name in ("odom", "fix", "reset", "bias", "diagnostics", "log", "gps_odom", "datum", "tf"):
             getattr(self, name).extend(getattr(other, name))
 
 
@@ -203,6 +211,7 @@ class FusionComponent:
         self.aligner = Aligner(values, self._fix_covariance, lever)
         self._navs: deque[NavState] = deque()  # recent corrected states, for late fixes
         self._rejected_since = math.inf  # first of the current run of gate rejections, s
+        self._init_frames()
 
     # ------------------------------------------------------------------ inputs
 
@@ -248,6 +257,37 @@ class FusionComponent:
         return out
 
     def on_fix(self, fix: GnssFix) -> FusionOutput:
+        """A ``/gps/fix`` message: the filter's input (:meth:`_on_fix`), the datum and ``/odometry/gps``.
+
+        With ``datum: []`` the first valid fix is the map origin (``/datum``).
+        Once aligned, each valid fix is also published in the map frame
+        (``/odometry/gps``, moved to the body origin by the lever arm).
+        """
+        out = FusionOutput()
+        valid = fix_problem(fix) is None
+        if valid:
+            self._service |= int(fix.service)
+            if self.map is None:
+                first = MapFrame.at(fix.lat_rad, fix.lon_rad, fix.alt_m)
+                out.extend(self._set_map(first, fix.t, fix.service))
+            elif self._datum_pending:  # the datum parameter: announced with the first fix
+                out.extend(self.pending_datum(fix.t))
+        out.extend(self._on_fix(fix))
+        if valid and self.map is not None and self.nav is not None and self.config is not None:
+            v = self.values
+            out.gps_odom.append(
+                self.map.gps_odom(
+                    fix,
+                    self._fix_covariance(fix),
+                    self.nav.C_b_e,
+                    self.config.lever_arm,
+                    str(v["base_frame"]),
+                    str(v["map_frame"]),
+                )
+            )
+        return out
+
+    def _on_fix(self, fix: GnssFix) -> FusionOutput:
         """A ``/gps/fix`` message; unusable ones (:func:`fix_problem`) are counted and dropped.
 
         A fix is taken once the IMU stream has reached its stamp, after the output
@@ -391,12 +431,8 @@ class FusionComponent:
         nav = a.nav
         P0 = c.initial_covariance(nav, a.C_level_e)
         self.ekf = ErrorStateEKF(c.noise, P0, c.gnss_process, nav.r_e, c.propagation_interval)
-        datum = self.values["datum"]
-        if datum:
-            lat0, lon0, alt0 = (float(v) for v in datum)  # type: ignore[union-attr]
-            self.map = MapFrame.at(math.radians(lat0), math.radians(lon0), alt0)
-        else:
-            self.map = MapFrame.at(a.fix.lat_rad, a.fix.lon_rad, a.fix.alt_m)
+        if self.map is None:  # (the datum is set at the first valid fix: on_fix)
+            out.extend(self._set_map(MapFrame.at(a.fix.lat_rad, a.fix.lon_rad, a.fix.alt_m), a.fix.t))
         self.nav = nav
         self._navs.append(nav)
         self._dt = _interval(self._imu)
@@ -491,6 +527,7 @@ class FusionComponent:
         before = (self.ekf.x.copy(), self.ekf.P.copy(), self.ekf.Phi_since.copy())
         cov = self._fix_covariance(fix)
         result = fuse_position(self.ekf, at_fix, self.config, fix.t, fix.lat_rad, fix.lon_rad, fix.alt_m, cov)
+        out.log.extend(self._outage_ended(fix.t))
         self._last_fix_t = fix.t
         self.counters.last_nis = result.nis
         if not result.accepted:
@@ -611,8 +648,8 @@ class FusionComponent:
 
     def _send_correction(self, nav: NavState, first: bool = False) -> FusionOutput:
         out = FusionOutput()
-        reset = nav_to_odom(nav)
-        bias = bias_to_imu(nav.t, self.b_a, self.b_g)
+        reset = nav_to_odom(nav, child_frame_id=str(self.values["base_frame"]))
+        bias = bias_to_imu(nav.t, self.b_a, self.b_g, str(self.values["base_frame"]))
         if self.internal:
             assert self.ins is not None
             self.ins.on_bias(bias)
@@ -620,6 +657,104 @@ class FusionComponent:
         out.reset.append(reset)
         out.bias.append(bias)
         return out
+
+    # ------------------------------------------------------------------ frames, datum, set_pose
+
+    def _init_frames(self) -> None:
+        """The map frame (from ``datum``, or None until the first valid fix), ``odom``, GNSS services."""
+        datum = self.values["datum"]
+        self.map = MapFrame.at_deg(datum) if datum else None  # type: ignore[arg-type]
+        self._datum_pending = self.map is not None  # /datum not published yet
+        v = self.values
+        frames = (str(v["map_frame"]), str(v["odom_frame"]), str(v["base_frame"]))
+        self.odom_frame = OdomFrame(*frames) if v["publish_tf"] else None
+        self._service = 0  # NavSatStatus.SERVICE_* bits of the valid fixes
+
+    def _service_out(self) -> int:
+        """``/gps/filtered``'s ``status.service``: the services of the fixes fused (GPS if they say none)."""
+        return self._service or SERVICE_GPS
+
+    def _set_map(self, frame: MapFrame, t: float, service: int = 0) -> FusionOutput:
+        """Make ``frame`` the map frame; ``/datum`` and a log line say where its origin is."""
+        out = FusionOutput()
+        self.map = frame
+        self._datum_pending = False
+        out.datum.append(frame.datum_fix(t, str(self.values["map_frame"]), int(service) or SERVICE_GPS))
+        lat, lon, alt = frame.lla
+        out.log.append(
+            (
+                DIAG_OK,
+                f"datum (map origin): {math.degrees(lat):.7f} deg, {math.degrees(lon):.7f} deg, {alt:.2f} m",
+            )
+        )
+        return out
+
+    def set_datum(self, datum: list[float], t: float) -> FusionOutput:
+        """A new datum ``[lat_deg, lon_deg, alt_m]`` at run time (``ros2 param set ... datum``).
+
+        The map frame moves: ``/odometry/filtered`` and ``/odometry/gps`` are
+        in the new frame from the next output, ``/datum`` is published again, and
+        the continuous ``odom`` frame absorbs the change in ``map -> odom``.
+        """
+        self.values = {**self.values, "datum": [float(v) for v in datum]}  # a restart keeps it
+        return self._set_map(MapFrame.at_deg(datum), t)
+
+    def pending_datum(self, t: float) -> FusionOutput:
+        """The ``/datum`` message of a datum given as a parameter, once (hosts call it at start)."""
+        if not self._datum_pending or self.map is None:
+            return FusionOutput()
+        return self._set_map(self.map, t)
+
+    def on_set_pose(self, pose: PoseStamped) -> FusionOutput:
+        """``set_pose`` (robot_localization's): put the filter at a pose in the map frame.
+
+        Position always; orientation too when its covariance is given (the
+        rotation variances finite and below 1 rad^2), else the attitude is kept.
+        The covariance of what is set is the message's (at least 1 mm / 1e-6
+        rad), its correlations with the other states dropped; velocity and biases
+        are kept. Applied to the newest state and sent to the INS as a
+        correction. Before alignment it is ignored (the filter aligns on GNSS and
+        ``initial_heading``), as is a pose in another frame.
+        """
+        out = FusionOutput()
+        frame = str(self.values["map_frame"])
+        if pose.frame_id not in (frame, ""):
+            out.log.append((DIAG_WARN, f"set_pose in frame {pose.frame_id!r}, not {frame!r}: ignored"))
+            return out
+        if not self.aligned or self.map is None or self.nav is None or self.ekf is None:
+            out.log.append((DIAG_WARN, "set_pose before the filter is aligned: ignored"))
+            return out
+        cov = np.array(pose.cov, float).reshape(6, 6)
+        C_map_e = self.map.C_e_map.T
+        nav = self.nav
+        r_e = self.map.r0_e + C_map_e @ np.asarray(pose.position, float)
+        rot_var = np.diag(cov)[3:]
+        set_attitude = bool(np.all(np.isfinite(rot_var)) and np.all(rot_var < 1.0))
+        C_b_e = C_map_e @ quat_to_dcm(pose.orientation_xyzw) if set_attitude else nav.C_b_e
+        self.nav = NavState(nav.t, r_e, nav.v_e, C_b_e)
+        P = self.ekf.P
+        blocks = [(DR, cov[:3, :3], 1e-6)] + ([(PSI, cov[3:, 3:], 1e-12)] if set_attitude else [])
+        for sl, c, floor in blocks:
+            c_e = C_map_e @ (0.5 * (c + c.T)) @ C_map_e.T
+            P[sl, :] = 0.0
+            P[:, sl] = 0.0
+            P[sl, sl] = c_e + floor * np.eye(3)
+            self.ekf.x[sl] = 0.0
+        self._navs.clear()
+        self._navs.append(self.nav)
+        if not self.internal:
+            self._pending = _Correction(self.nav.t, np.zeros(3), np.zeros(3), self.nav)
+        what = "position and orientation" if set_attitude else "position"
+        out.log.append((DIAG_WARN, f"set_pose: {what} set at t={nav.t:.3f} s"))
+        out.extend(self._send_correction(self.nav))
+        return out
+
+    def _outage_ended(self, t: float) -> list[tuple[int, str]]:
+        """The log line when a fix ends a GNSS outage (``gnss_age`` > 2 s), with its length."""
+        gap = t - self._last_fix_t
+        if self.aligned and math.isfinite(gap) and gap > OUTAGE_AFTER:
+            return [(DIAG_OK, f"GNSS back at t={t:.3f} s after an outage of {gap:.1f} s")]
+        return []
 
     # ------------------------------------------------------------------ outputs
 
@@ -629,17 +764,19 @@ class FusionComponent:
         sample = self._sample_at(nav.t)
         w = (np.asarray(sample.w_ib_b, float) if sample is not None else np.zeros(3)) - self.b_g
         gyro_sigma = self.config.noise.gyroscope_noise_density / math.sqrt(self._dt)
-        out.odom.append(
-            self.map.odom(
-                nav,
-                w,
-                self.ekf.P[:9, :9],
-                gyro_sigma,
-                str(self.values["base_frame"]),
-                str(self.values["map_frame"]),
-            )
+        odom = self.map.odom(
+            nav,
+            w,
+            self.ekf.P[:9, :9],
+            gyro_sigma,
+            str(self.values["base_frame"]),
+            str(self.values["map_frame"]),
         )
-        out.fix.append(nav_to_fix(nav, self.ekf.P[DR, DR], str(self.values["base_frame"])))
+        out.odom.append(odom)
+        if self.odom_frame is not None:
+            out.tf.extend(self.odom_frame.update(odom))
+        base = str(self.values["base_frame"])
+        out.fix.append(nav_to_fix(nav, self.ekf.P[DR, DR], base, self._service_out()))
         return out
 
     def check_inputs(
@@ -672,8 +809,8 @@ class FusionComponent:
         """Level and message of the fusion's state."""
         timeout = float(self.values["ins.timeout"])
         imu_topic = str(self.values["imu_topic"])
-        if imu_silence is None:
-            return DIAG_ERROR, f"no {imu_topic} received"
+        if imu_silence is None:  # not yet: the driver may start after this node
+            return DIAG_WARN, f"no {imu_topic} received yet"
         if imu_silence > timeout:
             return DIAG_ERROR, f"no {imu_topic} for {imu_silence:.1f} s"
         if not self.aligned:
@@ -731,7 +868,8 @@ class FusionComponent:
         key = re.sub(r"[0-9.]+", "#", message.split(" for ")[0].split(":")[0])  # the kind, not the numbers
         if level_ != DIAG_OK and key != self._last_logged:
             # Progress of the alignment is news, not a warning, in the log; a missing input is.
-            out.log.append((DIAG_OK if level_ == DIAG_WARN and not self.aligned else level_, message))
+            progress = level_ == DIAG_WARN and not self.aligned and not message.startswith("no ")
+            out.log.append((DIAG_OK if progress else level_, message))
         self._last_logged = key if level_ != DIAG_OK else ""
         return out
 

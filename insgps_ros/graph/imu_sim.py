@@ -19,10 +19,21 @@ IMU_FRAME = "imu_link"
 _ZERO9 = np.zeros((9, 9))
 
 
-def truth_map_frame(run: SimulatedRun) -> MapFrame:
-    """The ``map`` frame of ``/ground_truth/odom``: ENU at the scenario's start point."""
-    tr = run.truth
-    return MapFrame.at(float(tr.lat[0]), float(tr.lon[0]), float(tr.alt[0]))
+def truth_map_frame(run: SimulatedRun, datum: list[float] | None = None) -> MapFrame:
+    """The ``map`` frame of ``/ground_truth/odom``: the fusion's, by the same rule.
+
+    ``datum`` (``[lat_deg, lon_deg, alt_m]``) if given, else the first valid
+    simulated fix, which a ``fusion_node`` with ``datum: []`` takes as its
+    map origin: truth and fused output share one frame either way.
+    """
+    if datum:
+        return MapFrame.at_deg(datum)
+    g = run.gnss
+    k = int(np.flatnonzero(g.valid)[0]) if np.any(g.valid) else None
+    if k is None:  # no fix at all: the start point
+        tr = run.truth
+        return MapFrame.at(float(tr.lat[0]), float(tr.lon[0]), float(tr.alt[0]))
+    return MapFrame.at(float(g.lat[k]), float(g.lon[k]), float(g.alt[k]))
 
 
 class ImuSimComponent:
@@ -33,12 +44,14 @@ class ImuSimComponent:
     run : SimulatedRun
     t0 : float
         Stamp of scenario time zero, s.
+    datum : list of float, optional
+        The ``datum`` parameter (:func:`truth_map_frame`).
     """
 
-    def __init__(self, run: SimulatedRun, t0: float = 0.0) -> None:
+    def __init__(self, run: SimulatedRun, t0: float = 0.0, datum: list[float] | None = None) -> None:
         self.run = run
         self.t0 = t0
-        self.map = truth_map_frame(run)
+        self.map = truth_map_frame(run, datum)
         self._k = 0
 
     @property

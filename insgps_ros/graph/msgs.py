@@ -73,6 +73,8 @@ __all__ = [
     "MSGTYPE_IMU",
     "MSGTYPE_NAVSATFIX",
     "MSGTYPE_ODOMETRY",
+    "MSGTYPE_POSE_COV_STAMPED",
+    "MSGTYPE_TF",
     "MSG_TO_CDR",
     "SERVICE_COMPASS",
     "SERVICE_GALILEO",
@@ -90,7 +92,9 @@ __all__ = [
     "ImuSample",
     "MsgTypes",
     "Odom",
+    "PoseStamped",
     "StampBook",
+    "Transform",
     "diagnostics_from_msg",
     "diagnostics_to_msg",
     "fix_from_cdr",
@@ -107,10 +111,14 @@ __all__ = [
     "odom_from_msg",
     "odom_to_cdr",
     "odom_to_msg",
+    "pose_from_msg",
+    "pose_to_msg",
     "stamp_to_ns",
     "stamp_to_t",
     "t_to_ns",
     "t_to_stamp",
+    "tf_from_msg",
+    "tf_to_msg",
 ]
 
 # --------------------------------------------------------------------------- constants
@@ -120,6 +128,8 @@ MSGTYPE_IMU = "sensor_msgs/msg/Imu"
 MSGTYPE_NAVSATFIX = "sensor_msgs/msg/NavSatFix"
 MSGTYPE_ODOMETRY = "nav_msgs/msg/Odometry"
 MSGTYPE_DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
+MSGTYPE_TF = "tf2_msgs/msg/TFMessage"
+MSGTYPE_POSE_COV_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
 
 # sensor_msgs/NavSatStatus.status (Jazzy adds STATUS_UNKNOWN). ``>= STATUS_FIX`` is a valid fix.
 STATUS_UNKNOWN = -2
@@ -189,6 +199,12 @@ class MsgTypes:
     DiagnosticStatus: Any
     DiagnosticArray: Any
     byte_as_bytes: bool = False
+    Transform: Any = None
+    TransformStamped: Any = None
+    PoseWithCovarianceStamped: Any = None
+    #: ``tf2_msgs/msg/TFMessage``; None where the message package is not installed (it is not
+    #: in common_interfaces, nor on PyPI): rosbags' typestore always has it.
+    TFMessage: Any = None
 
     #: Field name -> ROS type name, the single list both constructors use.
     NAMES: ClassVar[dict[str, str]] = {
@@ -208,7 +224,12 @@ class MsgTypes:
         "KeyValue": "diagnostic_msgs/msg/KeyValue",
         "DiagnosticStatus": "diagnostic_msgs/msg/DiagnosticStatus",
         "DiagnosticArray": MSGTYPE_DIAGNOSTIC_ARRAY,
+        "Transform": "geometry_msgs/msg/Transform",
+        "TransformStamped": "geometry_msgs/msg/TransformStamped",
+        "PoseWithCovarianceStamped": MSGTYPE_POSE_COV_STAMPED,
     }
+    #: Classes that may be missing (``from_rclpy`` leaves them None).
+    OPTIONAL: ClassVar[dict[str, str]] = {"TFMessage": MSGTYPE_TF}
 
     @classmethod
     def from_typestore(cls, ts: Any) -> MsgTypes:
@@ -223,7 +244,8 @@ class MsgTypes:
         -------
         MsgTypes
         """
-        return cls(**{k: ts.types[v] for k, v in cls.NAMES.items()}, byte_as_bytes=False)
+        optional = {k: ts.types.get(v) for k, v in cls.OPTIONAL.items()}
+        return cls(**{k: ts.types[v] for k, v in cls.NAMES.items()}, **optional, byte_as_bytes=False)
 
     @classmethod
     def from_rclpy(cls) -> MsgTypes:
@@ -243,6 +265,12 @@ class MsgTypes:
         for key, name in cls.NAMES.items():
             pkg, sub, typ = name.split("/")
             classes[key] = getattr(import_module(f"{pkg}.{sub}"), typ)
+        for key, name in cls.OPTIONAL.items():
+            pkg, sub, typ = name.split("/")
+            try:
+                classes[key] = getattr(import_module(f"{pkg}.{sub}"), typ)
+            except ImportError:
+                classes[key] = None
         return cls(**classes, byte_as_bytes=True)
 
 
@@ -1157,3 +1185,121 @@ def velocity_from_msg(msg: Any) -> GnssVelocity:
         cov = c if np.any(c) else None
         twist = twist.twist
     return GnssVelocity(stamp_to_t(msg.header.stamp), _xyz(twist.linear), cov, str(msg.header.frame_id))
+
+
+# --------------------------------------------------------------------------- transforms (/tf)
+
+
+@dataclass(eq=False, slots=True)
+class Transform:
+    """One ``geometry_msgs/TransformStamped``: the pose of ``child_frame_id`` in ``frame_id``.
+
+    Attributes
+    ----------
+    t : float
+        Stamp, s.
+    frame_id, child_frame_id : str
+        Parent and child frames.
+    translation : ndarray, shape (3,)
+        Child origin in the parent frame, m.
+    rotation_xyzw : ndarray, shape (4,)
+        Child axes in the parent frame, quaternion (x, y, z, w).
+    """
+
+    t: float
+    frame_id: str
+    child_frame_id: str
+    translation: NDArray
+    rotation_xyzw: NDArray
+
+
+def tf_to_msg(types: MsgTypes, transforms: list[Transform]) -> Any:
+    """Transforms to one ``tf2_msgs/TFMessage`` (what ``/tf`` carries).
+
+    Raises
+    ------
+    RuntimeError
+        ``types`` has no TFMessage class (tf2_msgs is not installed).
+    """
+    if types.TFMessage is None:
+        raise RuntimeError("tf2_msgs is not installed: no tf2_msgs/msg/TFMessage")
+    return types.TFMessage(
+        transforms=[
+            types.TransformStamped(
+                header=_header(types, tr.t, tr.frame_id),
+                child_frame_id=str(tr.child_frame_id),
+                transform=types.Transform(
+                    translation=_vec3(types, tr.translation), rotation=_quat(types, tr.rotation_xyzw)
+                ),
+            )
+            for tr in transforms
+        ]
+    )
+
+
+def tf_from_msg(msg: Any) -> list[Transform]:
+    """``tf2_msgs/TFMessage`` to its transforms."""
+    return [
+        Transform(
+            stamp_to_t(ts.header.stamp),
+            str(ts.header.frame_id),
+            str(ts.child_frame_id),
+            _xyz(ts.transform.translation),
+            _xyzw(ts.transform.rotation),
+        )
+        for ts in msg.transforms
+    ]
+
+
+# --------------------------------------------------------------------------- pose (set_pose)
+
+
+@dataclass(eq=False, slots=True)
+class PoseStamped:
+    """A pose with covariance (``geometry_msgs/PoseWithCovarianceStamped``), e.g. a ``set_pose`` request.
+
+    Attributes
+    ----------
+    t : float
+        Stamp, s.
+    frame_id : str
+        Frame of the pose (``map``).
+    position : ndarray, shape (3,)
+        m.
+    orientation_xyzw : ndarray, shape (4,)
+        Quaternion (x, y, z, w).
+    cov : ndarray, shape (6, 6)
+        Covariance over (x, y, z, rotX, rotY, rotZ), m^2 / rad^2.
+    """
+
+    t: float
+    frame_id: str
+    position: NDArray
+    orientation_xyzw: NDArray
+    cov: NDArray
+
+
+def pose_from_msg(msg: Any) -> PoseStamped:
+    """``geometry_msgs/PoseWithCovarianceStamped`` to :class:`PoseStamped`."""
+    pose = msg.pose
+    return PoseStamped(
+        stamp_to_t(msg.header.stamp),
+        str(msg.header.frame_id),
+        _xyz(pose.pose.position),
+        _xyzw(pose.pose.orientation),
+        _square(pose.covariance, 6),
+    )
+
+
+def pose_to_msg(types: MsgTypes, p: PoseStamped) -> Any:
+    """:class:`PoseStamped` to ``geometry_msgs/PoseWithCovarianceStamped``."""
+    x, y, z = _floats(p.position)
+    return types.PoseWithCovarianceStamped(
+        header=_header(types, p.t, p.frame_id),
+        pose=types.PoseWithCovariance(
+            pose=types.Pose(
+                position=types.Point(x=x, y=y, z=z), orientation=_quat(types, p.orientation_xyzw)
+            ),
+            covariance=_flat(p.cov, 36),
+        ),
+    )

@@ -19,6 +19,8 @@ File layout (ROS 2 parameter file)::
 from __future__ import annotations
 
 import math
+import re
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +55,9 @@ class Param:
         The value must be > 0 (noise figures, times).
     choices : tuple of str
         Allowed strings, if restricted.
+    dynamic : bool
+        May be changed while the node runs (``ros2 param set``); the others are
+        read once, at start, and are read-only.
     """
 
     name: str
@@ -61,6 +66,7 @@ class Param:
     nodes: tuple[str, ...]
     positive: bool = False
     choices: tuple[str, ...] = ()
+    dynamic: bool = False
 
     @property
     def type_name(self) -> str:
@@ -107,8 +113,15 @@ PARAMETERS: tuple[Param, ...] = (
     Param(
         "gnss_velocity_topic",
         "",
-        "GNSS velocity (TwistStamped or TwistWithCovarianceStamped, ENU); empty: off",
+        "GNSS velocity input topic (ENU, m/s; type: gnss_velocity_type); empty: off",
         (FUSION,),
+    ),
+    Param(
+        "gnss_velocity_type",
+        "twist_with_covariance",
+        "message type of gnss_velocity_topic: geometry_msgs/TwistWithCovarianceStamped or TwistStamped",
+        (FUSION,),
+        choices=("twist_with_covariance", "twist"),
     ),
     Param(
         "gnss.velocity_sigma",
@@ -136,7 +149,13 @@ PARAMETERS: tuple[Param, ...] = (
         (FUSION,),
         True,
     ),
-    Param("datum", [], "[lat_deg, lon_deg, alt_m] of the map frame; empty: first valid fix", (FUSION,)),
+    Param(
+        "datum",
+        [],
+        "[lat_deg, lon_deg, alt_m] (WGS-84, ellipsoidal) of the map origin; empty: the first valid fix",
+        (FUSION, IMU_SIM),
+        dynamic=True,
+    ),
     Param("initial_heading", math.nan, "deg, true heading clockwise from North; NaN: unknown", (FUSION,)),
     Param("init.heading_sigma", 2.0, "deg, 1-sigma of initial_heading", (FUSION,), True),
     Param("init.tilt_sigma", 0.02, "deg, roll/pitch 1-sigma besides the accel-bias part", (FUSION,), True),
@@ -174,9 +193,25 @@ PARAMETERS: tuple[Param, ...] = (
         "ins.free", False, "free INS: ignore /ins/reset and /ins/imu_bias (the /ins_free instance)", (INS,)
     ),
     Param("ins.timeout", 3.0, "s without /ins/odom before fusion reports it missing", (FUSION,), True),
-    Param("publish_tf", False, "broadcast map -> base_link on /tf", (FUSION,)),
-    Param("map_frame", "map", "frame of /odometry/filtered pose (local ENU at the datum)", (FUSION,)),
-    Param("base_frame", "base_link", "child frame of /odometry/filtered", (FUSION,)),
+    Param(
+        "publish_tf",
+        False,
+        "map -> odom -> base_link on /tf (tf2_msgs/TFMessage; also in the replay's output bag)",
+        (FUSION,),
+    ),
+    Param("map_frame", "map", "frame of the /odometry/filtered pose (ENU at the datum)", (FUSION,)),
+    Param(
+        "odom_frame",
+        "odom",
+        "frame between map and base_frame on /tf (REP-105): continuous, drifts",
+        (FUSION,),
+    ),
+    Param(
+        "base_frame",
+        "base_link",
+        "body frame (REP-103 FLU, origin at the IMU): child of /odometry/filtered and /ins/odom",
+        EST,
+    ),
     Param("diagnostics_period", 1.0, "s between /diagnostics messages", (FUSION,), True),
     Param("scenario", "harbour_patrol", "simulated scenario (config/scenarios)", (IMU_SIM, GPS_SIM)),
     Param("seed", 0, "random seed of the simulated sensor errors", (IMU_SIM, GPS_SIM)),
@@ -252,7 +287,10 @@ def check_value(name: str, value: Any) -> Value:
         raise ParameterError(f"parameter {name!r} must have 3 elements [x, y, z], got {value!r}")
     if name == "sim.rate" and not value >= 0.0:
         raise ParameterError(f"parameter {name!r} must be >= 0 (0: follow the node clock), got {value!r}")
-    if name == "datum" and len(value) not in (0, 3):
+    if name == "datum" and (
+        len(value) not in (0, 3)
+        or (value and not (abs(value[0]) <= 90.0 and abs(value[1]) <= 180.0 and math.isfinite(value[2])))
+    ):
         raise ParameterError(f"parameter {name!r} must be [] or [lat_deg, lon_deg, alt_m], got {value!r}")
     return value
 
@@ -286,7 +324,7 @@ def load_params(path: str | Path | None, node: str = FUSION) -> dict[str, Value]
         return parse({})
     path = Path(path)
     try:
-        doc = yaml.safe_load(path.read_text())
+        doc = read_yaml(path.read_text())
     except (OSError, yaml.YAMLError) as exc:
         raise ParameterError(f"cannot read parameter file {path}: {str(exc).splitlines()[0]}") from None
     if not isinstance(doc, Mapping):
@@ -300,6 +338,124 @@ def load_params(path: str | Path | None, node: str = FUSION) -> dict[str, Value]
     return parse(merged)
 
 
+# ------------------------------------------------------------------ YAML as rcl reads it
+
+#: Plain scalars rcl reads as booleans (rcl_yaml_param_parser); PyYAML (YAML 1.1) lacks y/n.
+_RCL_TRUE = frozenset({"Y", "y", "yes", "Yes", "YES", "true", "True", "TRUE", "on", "On", "ON"})
+_RCL_FALSE = frozenset({"N", "n", "no", "No", "NO", "false", "False", "FALSE", "off", "Off", "OFF"})
+#: ``strtol(s, NULL, 0)`` consuming the whole text: decimal, hex (0x) or octal (leading 0).
+_RCL_INT = re.compile(r"[+-]?(?:0[xX][0-9a-fA-F]+|0[0-7]*|[1-9][0-9]*)")
+#: ``strtod`` consuming the whole text: decimal (``1e-4``, ``.5``, ``5.``), hex floats, inf and nan,
+#: and YAML's ``.inf`` / ``.nan``.
+_RCL_FLOAT = re.compile(
+    r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
+    r"|0[xX](?:[0-9a-fA-F]+\.?[0-9a-fA-F]*|\.[0-9a-fA-F]+)(?:[pP][+-]?[0-9]+)?"
+    r"|(?i:inf|infinity|nan)|\.(?:inf|Inf|INF|nan|NaN|NAN))"
+)
+_PLAIN = "tag:insgps_ros,2025:rcl-plain"
+
+
+def rcl_scalar(text: str) -> bool | int | float | str | None:
+    """A plain (unquoted, untagged) YAML scalar typed the way rcl types it.
+
+    rcl (``rcl_yaml_param_parser``) tries, in order: the boolean words
+    (:data:`_RCL_TRUE`, :data:`_RCL_FALSE`), an integer (C ``strtol``, base
+    0), a double (C ``strtod``), else a string. So ``1e-4`` is a double (PyYAML,
+    YAML 1.1, makes it a string), ``~`` and ``null`` are strings, ``010`` is 8 and
+    ``1_000`` is a string. An empty value is None (no value).
+    """
+    s = text.strip()
+    if not s:
+        return None
+    if s in _RCL_TRUE:
+        return True
+    if s in _RCL_FALSE:
+        return False
+    if _RCL_INT.fullmatch(s):
+        body = s.lstrip("+-")
+        sign = -1 if s.startswith("-") else 1
+        if body[:2] in ("0x", "0X"):
+            return sign * int(body[2:], 16)
+        return sign * int(body, 8 if len(body) > 1 and body[0] == "0" else 10)
+    if _RCL_FLOAT.fullmatch(s):
+        body = s.lstrip("+-").lower()
+        sign = -1.0 if s.startswith("-") else 1.0
+        if body.startswith("0x"):
+            return float.fromhex(s)
+        if body.lstrip(".") in ("inf", "infinity"):
+            return sign * math.inf
+        if body.lstrip(".") == "nan":
+            return math.nan
+        return float(s)
+    return s
+
+
+class RclLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with plain scalars typed as rcl types them (:func:`rcl_scalar`).
+
+    Quoted scalars stay strings and explicit tags (``!!str``) keep their meaning.
+    """
+
+    def resolve(self, kind: Any, value: Any, implicit: Any) -> Any:
+        if kind is yaml.ScalarNode and implicit[0]:
+            return _PLAIN
+        return super().resolve(kind, value, implicit)
+
+
+RclLoader.add_constructor(_PLAIN, lambda loader, node: rcl_scalar(node.value))
+
+
+def read_yaml(text: str) -> Any:
+    """A ROS 2 parameter file's YAML, read with rcl's typing (:class:`RclLoader`).
+
+    The offline runner, ``bringup`` and the report read parameter files with
+    this, so a file means the same in every host as for ``--params-file``.
+    """
+    return yaml.load(text, Loader=RclLoader)
+
+
+# ------------------------------------------------------------------ documentation
+
+#: Short node names for the table.
+_SHORT = {FUSION: "fusion", INS: "ins", IMU_SIM: "imu_sim", GPS_SIM: "gps_sim"}
+
+
+def _default_text(p: Param) -> str:
+    d = p.default
+    if isinstance(d, bool):
+        return f"`{str(d).lower()}`"
+    if isinstance(d, float) and math.isnan(d):
+        return "NaN"
+    if isinstance(d, list):
+        return "`[" + ", ".join(f"{v:g}" for v in d) + "]`"
+    if isinstance(d, str):
+        return f"`{d}`" if d else "`''`"
+    return f"`{d:g}`" if isinstance(d, float) else f"`{d}`"
+
+
+def markdown_table() -> str:
+    """The README's parameter table, generated from :data:`PARAMETERS` (one row per parameter).
+
+    ``python -m insgps_ros.graph.params --markdown`` prints it; a test holds the
+    README to it.
+    """
+    rows = [
+        "| name | type | default | unit and meaning | nodes |",
+        "|---|---|---|---|---|",
+    ]
+    for p in PARAMETERS:
+        meaning = p.description.replace("|", "\\|")
+        if p.choices and not all(c in p.description for c in p.choices):
+            meaning += f" (one of: {', '.join(p.choices)})"
+        if p.positive:
+            meaning += "; > 0"
+        if p.dynamic:
+            meaning += "; settable at run time (`ros2 param set`)"
+        nodes = ", ".join(_SHORT[n] for n in p.nodes)
+        rows.append(f"| `{p.name}` | {p.type_name} | {_default_text(p)} | {meaning} | {nodes} |")
+    return "\n".join(rows) + "\n"
+
+
 def imu_noise(values: Mapping[str, Value]) -> ImuNoise:
     """IMU noise figures: the ``imu.grade`` preset, overridden by explicit ``imu.*`` values."""
     preset = ImuErrorModel.preset(str(values["imu.grade"])).noise
@@ -308,3 +464,17 @@ def imu_noise(values: Mapping[str, Value]) -> ImuNoise:
         v = values.get(f"imu.{name}", math.nan)
         figures[name] = getattr(preset, name) if isinstance(v, float) and math.isnan(v) else float(v)
     return ImuNoise(**figures)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m insgps_ros.graph.params --markdown``: print the parameter table."""
+    args = sys.argv[1:] if argv is None else argv
+    if args != ["--markdown"]:
+        print("usage: python -m insgps_ros.graph.params --markdown", file=sys.stderr)
+        return 2
+    sys.stdout.write(markdown_table())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

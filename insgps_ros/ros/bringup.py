@@ -27,33 +27,41 @@ every node (e.g. ``-p use_sim_time:=true``; not ``__node`` or ``__ns``)::
 
 from __future__ import annotations
 
-import argparse
-import math
-import sys
-import tempfile
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
+from insgps_ros.ros.startup import quiet_interrupt
 
-import rclpy
-import rclpy.logging
-import yaml
-from rclpy.context import Context
-from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
-from rclpy.node import Node
-from rclpy.parameter import Parameter
+with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
+    import argparse
+    import math
+    import sys
+    import tempfile
+    from collections.abc import Mapping, Sequence
+    from dataclasses import dataclass, field
+    from pathlib import Path
+    from typing import Any
 
-from insgps_ros.graph import params
-from insgps_ros.graph.params import ParameterError, Value
-from insgps_ros.ros.args import split_ros_args
-from insgps_ros.ros.common import EXIT_BAD_PARAMETERS, SimShared
-from insgps_ros.ros.executor import LeanExecutor
-from insgps_ros.ros.fusion_node import FusionNode
-from insgps_ros.ros.gps_sim_node import GpsSimNode
-from insgps_ros.ros.imu_sim_node import ImuSimNode
-from insgps_ros.ros.ins_node import InsNode
-from insgps_ros.sim.scenario import SimulatedRun, matching_parameters
+    import rclpy
+    import rclpy.logging
+    import yaml
+    from rclpy.context import Context
+    from rclpy.executors import (
+        Executor,
+        ExternalShutdownException,
+        MultiThreadedExecutor,
+        SingleThreadedExecutor,
+    )
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from insgps_ros.graph import params
+    from insgps_ros.graph.params import ParameterError, Value
+    from insgps_ros.ros.args import split_ros_args
+    from insgps_ros.ros.common import EXIT_BAD_PARAMETERS, ComponentNode, SimShared, init_ros
+    from insgps_ros.ros.executor import LeanExecutor
+    from insgps_ros.ros.fusion_node import FusionNode
+    from insgps_ros.ros.gps_sim_node import GpsSimNode
+    from insgps_ros.ros.imu_sim_node import ImuSimNode
+    from insgps_ros.ros.ins_node import InsNode
+    from insgps_ros.sim.scenario import SimulatedRun, matching_parameters
 
 #: Namespace of the free INS.
 FREE_NAMESPACE = "/ins_free"
@@ -210,7 +218,13 @@ def parse_args(argv: Sequence[str]) -> Options:
     ap.add_argument("--scenario", help="simulated scenario (name in config/scenarios or a YAML path)")
     ap.add_argument("--seed", type=int, help="seed of the simulated sensor errors")
     ap.add_argument(
-        "--remap", action="append", default=[], type=_remap, metavar="FROM:=TO", help="remap (repeatable)"
+        "-r",
+        "--remap",
+        action="append",
+        default=[],
+        type=_remap,
+        metavar="FROM:=TO",
+        help="remap for every node (repeatable; also --remap=FROM:=TO, or --ros-args -r FROM:=TO)",
     )
     ap.add_argument("--use-sim-time", action="store_true", help="every node on /clock time")
     ap.add_argument(
@@ -254,14 +268,19 @@ def _precheck(options: Options) -> None:
 
 def main(args: list[str] | None = None) -> int:
     """``ros2 run insgps_ros bringup [--params FILE] [--no-sim] [--scenario S] [--seed N] [--remap A:=B]``."""
-    argv = list(sys.argv if args is None else args)
+    argv = list(sys.argv if args is None else args) or ["bringup"]
     own_args, ros_args = split_ros_args(argv[1:])
     logger = rclpy.logging.get_logger("bringup")
-    rclpy.init(args=argv[:1] + (["--ros-args", *ros_args] if ros_args else []))
+    failed = init_ros("bringup", "bringup", argv[0], ros_args)
+    if failed is not None:
+        return failed
     executor: Executor | None = None
     nodes: list[Node] = []
     try:
-        options = parse_args(own_args)
+        try:
+            options = parse_args(own_args)
+        except SystemExit as exc:  # --help (0), or a usage error argparse printed (2)
+            return exc.code if isinstance(exc.code, int) else EXIT_BAD_PARAMETERS
         try:
             _precheck(options)
         except ParameterError as exc:
@@ -276,6 +295,9 @@ def main(args: list[str] | None = None) -> int:
         executor = make_executor(options.executor)
         for n in nodes:
             executor.add_node(n)
+        for n in nodes:  # every node was created: their start-up lines now (a bad parameter is one line)
+            if isinstance(n, ComponentNode):
+                n.announce()
         logger.info(f"started {', '.join(n.get_fully_qualified_name() for n in nodes)}")
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

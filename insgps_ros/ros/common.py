@@ -17,9 +17,11 @@ come from the ``imu_topic`` / ``gnss_topic`` parameters (absolute by default).
 
 from __future__ import annotations
 
+import sys
 import threading
 from collections.abc import Callable
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -37,7 +39,16 @@ from rclpy.subscription import Subscription
 from insgps_ros.graph.msgs import DIAG_ERROR, DIAG_WARN, MsgTypes, ns_to_t
 from insgps_ros.graph.params import ParameterError, Value, check_value
 from insgps_ros.ros import schema
+from insgps_ros.ros.args import split_ros_args
 from insgps_ros.ros.executor import LeanExecutor
+from insgps_ros.ros.startup import (
+    missing_params_files,
+    node_arguments,
+    parse_ros_args,
+    shadowed_overrides,
+    stderr_held,
+    usage,
+)
 from insgps_ros.sim.scenario import SimulatedRun, load_scenario, simulate
 
 #: Sensor inputs (and the simulated sensors' outputs): best effort, so best-effort and reliable
@@ -64,6 +75,22 @@ CORRECTION_QOS = OUTPUT_QOS
 INS_ODOM_IN_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: ``/datum``: latched (reliable, transient local, keep last 1), so a late subscriber gets it.
+DATUM_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+#: ``/tf`` as tf2_ros's TransformBroadcaster publishes it (``DynamicBroadcasterQoS``): reliable,
+#: volatile, keep last 100.
+TF_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
@@ -128,6 +155,7 @@ def declare_parameters(node: Node, node_name: str) -> dict[str, Value]:
     """
     overrides = parameter_overrides(node)
     schema.check_known(overrides)
+    schema.check_others(node_name, {k: v.value for k, v in overrides.items()})
     raw: dict[str, Any] = {}
     for spec in schema.specs(node_name):
         ptype = Parameter.Type[spec.ros_type]
@@ -136,7 +164,7 @@ def declare_parameters(node: Node, node_name: str) -> dict[str, Value]:
             type=ptype.value,
             description=spec.description,
             additional_constraints=spec.constraints,
-            read_only=True,
+            read_only=spec.read_only,
         )
         override = overrides.get(spec.name)
         try:
@@ -164,6 +192,15 @@ def declare_parameters(node: Node, node_name: str) -> dict[str, Value]:
         except (InvalidParameterTypeException, InvalidParameterValueException, TypeError, ValueError) as exc:
             reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise ParameterError(f"parameter {spec.name!r}: {reason}") from None
+        if spec.by_type and param.value is None:
+            # Declared by type (rclpy cannot declare an empty DOUBLE_ARRAY), then given its empty
+            # default: an uninitialised parameter makes every GetParameters request that names it
+            # fail (``ros2 param get``, ``ros2 param dump``).
+            empty = Parameter(spec.name, ptype, [])
+            result = node.set_parameters([empty])[0]
+            if not result.successful:  # pragma: no cover - rclpy refused its own type
+                raise ParameterError(f"parameter {spec.name!r}: {result.reason}")
+            param = node.get_parameter(spec.name)
         raw[spec.name] = param.value
     return schema.read(node_name, raw)
 
@@ -192,12 +229,27 @@ class ComponentNode(Node):
 
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
+        self._startup_lines: list[str] = []
         try:
             self.values = declare_parameters(self, node_name)
         except ParameterError as exc:
             self.get_logger().error(str(exc))
             self.destroy_node()
             raise
+
+    def startup_info(self, line: str) -> None:
+        """An INFO line about the node's start, logged by :meth:`announce`.
+
+        The hosts announce once every node they create has been created, so an
+        unusable parameter of a later node is the only line a failed start prints.
+        """
+        self._startup_lines.append(line)
+
+    def announce(self) -> None:
+        """Log the start-up lines (:meth:`startup_info`)."""
+        for line in self._startup_lines:
+            self.get_logger().info(line)
+        self._startup_lines.clear()
 
     def output(self, msg_type: Any, topic: str, qos: QoSProfile) -> Publisher:
         """A publisher of the graph, without default QoS-event handlers (:data:`QUIET_PUB`)."""
@@ -280,19 +332,67 @@ class SimShared:
             return self._runs[key]
 
 
+def init_ros(prog: str, logger_name: str, argv0: str, ros_args: list[str]) -> int | None:
+    """``rclpy.init`` with the ROS arguments; a one-line error and the exit status if they are unusable.
+
+    A missing ``--params-file`` and arguments rcl rejects are one line (rcl's own
+    log lines about them are held back), not rclpy's RCLError traceback; ``-p``
+    names that a node's own file section overrides are warned about.
+    """
+    logger = rclpy.logging.get_logger(logger_name)
+    info = parse_ros_args(ros_args)
+    line = missing_params_files(info.params_files)
+    if line is not None:
+        logger.error(line)
+        return EXIT_BAD_PARAMETERS
+    with stderr_held() as held:
+        try:
+            rclpy.init(args=[argv0, "--ros-args", *ros_args] if ros_args else [argv0])
+        except Exception as exc:  # RCLError, UnknownROSArgsError: rcl has logged its own line
+            held.discard()
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            logger.error(f"ROS arguments {' '.join(ros_args)!r}: {first}")
+            return EXIT_BAD_PARAMETERS
+    for warning in shadowed_overrides(logger_name, info):
+        logger.warning(warning)
+    return None
+
+
 def spin_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
-    """``main`` of a node module: init, create, spin, clean shutdown; the exit status.
+    """``main`` of a node module: arguments, init, create, spin, clean shutdown; the exit status.
+
+    Parameters
+    ----------
+    factory : callable
+        The node class (its ``NODE`` attribute is the schema node name).
+    args : list of str, optional
+        The command line with the program name (default ``sys.argv``).
 
     Ctrl-C (``KeyboardInterrupt``, or ``ExternalShutdownException`` once rclpy's
     signal handler has shut the context down) ends it with status 0, also while
-    the node is being created; unusable parameters end it with
-    :data:`EXIT_BAD_PARAMETERS` (the node has logged the line).
+    the node is being created; unusable arguments or parameters end it with
+    :data:`EXIT_BAD_PARAMETERS` and one line.
     """
-    rclpy.init(args=args)
+    argv = list(sys.argv if args is None else args) or ["node"]
+    prog = Path(argv[0]).name
+    node_name = str(getattr(factory, "NODE", prog))
+    plain, ros_args = split_ros_args(argv[1:])
+    code, line = node_arguments(prog, plain)
+    if code == 0:
+        print(usage(prog, node_name))
+        return 0
+    if line is not None:
+        rclpy.logging.get_logger(node_name).error(line)
+        return EXIT_BAD_PARAMETERS
+    failed = init_ros(prog, node_name, argv[0], ros_args)
+    if failed is not None:
+        return failed
     node: Node | None = None
     status = 0
     try:
         node = factory()
+        if isinstance(node, ComponentNode):
+            node.announce()
         executor = LeanExecutor()
         executor.add_node(node)
         executor.spin()

@@ -2,65 +2,78 @@
 
 Hosts :class:`insgps_ros.graph.fusion.FusionComponent`.
 
-* in: the IMU and GNSS topics (``imu_topic``, ``gnss_topic``; sensor-data QoS) and,
-  with ``ins.mode: external``, ``ins/odom`` (reliable);
+* in: the IMU and GNSS topics (``imu_topic``, ``gnss_topic``; sensor-data QoS),
+  ``gnss_velocity_topic`` if set, ``set_pose``
+  (geometry_msgs/PoseWithCovarianceStamped, reliable: robot_localization's
+  reset) and, with ``ins.mode: external``, ``ins/odom`` (reliable);
 * out (reliable, depth 10): ``odometry/filtered`` (nav_msgs/Odometry), ``gps/filtered``
-  (sensor_msgs/NavSatFix), ``ins/reset`` (nav_msgs/Odometry) and ``ins/imu_bias``
-  (sensor_msgs/Imu) for the INS, ``/diagnostics`` (diagnostic_msgs/DiagnosticArray);
-  with ``publish_tf: true`` also ``map_frame`` -> ``base_frame`` on ``/tf``.
+  (sensor_msgs/NavSatFix), ``odometry/gps`` (the fixes in ``map``, nav_msgs/Odometry),
+  ``datum`` (sensor_msgs/NavSatFix, latched: the map origin), ``ins/reset``
+  (nav_msgs/Odometry) and ``ins/imu_bias`` (sensor_msgs/Imu) for the INS,
+  ``/diagnostics`` (diagnostic_msgs/DiagnosticArray); with ``publish_tf: true``
+  also ``map -> odom -> base_link`` on ``/tf`` (tf2_msgs/TFMessage, published
+  with rclpy alone: tf2_ros is not needed, the tf2_msgs message package is).
 
-A timer every ``diagnostics_period`` seconds of the node clock asks the component
-for its status at that time, so a missing ``/ins/odom`` or IMU is reported in the
-log and on ``/diagnostics`` within a few seconds even when nothing arrives.
+``datum`` may be set while the node runs (``ros2 param set /fusion_node datum
+"[lat, lon, alt]"``, the parameter service): the map frame moves, ``/datum`` is
+published again. A timer every ``diagnostics_period`` seconds of the node clock
+asks the component for its status at that time, so a missing ``/ins/odom`` or
+IMU is reported in the log and on ``/diagnostics`` even when nothing arrives.
 
     ros2 run insgps_ros fusion_node --ros-args -p initial_heading:=70.0
-    ros2 run insgps_ros fusion_node --ros-args -p ins.mode:=internal --params-file my.yaml
+    ros2 run insgps_ros fusion_node --ros-args --params-file my.yaml -p ins.mode:=internal
 """
 
 from __future__ import annotations
 
-import sys
-from typing import Any
+from insgps_ros.ros.startup import quiet_interrupt
 
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import Transform, TransformStamped, TwistStamped, TwistWithCovarianceStamped, Vector3
-from nav_msgs.msg import Odometry
-from sensor_msgs.msg import Imu, NavSatFix
+with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
+    import sys
+    from typing import Any
 
-from insgps_ros.graph.fusion import FusionComponent, FusionOutput
-from insgps_ros.graph.inputs import StampSkew
-from insgps_ros.graph.msgs import (
-    diagnostics_to_msg,
-    fix_from_cdr,
-    fix_to_cdr,
-    imu_from_cdr,
-    imu_to_cdr,
-    ns_to_t,
-    odom_from_cdr,
-    odom_to_cdr,
-    odom_to_msg,
-    velocity_from_msg,
-)
-from insgps_ros.graph.params import FUSION
-from insgps_ros.ros.common import (
-    CORRECTION_QOS,
-    INS_ODOM_IN_QOS,
-    OUTPUT_QOS,
-    SENSOR_QOS,
-    ComponentNode,
-    msg_types,
-    spin_node,
-)
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseWithCovarianceStamped, TwistStamped, TwistWithCovarianceStamped
+    from nav_msgs.msg import Odometry
+    from rcl_interfaces.msg import SetParametersResult
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import Imu, NavSatFix
 
-
-def transform_from_odometry(msg: Any) -> TransformStamped:
-    """The ``header.frame_id`` -> ``child_frame_id`` transform of a nav_msgs/Odometry message."""
-    p = msg.pose.pose.position
-    return TransformStamped(
-        header=msg.header,
-        child_frame_id=msg.child_frame_id,
-        transform=Transform(translation=Vector3(x=p.x, y=p.y, z=p.z), rotation=msg.pose.pose.orientation),
+    from insgps_ros.graph.fusion import FusionComponent, FusionOutput
+    from insgps_ros.graph.inputs import StampSkew
+    from insgps_ros.graph.msgs import (
+        diagnostics_to_msg,
+        fix_from_cdr,
+        fix_to_cdr,
+        imu_from_cdr,
+        imu_to_cdr,
+        ns_to_t,
+        odom_from_cdr,
+        odom_to_cdr,
+        pose_from_msg,
+        tf_to_msg,
+        velocity_from_msg,
     )
+    from insgps_ros.graph.params import FUSION, ParameterError, check_value
+    from insgps_ros.ros import schema
+    from insgps_ros.ros.common import (
+        CORRECTION_QOS,
+        DATUM_QOS,
+        INS_ODOM_IN_QOS,
+        OUTPUT_QOS,
+        SENSOR_QOS,
+        TF_QOS,
+        ComponentNode,
+        msg_types,
+        spin_node,
+    )
+
+#: Why ``publish_tf`` cannot be honoured without the tf2_msgs message package.
+NO_TF2_MSGS = (
+    "parameter 'publish_tf': true needs the tf2_msgs message package (tf2_msgs/msg/TFMessage), which is "
+    "not installed here: with ROS 2 Jazzy it is ros-jazzy-tf2-msgs (apt; tf2_ros depends on it), it is "
+    "not on PyPI; insgps replay writes /tf into its output bag without it"
+)
 
 
 class FusionNode(ComponentNode):
@@ -72,33 +85,40 @@ class FusionNode(ComponentNode):
         ``rclpy.node.Node`` keyword arguments.
     """
 
+    #: Schema node name (``insgps_ros.graph.params``).
+    NODE = FUSION
+
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(FUSION, **kwargs)
-        self.fusion = FusionComponent(self.values)
         self.types = msg_types()
+        imu_topic, gnss_topic = self.str_param("imu_topic"), self.str_param("gnss_topic")
+        # The component names the inputs in its diagnostics as they are on the graph (remapped).
+        resolved = {
+            "imu_topic": self.resolve_topic_name(imu_topic),
+            "gnss_topic": self.resolve_topic_name(gnss_topic),
+        }
+        self.fusion = FusionComponent({**self.values, **resolved})
         self.pub_odom = self.output(Odometry, "odometry/filtered", OUTPUT_QOS)
         self.pub_fix = self.output(NavSatFix, "gps/filtered", OUTPUT_QOS)
+        self.pub_gps_odom = self.output(Odometry, "odometry/gps", OUTPUT_QOS)
+        self.pub_datum = self.output(NavSatFix, "datum", DATUM_QOS)
         self.pub_reset = self.output(Odometry, "ins/reset", CORRECTION_QOS)
         self.pub_bias = self.output(Imu, "ins/imu_bias", CORRECTION_QOS)
         self.pub_diag = self.output(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
-        self.tf: Any = None
+        self.pub_tf: Any = None
         if self.bool_param("publish_tf"):
-            try:  # only when asked: tf2_ros is the one ROS package the graph can do without
-                from tf2_ros import TransformBroadcaster
-            except ImportError as exc:
-                raise self.fail(f"parameter 'publish_tf': true needs tf2_ros ({exc})") from None
-            self.tf = TransformBroadcaster(self)
+            if self.types.TFMessage is None:
+                raise self.fail(NO_TF2_MSGS)
+            self.pub_tf = self.output(self.types.TFMessage, "/tf", TF_QOS)
         # The IMU-rate traffic is raw CDR both ways (msgs' codecs): no rclpy message objects.
-        self.create_subscription(Imu, self.str_param("imu_topic"), self._on_imu, SENSOR_QOS, raw=True)
-        self.create_subscription(NavSatFix, self.str_param("gnss_topic"), self._on_fix, SENSOR_QOS, raw=True)
+        self.create_subscription(Imu, imu_topic, self._on_imu, SENSOR_QOS, raw=True)
+        self.create_subscription(NavSatFix, gnss_topic, self._on_fix, SENSOR_QOS, raw=True)
         vel_topic = self.str_param("gnss_velocity_topic")
         if vel_topic:
-            vel_type = (
-                TwistStamped
-                if self.str_param("gnss_velocity_type") == "twist"
-                else TwistWithCovarianceStamped
-            )
+            twist = self.str_param("gnss_velocity_type") == "twist"
+            vel_type = TwistStamped if twist else TwistWithCovarianceStamped
             self.create_subscription(vel_type, vel_topic, self._on_velocity, SENSOR_QOS)
+        self.create_subscription(PoseWithCovarianceStamped, "set_pose", self._on_set_pose, OUTPUT_QOS)
         mode = self.str_param("ins.mode")
         if mode == "external":
             self.internal_input(Odometry, "ins/odom", self._on_ins_odom, INS_ODOM_IN_QOS)
@@ -106,11 +126,35 @@ class FusionNode(ComponentNode):
         self._imu_arrival: int | None = None
         self._ins_arrival: int | None = None
         self._skew = StampSkew()
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
         self.timer = self.create_timer(self.float_param("diagnostics_period"), self._check_inputs)
-        self.get_logger().info(
-            f"ins.mode {mode}; IMU on {self.resolve_topic_name(self.str_param('imu_topic'))}, "
-            f"GNSS on {self.resolve_topic_name(self.str_param('gnss_topic'))}"
+        self._emit(self.fusion.pending_datum(self.now_s()))
+        self.startup_info(
+            f"ins.mode {mode}; IMU on {resolved['imu_topic']}, GNSS on {resolved['gnss_topic']}"
+            + (f", GNSS velocity on {self.resolve_topic_name(vel_topic)}" if vel_topic else "")
         )
+
+    def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """``ros2 param set``: only the dynamic parameters (``datum``) change, validated as at start."""
+        for p in parameters:
+            spec = schema.spec_of(p.name)
+            if spec is None or spec.read_only:
+                continue
+            try:
+                value = check_value(p.name, schema.plain(schema.promote(spec, p.value)))
+            except ParameterError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+            if p.name == "datum" and not value:
+                reason = "datum: [] (the first valid fix) only at start; give [lat_deg, lon_deg, alt_m]"
+                return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        for p in parameters:
+            if p.name == "datum" and p.value is not None and len(p.value):
+                self.get_logger().info(f"datum set to {list(p.value)}")
+                self._emit(self.fusion.set_datum([float(v) for v in p.value], self.now_s()))
 
     def _on_imu(self, data: bytes) -> None:
         now = self.get_clock().now().nanoseconds
@@ -127,6 +171,9 @@ class FusionNode(ComponentNode):
 
     def _on_velocity(self, msg: Any) -> None:
         self._emit(self.fusion.on_velocity(velocity_from_msg(msg)))
+
+    def _on_set_pose(self, msg: Any) -> None:
+        self._emit(self.fusion.on_set_pose(pose_from_msg(msg)))
 
     def _on_ins_odom(self, data: bytes) -> None:
         self._ins_arrival = self.get_clock().now().nanoseconds
@@ -153,10 +200,14 @@ class FusionNode(ComponentNode):
             self.pub_bias.publish(imu_to_cdr(bias))
         for odom in out.odom:
             self.pub_odom.publish(odom_to_cdr(odom))
-            if self.tf is not None:
-                self.tf.sendTransform(transform_from_odometry(odom_to_msg(types, odom)))
+        if out.tf and self.pub_tf is not None:
+            self.pub_tf.publish(tf_to_msg(types, out.tf))
         for fix in out.fix:
             self.pub_fix.publish(fix_to_cdr(fix))
+        for gps in out.gps_odom:
+            self.pub_gps_odom.publish(odom_to_cdr(gps))
+        for datum in out.datum:
+            self.pub_datum.publish(fix_to_cdr(datum))
         for t, statuses in out.diagnostics:
             self.pub_diag.publish(diagnostics_to_msg(types, t, statuses))
         for level, line in out.log:

@@ -18,25 +18,27 @@ Parameters: ``scenario``, ``seed``, ``gnss_topic``, ``sim.start_time``, ``use_si
 
 from __future__ import annotations
 
-import math
-import sys
-from typing import Any
+from insgps_ros.ros.startup import quiet_interrupt
 
-from builtin_interfaces.msg import Time
-from sensor_msgs.msg import NavSatFix
+with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
+    import math
+    import sys
+    from typing import Any
 
-from insgps_ros.graph.gps_sim import GpsSimComponent
-from insgps_ros.graph.msgs import fix_to_cdr, stamp_to_t
-from insgps_ros.graph.params import GPS_SIM, ParameterError
-from insgps_ros.ros.common import (
-    SENSOR_QOS,
-    START_TIME_QOS,
-    START_TIME_TOPIC,
-    ComponentNode,
-    SimShared,
-    spin_node,
-)
+    from builtin_interfaces.msg import Time
+    from sensor_msgs.msg import NavSatFix
 
+    from insgps_ros.graph.gps_sim import GpsSimComponent
+    from insgps_ros.graph.msgs import fix_to_cdr, stamp_to_t
+    from insgps_ros.graph.params import GPS_SIM, ParameterError
+    from insgps_ros.ros.common import (
+        SENSOR_QOS,
+        START_TIME_QOS,
+        START_TIME_TOPIC,
+        ComponentNode,
+        SimShared,
+        spin_node,
+    )
 
 class GpsSimNode(ComponentNode):
     """Publishes a simulated run's GNSS fixes, paced by the node clock.
@@ -48,6 +50,9 @@ class GpsSimNode(ComponentNode):
     **kwargs
         ``rclpy.node.Node`` keyword arguments.
     """
+
+    #: Schema node name (``insgps_ros.graph.params``).
+    NODE = GPS_SIM
 
     def __init__(self, shared: SimShared | None = None, **kwargs: Any) -> None:
         super().__init__(GPS_SIM, **kwargs)
@@ -64,7 +69,7 @@ class GpsSimNode(ComponentNode):
         self.pub_fix = self.output(NavSatFix, self.str_param("gnss_topic"), SENSOR_QOS)
         rate = float(self.run.scenario.gnss.rate_hz)
         self.timer = self.create_timer(1.0 / rate, self._tick)
-        self.get_logger().info(
+        self.startup_info(
             f"scenario {self.run.scenario.name!r} (seed {self.values['seed']}): "
             f"{len(self.run.gnss.t)} GNSS epochs at {rate:g} Hz"
             + ("" if self.t0 is None else f", scenario start at stamp {self.t0:.3f} s")

@@ -27,30 +27,33 @@ Parameters (``insgps_ros.graph.params``): ``scenario``, ``seed``, ``imu_topic``,
 
 from __future__ import annotations
 
-import math
-import sys
-import time
-from typing import Any
+from insgps_ros.ros.startup import quiet_interrupt
 
-from builtin_interfaces.msg import Time
-from nav_msgs.msg import Odometry
-from rclpy.clock import Clock, ClockType
-from rosgraph_msgs.msg import Clock as ClockMsg
-from sensor_msgs.msg import Imu
+with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
+    import math
+    import sys
+    import time
+    from typing import Any
 
-from insgps_ros.graph.imu_sim import ImuSimComponent
-from insgps_ros.graph.msgs import imu_to_cdr, ns_to_t, odom_to_cdr, t_to_ns
-from insgps_ros.graph.params import IMU_SIM, ParameterError
-from insgps_ros.ros.common import (
-    CLOCK_QOS,
-    OUTPUT_QOS,
-    SENSOR_QOS,
-    START_TIME_QOS,
-    START_TIME_TOPIC,
-    ComponentNode,
-    SimShared,
-    spin_node,
-)
+    from builtin_interfaces.msg import Time
+    from nav_msgs.msg import Odometry
+    from rclpy.clock import Clock, ClockType
+    from rosgraph_msgs.msg import Clock as ClockMsg
+    from sensor_msgs.msg import Imu
+
+    from insgps_ros.graph.imu_sim import ImuSimComponent
+    from insgps_ros.graph.msgs import imu_to_cdr, ns_to_t, odom_to_cdr, t_to_ns
+    from insgps_ros.graph.params import IMU_SIM, ParameterError
+    from insgps_ros.ros.common import (
+        CLOCK_QOS,
+        OUTPUT_QOS,
+        SENSOR_QOS,
+        START_TIME_QOS,
+        START_TIME_TOPIC,
+        ComponentNode,
+        SimShared,
+        spin_node,
+    )
 
 #: Shortest tick of the release timer with ``sim.rate``, s of wall time: ``/clock`` at 100 Hz at most
 #: (every node with ``use_sim_time`` takes each ``/clock`` message in a callback), several IMU
@@ -72,6 +75,9 @@ class ImuSimNode(ComponentNode):
     **kwargs
         ``rclpy.node.Node`` keyword arguments.
     """
+
+    #: Schema node name (``insgps_ros.graph.params``).
+    NODE = IMU_SIM
 
     def __init__(self, shared: SimShared | None = None, **kwargs: Any) -> None:
         super().__init__(IMU_SIM, **kwargs)
@@ -95,7 +101,7 @@ class ImuSimNode(ComponentNode):
             self.timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         else:
             self.timer = self.create_timer(1.0 / imu_rate, self._tick)
-        self.get_logger().info(
+        self.startup_info(
             f"scenario {self.run.scenario.name!r} (seed {self.values['seed']}): "
             f"{len(self.run.t_imu)} IMU samples at {imu_rate:g} Hz"
             + (f", /clock at {self.rate:g}x real time" if self.rate > 0.0 else "")
@@ -125,7 +131,7 @@ class ImuSimNode(ComponentNode):
             t0 = ns_to_t(now) if math.isnan(start) else start
             sec, nanosec = divmod(t_to_ns(t0), 1_000_000_000)
             self.pub_start.publish(Time(sec=sec, nanosec=nanosec))
-            self.sim = ImuSimComponent(self.run, t0)
+            self.sim = ImuSimComponent(self.run, t0, list(self.values["datum"]))  # type: ignore[arg-type]
         for sample, truth in self.sim.until(ns_to_t(now)):
             self.pub_imu.publish(imu_to_cdr(sample))
             self.pub_truth.publish(odom_to_cdr(truth))

@@ -18,16 +18,19 @@ fusion's global ``/ins/reset``, ignores every later correction and publishes
 
 from __future__ import annotations
 
-import sys
-from typing import Any
+from insgps_ros.ros.startup import quiet_interrupt
 
-from nav_msgs.msg import Odometry
-from sensor_msgs.msg import Imu
+with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
+    import sys
+    from typing import Any
 
-from insgps_ros.graph.ins import InsComponent
-from insgps_ros.graph.msgs import imu_from_cdr, odom_from_cdr, odom_to_cdr
-from insgps_ros.graph.params import INS
-from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import Imu
+
+    from insgps_ros.graph.ins import InsComponent
+    from insgps_ros.graph.msgs import imu_from_cdr, odom_from_cdr, odom_to_cdr
+    from insgps_ros.graph.params import INS
+    from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
 
 #: The fusion's correction topic that a free INS takes its initial state from (not namespaced).
 FREE_RESET_TOPIC = "/ins/reset"
@@ -45,6 +48,9 @@ class InsNode(ComponentNode):
         ``rclpy.node.Node`` keyword arguments.
     """
 
+    #: Schema node name (``insgps_ros.graph.params``).
+    NODE = INS
+
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(INS, **kwargs)
         self.free = self.bool_param("ins.free")
@@ -59,7 +65,7 @@ class InsNode(ComponentNode):
             self.internal_input(Imu, "ins/imu_bias", self._on_bias, CORRECTION_QOS)
         self._stale_logged = 0
         self._missing_logged = 0
-        self.get_logger().info(
+        self.startup_info(
             ("free INS: " if self.free else "")
             + f"waiting for the initial state on {self.resolve_topic_name(reset_topic)}"
         )

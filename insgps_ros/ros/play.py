@@ -19,10 +19,8 @@ which only ends that way.
 from __future__ import annotations
 
 import importlib
-import os
 import signal
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -50,6 +48,7 @@ from insgps_ros.playback import (
 )
 from insgps_ros.progress import Progress
 from insgps_ros.ros.common import CLOCK_QOS
+from insgps_ros.ros.startup import stderr_held
 
 NODE_NAME = "insgps_play"
 #: With ``--wait-for-subscribers``: once every publisher has matched a subscription, this long
@@ -123,43 +122,6 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-class _Held:
-    def __init__(self) -> None:
-        self.keep = True
-
-    def discard(self) -> None:
-        self.keep = False
-
-
-@contextmanager
-def _stderr_held() -> Iterator[_Held]:
-    """Hold back what C code writes to file descriptor 2 in the block; write it out after, unless discarded.
-
-    rcl logs a line of its own when it cannot parse the ROS arguments; the user
-    gets the one ``insgps: error:`` line instead.
-    """
-    held = _Held()
-    try:
-        sys.stderr.flush()
-        saved = os.dup(2)
-    except (OSError, ValueError):  # no usable descriptor 2
-        yield held
-        return
-    with tempfile.TemporaryFile() as tmp:
-        os.dup2(tmp.fileno(), 2)
-        try:
-            yield held
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-            if held.keep:
-                tmp.seek(0)
-                data = tmp.read()
-                if data:
-                    sys.stderr.buffer.write(data)
-                    sys.stderr.flush()
-
-
 def _note(err: TextIO, line: str) -> None:
     err.write(f"insgps: {line}\n")
     err.flush()
@@ -179,7 +141,7 @@ class Player:
     def __init__(self, topics: list[PlayTopic], options: PlayOptions) -> None:
         self.context = Context()
         ros_args = ["--ros-args", *options.ros_args] if options.ros_args else []
-        with _stderr_held() as held:
+        with stderr_held() as held:
             try:
                 rclpy.init(args=["insgps", *ros_args], context=self.context)
             except Exception as exc:

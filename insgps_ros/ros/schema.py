@@ -53,6 +53,8 @@ class Spec:
         ``ParameterDescriptor.description``: the schema's text and type.
     constraints : str
         ``ParameterDescriptor.additional_constraints``: choices, ``> 0``, lengths.
+    read_only : bool
+        ``ParameterDescriptor.read_only``: all but the schema's ``dynamic`` parameters.
     """
 
     name: str
@@ -61,6 +63,7 @@ class Spec:
     by_type: bool
     description: str
     constraints: str
+    read_only: bool = True
 
 
 def _constraints(p: Param) -> str:
@@ -69,21 +72,26 @@ def _constraints(p: Param) -> str:
         parts.append("one of: " + ", ".join(p.choices))
     if p.positive:
         parts.append("> 0 (NaN: unset)" if isinstance(p.default, float) and math.isnan(p.default) else "> 0")
-    if p.name == "gnss.lever_arm":
-        parts.append("3 elements [x, y, z]")
+    if p.name in ("gnss.lever_arm", "imu.mounting_rpy"):
+        parts.append("3 elements")
     if p.name == "datum":
         parts.append("[] or 3 elements [lat_deg, lon_deg, alt_m]")
     return "; ".join(parts)
 
 
 def _spec(p: Param) -> Spec:
+    by_type = isinstance(p.default, list) and not p.default
+    # A by-type parameter is given its empty default after the declaration (rclpy cannot declare
+    # an empty DOUBLE_ARRAY), which a read-only descriptor would refuse.
+    assert p.dynamic or not by_type, f"{p.name}: an empty-list default needs dynamic=True"
     return Spec(
         name=p.name,
         ros_type=ROS_TYPE[p.type_name],
         default=list(p.default) if isinstance(p.default, list) else p.default,
-        by_type=isinstance(p.default, list) and not p.default,
+        by_type=by_type,
         description=f"{p.description} [{p.type_name}]",
         constraints=_constraints(p),
+        read_only=not p.dynamic,
     )
 
 
@@ -163,6 +171,37 @@ def unknown(names: Iterable[str]) -> list[str]:
     """The names (of parameter overrides) that neither this package nor rclpy declares."""
     ours = {p.name for p in params.PARAMETERS}
     return sorted(n for n in names if n not in ours and not is_ros_owned(n))
+
+
+def check_others(node_name: str, overrides: Mapping[str, Any]) -> None:
+    """Validate the overrides of package parameters that ``node_name`` does not declare.
+
+    A ``/**`` file (or ``-p``) gives every node every key; a node ignores those
+    it does not declare, but a bad value is an error in every node it reaches,
+    with the same message (``ins_node -p gnss.lever_arm:=[1.0]`` fails as
+    ``fusion_node`` does).
+
+    Parameters
+    ----------
+    node_name : str
+        The node.
+    overrides : mapping
+        Name -> value as rclpy holds it (plain values or arrays); ROS-owned and
+        unknown names are skipped (:func:`check_known` reports the unknown ones).
+
+    Raises
+    ------
+    ParameterError
+        One line naming the key.
+    """
+    mine = {p.name for p in params.declared(node_name)}
+    for name, value in overrides.items():
+        spec = spec_of(name)
+        if spec is None or name in mine or value is None:
+            continue
+        if spec.by_type and isinstance(value, (list, tuple, array.array)) and not len(value):
+            continue
+        params.check_value(name, plain(promote(spec, value)))
 
 
 def check_known(names: Iterable[str]) -> None:

@@ -282,11 +282,22 @@ def preset_grade(model: ImuErrorModel) -> str | None:
     return next((g for g in GRADES if ImuErrorModel.preset(g) == model), None)
 
 
+def _first_fix_deg(run: SimulatedRun) -> list[float]:
+    """``[lat_deg, lon_deg, alt_m]`` of the first valid simulated fix (the start point if none is)."""
+    g, tr = run.gnss, run.truth
+    valid = np.flatnonzero(g.valid)
+    if not len(valid):
+        return [float(np.degrees(tr.lat[0])), float(np.degrees(tr.lon[0])), float(tr.alt[0])]
+    k = int(valid[0])
+    return [float(np.degrees(g.lat[k])), float(np.degrees(g.lon[k])), float(g.alt[k])]
+
+
 def matching_parameters(run: SimulatedRun) -> dict[str, Any]:
     """The fusion parameters that describe a simulated run's sensors and start.
 
     IMU grade, mounting, lever arm, GNSS error model, the initial heading (deg,
-    clockwise from North), the datum of ``/ground_truth/odom``'s ``map`` frame,
+    clockwise from North), the datum of ``/ground_truth/odom``'s ``map`` frame
+    (the first valid fix, as ``datum: []`` gives it),
     and a levelling window that ends before the first manoeuvre (the vessel is
     still at its mooring then).
     """
@@ -298,7 +309,7 @@ def matching_parameters(run: SimulatedRun) -> dict[str, Any]:
         "gnss.correlated_sigma_v": float(g.correlated_sigma_v),
         "gnss.correlation_time": float(g.correlation_time),
         "initial_heading": float((90.0 - np.degrees(float(tr.rpy[0, 2]))) % 360.0),
-        "datum": [float(np.degrees(tr.lat[0])), float(np.degrees(tr.lon[0])), float(tr.alt[0])],
+        "datum": _first_fix_deg(run),
         "imu.mounting_rpy": [float(np.degrees(a)) for a in sc.imu_mounting_rpy],
         "init.levelling_time": float(min(5.0, min((p.start for p in sc.profile.pulses), default=5.0))),
     }
