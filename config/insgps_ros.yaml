@@ -3,6 +3,9 @@
 # and offline
 #   insgps replay BAG --out OUT --params config/insgps_ros.yaml
 # Keys may be dotted (imu.grade) or nested (imu: {grade: ...}). Unknown keys are an error.
+# Everything is under /** on purpose: rcl applies a node's own section (fusion_node:) after /**
+# and after -p, so a key in a node section cannot be overridden with -p NAME:=VALUE.
+# Every node takes the keys it declares and checks the others it is given.
 /**:
   ros__parameters:
     imu_topic: /imu/data
@@ -15,9 +18,7 @@
     imu.accelerometer_random_walk: 4.8e-5    # m/s^3/sqrt(Hz)
     imu.gyroscope_bias_sigma: 2.4e-5       # rad/s, initial (turn-on) bias 1-sigma
     imu.accelerometer_bias_sigma: 9.8e-3   # m/s^2
-    datum: []                              # [lat_deg, lon_deg, alt_m]; empty: first valid fix
+    datum: []                              # [lat_deg, lon_deg, alt_m]; empty: the first valid fix
     initial_heading: .nan                  # deg clockwise from North; set it for your vessel
-fusion_node:
-  ros__parameters:
     ins.mode: external                     # external: with ins_node; internal: fusion_node alone
-    publish_tf: false
+    publish_tf: false                      # true: map -> odom -> base_link on /tf

@@ -33,6 +33,8 @@ PROG = "insgps"
 
 #: Exit status for unusable input or environment (argparse uses the same for bad usage).
 EXIT_USAGE = 2
+#: Python packages of the offline host that ROS does not provide (nor package.xml: no rosdep keys).
+OFFLINE_PACKAGES = ("rosbags", "mcap", "mcap_ros2", "matplotlib")
 
 
 class CliError(Exception):
@@ -576,6 +578,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args._run(args))
     except CliError as e:
         return _error(str(e))
+    except ModuleNotFoundError as e:
+        missing = (e.name or "").split(".")[0]
+        if missing not in OFFLINE_PACKAGES:
+            raise
+        return _error(
+            f"insgps {args.command} needs the Python package {missing!r}, which is not installed: "
+            "pip install rosbags mcap (no rosdep key has them: after rosdep install, "
+            "pip install -r requirements.txt)"
+        )
     except OSError as e:
         where = f" {e.filename!r}" if getattr(e, "filename", None) else ""
         return _error(f"{e.strerror or e}{where}")

@@ -7,7 +7,8 @@ Conventions
   FLU frame relative to a local ENU frame, applied as ``Rz(yaw) Ry(pitch) Rx(roll)``.
 * Quaternions are ``[x, y, z, w]`` as in ``geometry_msgs/Quaternion``.
 
-All functions are vectorised over leading dimensions.
+All functions are vectorised over leading dimensions, in numpy alone (scipy's
+``Rotation`` took a second to import, on every node's start).
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 
 def skew(v: ArrayLike) -> NDArray:
@@ -40,25 +40,44 @@ def skew(v: ArrayLike) -> NDArray:
 
 def rotvec_to_dcm(rv: ArrayLike) -> NDArray:
     """Rotation vector (rad) to direction cosine matrix, Rodrigues' formula (Groves eq. 2.39)."""
-    return (
-        Rotation.from_rotvec(np.asarray(rv, dtype=float).reshape(-1, 3))
-        .as_matrix()
-        .reshape((*np.shape(rv)[:-1], 3, 3))
-    )
+    rv = np.asarray(rv, dtype=float)
+    v = rv.reshape(-1, 3)
+    theta = np.linalg.norm(v, axis=-1)
+    small = theta < 1e-4
+    t2 = theta * theta
+    safe = np.where(small, 1.0, theta)
+    # sin(t)/t and (1 - cos(t))/t^2, with their series below 1e-4 rad (errors < 1e-17).
+    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(safe)) / (safe * safe))
+    K = skew(v) if v.shape[0] != 1 else skew(v[0])[None]
+    C = np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+    return C.reshape((*rv.shape[:-1], 3, 3))
 
 
 def dcm_to_rotvec(C: ArrayLike) -> NDArray:
-    """Direction cosine matrix to rotation vector, rad (inverse of :func:`rotvec_to_dcm`)."""
+    """Direction cosine matrix to rotation vector, rad, angle in [0, pi] (inverse of ``rotvec_to_dcm``)."""
     C = np.asarray(C, dtype=float)
-    return Rotation.from_matrix(C.reshape(-1, 3, 3)).as_rotvec().reshape((*C.shape[:-2], 3))
+    q = _quats(C.reshape(-1, 3, 3))  # w >= 0
+    v, w = q[:, :3], q[:, 3]
+    s = np.linalg.norm(v, axis=-1)
+    angle = 2.0 * np.arctan2(s, w)
+    small = s < 1e-8
+    # angle / sin(angle / 2), with its series for small angles (w ~ 1).
+    scale = np.where(small, 2.0 / np.where(small, w, 1.0), angle / np.where(small, 1.0, s))
+    return (v * scale[:, None]).reshape((*C.shape[:-2], 3))
 
 
 def euler_to_dcm(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> NDArray:
-    """REP-103 roll, pitch, yaw (rad) to ``C_b_n`` (body FLU to ENU)."""
+    """REP-103 roll, pitch, yaw (rad) to ``C_b_n`` (body FLU to ENU): ``Rz(yaw) Ry(pitch) Rx(roll)``."""
     rpy = np.stack(np.broadcast_arrays(roll, pitch, yaw), axis=-1).astype(float)
-    shape = rpy.shape[:-1]
-    C = Rotation.from_euler("ZYX", rpy.reshape(-1, 3)[:, ::-1]).as_matrix()
-    return C.reshape((*shape, 3, 3))
+    cr, cp, cy = np.cos(rpy[..., 0]), np.cos(rpy[..., 1]), np.cos(rpy[..., 2])
+    sr, sp, sy = np.sin(rpy[..., 0]), np.sin(rpy[..., 1]), np.sin(rpy[..., 2])
+    rows = [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
 
 def dcm_to_euler(C_b_n: ArrayLike) -> NDArray:
@@ -97,9 +116,33 @@ def dcm_to_quat(C: ArrayLike) -> NDArray:
     C = np.asarray(C, dtype=float)
     if C.ndim == 2:  # fast path for the per-message hot loop
         return np.array(dcm_to_quat_rows(C.tolist()))
-    q = Rotation.from_matrix(C.reshape(-1, 3, 3)).as_quat()
+    return _quats(C.reshape(-1, 3, 3)).reshape((*C.shape[:-2], 4))
+
+
+def _quats(C: NDArray) -> NDArray:
+    """Shepperd's method over a stack of matrices, shape (N, 3, 3) -> (N, 4) ``[x, y, z, w]``, ``w >= 0``."""
+    c00, c11, c22 = C[:, 0, 0], C[:, 1, 1], C[:, 2, 2]
+    tr = c00 + c11 + c22
+    # The largest of 4w^2, 4x^2, 4y^2, 4z^2 (each 1 +- the diagonal terms) gives a stable division.
+    cand = np.stack([1.0 + tr, 1.0 + c00 - c11 - c22, 1.0 + c11 - c00 - c22, 1.0 + c22 - c00 - c11], axis=-1)
+    k = np.argmax(cand, axis=-1)
+    s = 2.0 * np.sqrt(np.maximum(cand[np.arange(len(k)), k], 1e-300))
+    d21, d02, d10 = C[:, 2, 1] - C[:, 1, 2], C[:, 0, 2] - C[:, 2, 0], C[:, 1, 0] - C[:, 0, 1]
+    s01, s02, s12 = C[:, 0, 1] + C[:, 1, 0], C[:, 0, 2] + C[:, 2, 0], C[:, 1, 2] + C[:, 2, 1]
+    q = np.empty((len(k), 4))
+    for i, (x, y, z, w) in enumerate(
+        (
+            (d21 / s, d02 / s, d10 / s, 0.25 * s),
+            (0.25 * s, s01 / s, s02 / s, d21 / s),
+            (s01 / s, 0.25 * s, s12 / s, d02 / s),
+            (s02 / s, s12 / s, 0.25 * s, d10 / s),
+        )
+    ):
+        sel = k == i
+        q[sel] = np.stack([x[sel], y[sel], z[sel], w[sel]], axis=-1)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
     q *= np.where(q[:, 3:] < 0.0, -1.0, 1.0)
-    return q.reshape((*C.shape[:-2], 4))
+    return q
 
 
 def quat_to_dcm(q: ArrayLike) -> NDArray:
@@ -114,7 +157,15 @@ def quat_to_dcm(q: ArrayLike) -> NDArray:
                 [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
             ]
         )
-    return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape((*q.shape[:-1], 3, 3))
+    u = q.reshape(-1, 4) / np.linalg.norm(q.reshape(-1, 4), axis=-1, keepdims=True)
+    x, y, z, w = u[:, 0], u[:, 1], u[:, 2], u[:, 3]
+    rows = [
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+        [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
+        [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+    ]
+    C = np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+    return C.reshape((*q.shape[:-1], 3, 3))
 
 
 def orthonormalise(C: ArrayLike) -> NDArray:
