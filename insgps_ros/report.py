@@ -862,13 +862,17 @@ def solutions_from_bag(
             else:
                 fixes[topic].append(fix_from_msg(msg))
     fused = odoms["/odometry/filtered"]
-    if not fused or not fixes["/gps/filtered"]:
+    if not fused:
         raise ValueError(
             f"{bag}: no /odometry/filtered output (not a replay output, or the filter never aligned)"
         )
     # The map frame is the bag's own (/datum, written by replay and the live fusion_node); older
-    # bags: recovered from the fused output.
-    frame = _datum_of(fixes["/datum"]) or _map_frame_of(fused, fixes["/gps/filtered"])
+    # bags: recovered from the fused output and /gps/filtered.
+    frame = _datum_of(fixes["/datum"])
+    if frame is None:
+        if not fixes["/gps/filtered"]:
+            raise ValueError(f"{bag}: no /datum (nor /gps/filtered) to place the map frame: record /datum")
+        frame = _map_frame_of(fused, fixes["/gps/filtered"])
 
     truth = odoms["/ground_truth/odom"]
     truth_t = np.array([o.t for o in truth]) if truth else None

@@ -106,6 +106,41 @@ def test_1e_4_is_a_float_for_replay_and_bringup(tmp_path):
     assert rcl_scalar("1e-4") == 1e-4 and rcl_scalar("~") == "~" and rcl_scalar("010") == 8
 
 
+ORDERS = ["file-p", "p-file", "node-only-file-p", "node-only-p-file", "both-in-slash"]
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_a_shadowed_p_is_predicted_as_rcl_resolves_it(tmp_path, order):
+    """startup.shadowed_overrides replays rcl's order of parameter entries: it warns exactly when rcl
+    gives the node another value than -p."""
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.node import Node
+
+    from insgps_ros.ros.startup import parse_ros_args, shadowed_overrides
+
+    doc: dict = {"/**": {"ros__parameters": {"imu_topic": "/imu/data"}}}
+    if order == "both-in-slash":
+        doc["/**"]["ros__parameters"]["ins.mode"] = "external"
+    else:
+        doc["fusion_node"] = {"ros__parameters": {"ins.mode": "external"}}
+    if order.startswith("node-only"):
+        del doc["/**"]
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    file_args, p_args = ["--params-file", str(path)], ["-p", "ins.mode:=internal"]
+    args = file_args + p_args if order.endswith("file-p") or order == "both-in-slash" else p_args + file_args
+    context = rclpy.Context()
+    rclpy.init(args=["probe", "--ros-args", *args], context=context)
+    try:
+        node = Node("fusion_node", context=context)
+        value = node._parameter_overrides["ins.mode"].value
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    warned = shadowed_overrides("fusion_node", parse_ros_args(args))
+    assert bool(warned) == (value != "internal"), (order, value, warned)
+
+
 # ----------------------------------------------------------------------------- 6. the datum
 
 

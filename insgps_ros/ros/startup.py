@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
 import tempfile
 from collections.abc import Iterator, Sequence
@@ -32,11 +33,35 @@ EXIT_USAGE = 2
 
 @contextlib.contextmanager
 def quiet_interrupt() -> Iterator[None]:
-    """Ctrl-C inside the block (the imports of a console script): exit with status 0, no traceback."""
+    """Ctrl-C inside the block (the imports of a console script): exit with status 0 once it is done.
+
+    SIGINT is only noted while the block runs, and acted on at its end: a
+    KeyboardInterrupt raised inside an extension module's initialisation comes
+    out as some other error (numpy turns it into an ImportError of many lines).
+    The imports take well under a second.
+    """
+    got: list[int] = []
+
+    def note(signum: int, frame: object) -> None:
+        got.append(signum)
+
+    try:
+        previous = signal.getsignal(signal.SIGINT)
+        if previous == signal.SIG_IGN:  # started with SIGINT ignored: leave it so
+            yield
+            return
+        signal.signal(signal.SIGINT, note)
+    except ValueError:  # not the main thread: nothing to do
+        yield
+        return
     try:
         yield
     except KeyboardInterrupt:
-        raise SystemExit(0) from None
+        got.append(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if got:
+        raise SystemExit(0)
 
 
 @dataclass
@@ -87,19 +112,22 @@ class RosArgs:
     ----------
     params_files : list of str
         ``--params-file FILE``, in order.
-    overrides : list of str
-        Names given by ``-p NAME:=VALUE`` / ``--param NAME:=VALUE`` (without a node prefix).
+    overrides : list of (str, str)
+        ``-p NAME:=VALUE`` / ``--param NAME:=VALUE`` (without a node prefix): name and value text.
+    order : list of (str, str)
+        Both, in command-line order: ``("file", path)`` or ``("p", name)``.
     namespace : str
         From ``-r __ns:=NS``, else ``/``.
     """
 
     params_files: list[str] = field(default_factory=list)
-    overrides: list[str] = field(default_factory=list)
+    overrides: list[tuple[str, str]] = field(default_factory=list)
+    order: list[tuple[str, str]] = field(default_factory=list)
     namespace: str = "/"
 
 
 def parse_ros_args(ros: Sequence[str]) -> RosArgs:
-    """The parameter files and ``-p`` names of ROS arguments (without the ``--ros-args`` delimiters)."""
+    """The parameter files and ``-p`` overrides of ROS arguments (without the ``--ros-args`` delimiters)."""
     out = RosArgs()
     it = iter(ros)
     for a in it:
@@ -107,6 +135,7 @@ def parse_ros_args(ros: Sequence[str]) -> RosArgs:
             value = next(it, None)
             if value is not None:
                 out.params_files.append(value)
+                out.order.append(("file", value))
         elif a in ("-r", "--remap"):
             value = next(it, None) or ""
             if value.startswith("__ns:="):
@@ -114,9 +143,10 @@ def parse_ros_args(ros: Sequence[str]) -> RosArgs:
         elif a in ("-p", "--param"):
             value = next(it, None)
             if value is not None and ":=" in value:
-                name = value.split(":=", 1)[0]
+                name, text = value.split(":=", 1)
                 if ":" not in name:  # NODE:NAME:=VALUE applies to one node only
-                    out.overrides.append(name)
+                    out.overrides.append((name, text))
+                    out.order.append(("p", name))
     return out
 
 
@@ -153,44 +183,65 @@ def missing_params_files(files: Sequence[str]) -> str | None:
     return None
 
 
-def _node_section(section: object, node_name: str, namespace: str) -> bool:
-    """True if a parameter-file section is the node's own (not ``/**``): rcl applies it after ``/**``."""
-    key = str(section)
-    if "*" in key:
-        wild = key.rstrip("/").split("/")[-1]
-        return wild == node_name and key not in ("/**", "**")
-    fq = f"{namespace.rstrip('/')}/{node_name}"
-    return key in (node_name, fq, fq.lstrip("/"))
+def _matches(section: str, fq_name: str) -> bool:
+    """True if a parameter-file section applies to the node ``fq_name`` (rcl's ``*`` and ``**``)."""
+    pattern = section if section.startswith("/") else "/" + section
+    if pattern == "/**":
+        return True
+    tokens = [t for t in pattern.split("/") if t]
+    names = [t for t in fq_name.split("/") if t]
+
+    def match(i: int, j: int) -> bool:
+        if i == len(tokens):
+            return j == len(names)
+        if tokens[i] == "**":
+            return any(match(i + 1, k) for k in range(j, len(names) + 1))
+        return j < len(names) and tokens[i] in ("*", names[j]) and match(i + 1, j + 1)
+
+    return match(0, 0)
 
 
 def shadowed_overrides(node_name: str, ros: RosArgs) -> list[str]:
-    """Warnings for ``-p`` names that a node-named section of a ``--params-file`` sets too.
+    """Warnings for ``-p`` values that a ``--params-file`` entry overrides for this node.
 
-    rcl stores ``-p`` as a ``/**`` entry, and rclpy (as rclcpp) applies a
-    node's own section after ``/**``: ``--params-file f.yaml -p x:=1`` keeps
-    the file's ``fusion_node: x`` whatever the order on the command line.
+    rcl collects parameter entries per node name in the order they first
+    appear (``-p`` goes into the ``/**`` entry) and rclpy applies the entries
+    that match the node in that order: with ``/**`` and ``fusion_node:``
+    sections in a file, ``fusion_node:`` comes last and beats ``-p``, whatever
+    the order on the command line. This replays that rule and names the winner.
     """
-    from insgps_ros.graph.params import ParameterError, flatten, read_yaml
+    from insgps_ros.graph.params import flatten, rcl_scalar, read_yaml
 
-    out = []
-    for f in ros.params_files:
+    fq = f"{ros.namespace.rstrip('/')}/{node_name}"
+    given = dict(ros.overrides)
+    entries: dict[str, dict[str, tuple[object, str]]] = {}  # section -> name -> (value, origin)
+    for kind, what in ros.order:
+        if kind == "p":
+            entries.setdefault("/**", {})[what] = (rcl_scalar(given[what]), "-p")
+            continue
         try:
-            doc = read_yaml(Path(f).read_text())
-        except (OSError, ParameterError, Exception):  # rcl reports unreadable files itself
+            doc = read_yaml(Path(what).read_text())
+        except Exception:  # rcl reports an unreadable file itself
             continue
         if not isinstance(doc, dict):
             continue
         for section, body in doc.items():
-            if not _node_section(section, node_name, ros.namespace) or not isinstance(body, dict):
-                continue
-            keys = flatten(body.get("ros__parameters") or {})
-            for name in ros.overrides:
-                if name in keys:
-                    out.append(
-                        f"-p {name} is overridden by section {section!r} of {f} (rcl applies a node's "
-                        f"own section after /** and -p): {name} = {keys[name]!r}; put {name} under /** "
-                        "in the file, or drop it there"
-                    )
+            if isinstance(body, dict):
+                values = flatten(body.get("ros__parameters") or {})
+                entry = entries.setdefault(str(section), {})
+                entry.update({k: (v, f"section {str(section)!r} of {what}") for k, v in values.items()})
+    final: dict[str, tuple[object, str]] = {}
+    for section, entry in entries.items():
+        if _matches(section, fq):
+            final.update(entry)
+    out = []
+    for name, text in ros.overrides:
+        value, origin = final.get(name, (None, "-p"))
+        if origin != "-p" and value != rcl_scalar(text):
+            out.append(
+                f"-p {name}:={text} is overridden by {origin}: {name} = {value!r} (rcl applies a node's "
+                f"own section after /**, where -p goes); put {name} under /** in the file, or drop it there"
+            )
     return out
 
 
