@@ -1,0 +1,100 @@
+"""Fault evaluation (issue 10): how the filter comes back from IMU gaps, GNSS faults and frozen fixes.
+
+``make faults`` runs it (not part of ``make test``; the tests run a seed or two of
+the same cases). For every case and seed it simulates a scenario, edits the bag
+(:mod:`insgps_ros.faults`), replays it with the matching parameters and reports
+the largest horizontal error during the fault, the largest from 30 s after it,
+the time after the fault from which every epoch is inside its 3-sigma ellipse
+and below 5 m, and the re-initialisations.
+
+Usage::
+
+    python bench/faults.py [--seeds 0 1 2] [--case gap_2s ...] [--work DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+from pathlib import Path
+
+import yaml
+
+from insgps_ros.faults import Edit, drop_imu, freeze_fixes, offset_fixes, recovery, rewrite
+from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
+
+#: A turn in waves (harbour_patrol's sea and receiver): under way at 4.25 m/s from 25 s,
+#: a 5 deg/s turn from 60 s to 110 s.
+TURN_WAVES = {
+    "base": "harbour_patrol",
+    "name": "turn_waves",
+    "duration": 160.0,
+    "pulses": [
+        {"start": 5.0, "end": 25.0, "surge_accel": 0.25, "ramp": 3.0},
+        {"start": 60.0, "end": 110.0, "yaw_rate": 5.0, "ramp": 3.0},
+    ],
+    "gnss": {"outages": [], "no_fix_probability": 0.0},
+}
+#: Straight at 5 m/s from the start, a gentle turn later.
+STRAIGHT_5 = {
+    "base": "harbour_patrol",
+    "name": "straight_5",
+    "duration": 140.0,
+    "start": {"speed": 5.0},
+    "pulses": [{"start": 110.0, "end": 130.0, "yaw_rate": 3.0, "ramp": 3.0}],
+    "gnss": {"outages": [], "no_fix_probability": 0.0},
+}
+
+#: name -> (scenario, extra GNSS outages, edit, fault interval)
+CASES: dict[str, tuple[dict, tuple[tuple[float, float], ...], Edit | None, tuple[float, float]]] = {
+    "none": (TURN_WAVES, (), None, (70.0, 70.0)),
+    "gap_0.5s": (TURN_WAVES, (), drop_imu(70.0, 0.5), (70.0, 70.5)),
+    "gap_2s": (TURN_WAVES, (), drop_imu(70.0, 2.0), (70.0, 72.0)),
+    "gap_5s": (TURN_WAVES, (), drop_imu(70.0, 5.0), (70.0, 75.0)),
+    "gap_0.6s_in_outage": (TURN_WAVES, ((60.0, 90.0),), drop_imu(75.0, 0.6), (60.0, 90.0)),
+    "offset_300m_40s": (TURN_WAVES, (), offset_fixes(70.0, 110.0, 300.0), (70.0, 110.0)),
+    "frozen_20s_5mps": (STRAIGHT_5, (), freeze_fixes(60.0, 80.0), (60.0, 80.0)),
+}
+
+
+def run_case(name: str, seed: int, work: Path) -> dict[str, float]:
+    """Simulate, spoil, replay and measure one case (see :data:`CASES`)."""
+    scenario, outages, edit, fault = CASES[name]
+    d = work / f"{name}_{seed}"
+    shutil.rmtree(d, ignore_errors=True)
+    d.mkdir(parents=True)
+    (d / "s.yaml").write_text(yaml.safe_dump(scenario))
+    bag = simulate_bag(d / "s.yaml", d / "sim", seed=seed, outages=outages)
+    spoiled = rewrite(bag, d / "spoiled", edit) if edit is not None else bag
+    out = d / "out"
+    replay_bag(spoiled, out, bag / SIM_PARAMS_FILE)
+    result = recovery(out, fault)
+    shutil.rmtree(d, ignore_errors=True)
+    return result
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--case", nargs="+", default=list(CASES), choices=list(CASES))
+    p.add_argument("--work", type=Path, default=None)
+    args = p.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="insgps_faults_"))
+    print(
+        f"{'case':22s} {'seed':>4s} {'max in':>8s} {'h +30s':>7s} {'NEES +30s':>9s} {'in 3sig after':>13s} "
+        f"{'max after':>9s} {'reinit':>6s} {'rms':>6s}"
+    )
+    for name in args.case:
+        for seed in args.seeds:
+            r = run_case(name, seed, work)
+            print(
+                f"{name:22s} {seed:4d} {r['max_during']:8.1f} {r['h_back']:7.2f} {r['nees_back']:9.1f} "
+                f"{100 * r['inside_3sigma_after']:12.1f}% {r['max_after']:9.2f} {r['reinitialisations']:6.0f} "
+                f"{r['rms']:6.2f}",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()

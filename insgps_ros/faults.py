@@ -1,0 +1,186 @@
+"""Crafted sensor faults on recorded bags, and how well the fused solution comes back from them.
+
+Used by the fault tests (``test/test_faults.py``) and the fault evaluation
+(``bench/faults.py``, ``make faults``). A fault is an *edit* of a bag's message
+stream (``(topic, log_ns, msg)`` in log-time order):
+
+* :func:`drop_imu`: IMU samples lost over an interval (a driver or queue dropout);
+* :func:`freeze_fixes`: the receiver repeats its last position with fresh stamps;
+* :func:`offset_fixes`: the fixes are offset (a multipath trap, a datum switch);
+* :func:`invalid_fixes`: every fix carries another status (``STATUS_UNKNOWN`` ...).
+
+:func:`recovery` measures an output bag against its ``/ground_truth/odom``:
+horizontal error, whether it lies inside the published 3-sigma ellipse, and the
+re-initialisations counted on ``/diagnostics``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from insgps_ros.bag import BagReader, BagWriter, msg_types
+from insgps_ros.graph.msgs import diagnostics_from_msg, fix_from_msg, fix_to_msg, odom_from_msg
+
+Message = tuple[str, int, Any]
+Edit = Callable[[Iterator[Message]], Iterator[Message]]
+
+#: chi-square(2) point of the 3-sigma (99.73 %) ellipse, ``-2 ln(1 - 0.9973)``.
+CHI2_2DOF_3SIGMA = -2.0 * math.log(1.0 - 0.9973)
+
+
+def rewrite(src: str | Path, dst: str | Path, edit: Edit, sensor_topics: tuple[str, ...] = ()) -> Path:
+    """Copy bag ``src`` to ``dst`` through ``edit`` (message stream in, message stream out).
+
+    Topics keep their types; ``sensor_topics`` (default: the IMU and NavSatFix
+    topics) are recorded with sensor-data QoS, the others reliable.
+    """
+    dst = Path(dst)
+    with BagReader(src) as r, BagWriter(dst) as w:
+        topics = r.topics()
+        sensors = sensor_topics or tuple(
+            n for n, t in topics.items() if t in ("sensor_msgs/msg/Imu", "sensor_msgs/msg/NavSatFix")
+        )
+        for name, msgtype in topics.items():
+            w.add_topic(name, msgtype, "sensor" if name in sensors else "reliable")
+        for topic, ns, msg in edit(r.messages()):
+            w.write(topic, msg, ns)
+    return dst
+
+
+def drop_imu(start: float, duration: float, topic: str = "/imu/data") -> Edit:
+    """Lose the IMU samples logged in ``[start, start + duration)`` (s of log time)."""
+
+    def edit(stream: Iterator[Message]) -> Iterator[Message]:
+        for m in stream:
+            if m[0] == topic and start <= m[1] * 1e-9 < start + duration:
+                continue
+            yield m
+
+    return edit
+
+
+def freeze_fixes(start: float, end: float, topic: str = "/gps/fix") -> Edit:
+    """From ``start`` to ``end`` (s) every fix repeats the last one before ``start``, with its own stamp."""
+
+    def edit(stream: Iterator[Message]) -> Iterator[Message]:
+        types = msg_types()
+        frozen = None
+        for t_, ns, msg in stream:
+            if t_ == topic:
+                f = fix_from_msg(msg)
+                if ns * 1e-9 < start:
+                    frozen = f
+                elif ns * 1e-9 < end and frozen is not None:
+                    g = fix_from_msg(msg)
+                    g.lat_rad, g.lon_rad, g.alt_m = frozen.lat_rad, frozen.lon_rad, frozen.alt_m
+                    g.cov_enu = frozen.cov_enu
+                    msg = fix_to_msg(types, g)
+            yield t_, ns, msg
+
+    return edit
+
+
+def offset_fixes(start: float, end: float, east_m: float, topic: str = "/gps/fix") -> Edit:
+    """Shift the fixes logged in ``[start, end)`` (s) by ``east_m`` metres to the East."""
+
+    def edit(stream: Iterator[Message]) -> Iterator[Message]:
+        types = msg_types()
+        for t_, ns, msg in stream:
+            if t_ == topic and start <= ns * 1e-9 < end:
+                f = fix_from_msg(msg)
+                if math.isfinite(f.lat_rad):
+                    f.lon_rad += east_m / (6378137.0 * math.cos(f.lat_rad))
+                    msg = fix_to_msg(types, f)
+            yield t_, ns, msg
+
+    return edit
+
+
+def invalid_fixes(status: int, topic: str = "/gps/fix") -> Edit:
+    """Every fix with status ``status`` (e.g. ``STATUS_UNKNOWN``, Jazzy's default)."""
+
+    def edit(stream: Iterator[Message]) -> Iterator[Message]:
+        types = msg_types()
+        for t_, ns, msg in stream:
+            if t_ == topic:
+                f = fix_from_msg(msg)
+                f.status = status
+                msg = fix_to_msg(types, f)
+            yield t_, ns, msg
+
+    return edit
+
+
+def read_topic(bag: str | Path, topic: str) -> list:
+    """Every message of ``topic``."""
+    with BagReader(bag) as r:
+        if topic not in r.topics():
+            return []
+        return [m for _, _, m in r.messages([topic])]
+
+
+def last_diagnostics(bag: str | Path) -> dict[str, str]:
+    """The values of the last ``/diagnostics`` status of an output bag."""
+    msgs = read_topic(bag, "/diagnostics")
+    if not msgs:
+        return {}
+    _, statuses = diagnostics_from_msg(msgs[-1])
+    return statuses[0].values
+
+
+def fused_errors(out: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stamps (s), horizontal ENU errors (N, 2) (m) and horizontal covariances (N, 2, 2) (m^2)
+    of ``/odometry/filtered`` against ``/ground_truth/odom`` (same stamps)."""
+    truth = {round(o.t, 6): o.position for o in map(odom_from_msg, read_topic(out, "/ground_truth/odom"))}
+    t, e, P = [], [], []
+    for m in read_topic(out, "/odometry/filtered"):
+        o = odom_from_msg(m)
+        ref = truth.get(round(o.t, 6))
+        if ref is None:
+            continue
+        t.append(o.t)
+        e.append((o.position - ref)[:2])
+        P.append(np.asarray(m.pose.covariance, float).reshape(6, 6)[:2, :2])
+    return np.array(t), np.array(e).reshape(-1, 2), np.array(P).reshape(-1, 2, 2)
+
+
+def recovery(out: str | Path, fault: tuple[float, float], settle: float = 30.0, window: float = 5.0) -> dict[str, float]:
+    """How the fused solution of ``out`` came back from a fault over ``fault = (start, end)`` (s).
+
+    Returns
+    -------
+    dict
+        ``max_during``: largest horizontal error during the fault, m;
+        ``h_back``: largest horizontal error over ``[end + settle, end + settle + window]``, m;
+        ``nees_back``: largest horizontal NEES there (inside the 3-sigma ellipse:
+        below :data:`CHI2_2DOF_3SIGMA`, 11.8);
+        ``inside_3sigma_after``: fraction of the epochs from ``end + settle`` on inside
+        the published 3-sigma ellipse; ``max_after``: largest error from ``end + settle`` on, m;
+        ``reinitialisations`` (``/diagnostics``); ``rms``: whole run, m.
+    """
+    t, e, P = fused_errors(out)
+    h = np.hypot(e[:, 0], e[:, 1])
+    nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(P), e)
+    a, b = fault
+    during = (t >= a) & (t <= b)
+    back = (t >= b + settle) & (t <= b + settle + window)
+    after = t >= b + settle
+    d = last_diagnostics(out)
+
+    def peak(x: np.ndarray, sel: np.ndarray) -> float:
+        return float(x[sel].max()) if sel.any() else math.nan
+
+    return {
+        "max_during": peak(h, during),
+        "h_back": peak(h, back),
+        "nees_back": peak(nees, back),
+        "inside_3sigma_after": float(np.mean(nees[after] <= CHI2_2DOF_3SIGMA)) if after.any() else math.nan,
+        "max_after": peak(h, after),
+        "reinitialisations": float(d.get("position_reinitialisations", "nan")),
+        "rms": float(np.sqrt(np.mean(h**2))) if len(h) else math.nan,
+    }
