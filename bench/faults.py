@@ -3,9 +3,10 @@
 ``make faults`` runs it (not part of ``make test``; the tests run a seed or two of
 the same cases). For every case and seed it simulates a scenario, edits the bag
 (:mod:`insgps_ros.faults`), replays it with the matching parameters and reports
-the largest horizontal error during the fault, the largest from 30 s after it,
-the time after the fault from which every epoch is inside its 3-sigma ellipse
-and below 5 m, and the re-initialisations.
+the largest horizontal error during the fault; over the 10 s from 30 s after its
+end the RMS error, the largest NEES (inside the 3-sigma ellipse: < 11.8) and the
+largest distance from the same run without the fault; the share of epochs
+inside the 3-sigma ellipse from then on; and the re-initialisations.
 
 Usage::
 
@@ -66,10 +67,12 @@ def run_case(name: str, seed: int, work: Path) -> dict[str, float]:
     d.mkdir(parents=True)
     (d / "s.yaml").write_text(yaml.safe_dump(scenario))
     bag = simulate_bag(d / "s.yaml", d / "sim", seed=seed, outages=outages)
+    reference = d / "reference"
+    replay_bag(bag, reference, bag / SIM_PARAMS_FILE)
     spoiled = rewrite(bag, d / "spoiled", edit) if edit is not None else bag
     out = d / "out"
     replay_bag(spoiled, out, bag / SIM_PARAMS_FILE)
-    result = recovery(out, fault)
+    result = recovery(out, fault, reference)
     shutil.rmtree(d, ignore_errors=True)
     return result
 
@@ -82,14 +85,15 @@ def main() -> None:
     args = p.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="insgps_faults_"))
     print(
-        f"{'case':22s} {'seed':>4s} {'max in':>8s} {'h +30s':>7s} {'NEES +30s':>9s} {'in 3sig after':>13s} "
-        f"{'max after':>9s} {'reinit':>6s} {'rms':>6s}"
+        f"{'case':22s} {'seed':>4s} {'max in':>8s} {'h +30s':>7s} {'NEES +30s':>9s} {'d +30s':>7s} "
+        f"{'in 3sig after':>13s} {'max after':>9s} {'reinit':>6s} {'rms':>6s}"
     )
     for name in args.case:
         for seed in args.seeds:
             r = run_case(name, seed, work)
             print(
                 f"{name:22s} {seed:4d} {r['max_during']:8.1f} {r['h_back']:7.2f} {r['nees_back']:9.1f} "
+                f"{r['d_back']:7.2f} "
                 f"{100 * r['inside_3sigma_after']:12.1f}% {r['max_after']:9.2f} {r['reinitialisations']:6.0f} "
                 f"{r['rms']:6.2f}",
                 flush=True,

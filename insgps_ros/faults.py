@@ -149,19 +149,38 @@ def fused_errors(out: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.array(t), np.array(e).reshape(-1, 2), np.array(P).reshape(-1, 2, 2)
 
 
-def recovery(out: str | Path, fault: tuple[float, float], settle: float = 30.0, window: float = 5.0) -> dict[str, float]:
+def recovery(
+    out: str | Path,
+    fault: tuple[float, float],
+    reference: str | Path | None = None,
+    settle: float = 30.0,
+    window: float = 10.0,
+) -> dict[str, float]:
     """How the fused solution of ``out`` came back from a fault over ``fault = (start, end)`` (s).
+
+    Parameters
+    ----------
+    out : path
+        Output bag of the replay with the fault.
+    fault : (float, float)
+        Start and end of the fault, s.
+    reference : path, optional
+        Output bag of the same run without the fault.
+    settle, window : float
+        The solution is judged over ``[end + settle, end + settle + window]``, s.
 
     Returns
     -------
     dict
         ``max_during``: largest horizontal error during the fault, m;
-        ``h_back``: largest horizontal error over ``[end + settle, end + settle + window]``, m;
-        ``nees_back``: largest horizontal NEES there (inside the 3-sigma ellipse:
-        below :data:`CHI2_2DOF_3SIGMA`, 11.8);
-        ``inside_3sigma_after``: fraction of the epochs from ``end + settle`` on inside
-        the published 3-sigma ellipse; ``max_after``: largest error from ``end + settle`` on, m;
-        ``reinitialisations`` (``/diagnostics``); ``rms``: whole run, m.
+        ``h_back``: RMS horizontal error over the judging window, m;
+        ``nees_back``: largest horizontal NEES there (inside the published 3-sigma
+        ellipse: below :data:`CHI2_2DOF_3SIGMA`, 11.8);
+        ``d_back``: largest horizontal distance from the fault-free run there, m
+        (NaN without ``reference``); ``inside_3sigma_after``: fraction of the epochs
+        from ``end + settle`` on inside the 3-sigma ellipse; ``max_after``: largest
+        error from ``end + settle`` on, m; ``reinitialisations`` (``/diagnostics``);
+        ``rms``: whole run, m.
     """
     t, e, P = fused_errors(out)
     h = np.hypot(e[:, 0], e[:, 1])
@@ -171,14 +190,21 @@ def recovery(out: str | Path, fault: tuple[float, float], settle: float = 30.0, 
     back = (t >= b + settle) & (t <= b + settle + window)
     after = t >= b + settle
     d = last_diagnostics(out)
+    d_back = math.nan
+    if reference is not None:
+        tr, er, _ = fused_errors(reference)
+        ref = {round(x, 6): y for x, y in zip(tr, er, strict=True)}
+        dist = [math.hypot(*(e[i] - ref[round(t[i], 6)])) for i in np.nonzero(back)[0] if round(t[i], 6) in ref]
+        d_back = max(dist) if dist else math.nan
 
     def peak(x: np.ndarray, sel: np.ndarray) -> float:
         return float(x[sel].max()) if sel.any() else math.nan
 
     return {
         "max_during": peak(h, during),
-        "h_back": peak(h, back),
+        "h_back": float(np.sqrt(np.mean(h[back] ** 2))) if back.any() else math.nan,
         "nees_back": peak(nees, back),
+        "d_back": d_back,
         "inside_3sigma_after": float(np.mean(nees[after] <= CHI2_2DOF_3SIGMA)) if after.any() else math.nan,
         "max_after": peak(h, after),
         "reinitialisations": float(d.get("position_reinitialisations", "nan")),

@@ -89,6 +89,7 @@ class _Correction:
     d_b_a: NDArray  # bias-estimate changes it made, m/s^2 and rad/s
     d_b_g: NDArray
     shadow: NavState  # the state the INS will have once it applies the correction
+    sent: float = -math.inf  # stamp of the newest state when it was sent, s
 
 
 @dataclass(frozen=True)
@@ -440,6 +441,9 @@ class FusionComponent:
         f = np.asarray(sample.f_ib_b, float) - self.b_a
         tau = nav.t - prev.t
         self.ekf.predict(prev, f, tau)
+        interval = self.gate.interval
+        if tau > 1.5 * interval:
+            self._bridge_gap(tau - interval, interval)
         self.nav = nav
         self._navs.append(nav)
         while self._navs[0].t < nav.t - float(self.values["ins.buffer_length"]):
@@ -452,6 +456,20 @@ class FusionComponent:
             out.extend(self._fuse(self._fixes.popleft()))
         return out
 
+    def _bridge_gap(self, gap: float, interval: float) -> None:
+        """IMU samples were missing for ``gap`` s: the covariance covers what the motion may have done.
+
+        The INS bridged the gap with the sample after it; the error of that bridge
+        is sized from the motion seen before the gap (:meth:`ErrorStateEKF.add_imu_gap`),
+        so the fixes after it pull the solution back instead of being rejected.
+        """
+        assert self.ekf is not None and self.config is not None
+        n = self.config.noise
+        white = np.diag(
+            [n.accelerometer_noise_density**2 / interval] * 3 + [n.gyroscope_noise_density**2 / interval] * 3
+        )
+        self.ekf.add_imu_gap(gap, white)
+
     def _fix_covariance(self, fix: GnssFix) -> NDArray:
         """The fix covariance to use (ENU, m^2): reported, or the parameters' when UNKNOWN."""
         if fix.cov_type == COVARIANCE_TYPE_UNKNOWN or not np.all(np.isfinite(fix.cov_enu)):
@@ -463,7 +481,7 @@ class FusionComponent:
     def _fuse(self, fix: GnssFix) -> FusionOutput:
         assert self.ekf is not None and self.nav is not None and self.config is not None
         out = FusionOutput()
-        if self._pending is not None and not self.internal:
+        if self._pending is not None and not self.internal and self.nav.t > self._pending.sent + STAMP_TOLERANCE:
             self._recover_lost(self._pending)
             self._pending = None
             out.log.append(
@@ -471,6 +489,8 @@ class FusionComponent:
             )
         # A late fix is used at its own stamp: the newest state at or before it.
         at_fix = next((n for n in reversed(self._navs) if n.t <= fix.t + STAMP_TOLERANCE), None)
+        if at_fix is not None and fix.t - at_fix.t > 1.5 * self.gate.interval:
+            at_fix = None  # stamped inside an IMU gap: no INS state to compare it with
         if at_fix is None:
             self.counters.fixes_too_old += 1
             return out
@@ -511,7 +531,11 @@ class FusionComponent:
             self._navs.append(nav)
         self.nav = nav
         if not self.internal:
-            self._pending = _Correction(corrected.t, self.b_a - b_a, self.b_g - b_g, nav)
+            # A correction sent at this same instant (fixes fused one after the other) and not
+            # yet seen applied is superseded: this one is absolute, the bias changes add up.
+            prev = self._pending if self._pending is not None and self._pending.sent >= nav.t else None
+            d_a, d_g = (prev.d_b_a, prev.d_b_g) if prev is not None else (0.0, 0.0)
+            self._pending = _Correction(corrected.t, self.b_a - b_a + d_a, self.b_g - b_g + d_g, nav, nav.t)
         return self._send_correction(corrected)
 
     def _samples_after(self, t0: float, t1: float) -> list[ImuSample]:
@@ -569,7 +593,7 @@ class FusionComponent:
         self._navs.clear()
         self._navs.append(self.nav)
         if not self.internal:
-            self._pending = _Correction(self.nav.t, np.zeros(3), np.zeros(3), self.nav)
+            self._pending = _Correction(self.nav.t, np.zeros(3), np.zeros(3), self.nav, self.nav.t)
         out.log.append(
             (
                 DIAG_WARN,

@@ -20,6 +20,7 @@ covariance is propagated between updates.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -29,7 +30,7 @@ from scipy.stats import chi2
 
 from insgps_ros.nav.earth import OMEGA_IE_E, C_n_e, ecef_to_geodetic, gravity_gradient_ecef
 from insgps_ros.nav.imu_model import ImuNoise
-from insgps_ros.nav.rotation import rotvec_to_dcm, skew
+from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm, skew
 from insgps_ros.nav.strapdown import NavState
 
 DR, DV, PSI, BA, BG, EPS = (slice(3 * i, 3 * i + 3) for i in range(6))
@@ -211,6 +212,155 @@ def velocity_measurement(
     return z, H
 
 
+def gap_input_matrix(F: NDArray, gap: float) -> NDArray:
+    """``Gamma``: how a constant error of the IMU input over a gap reaches the INS errors.
+
+    Over an IMU gap of ``gap`` seconds the INS integrates one sample (the one
+    after the gap) in place of the missing ones. The error of that bridge,
+    ``u = [df_e, dw_e]`` (specific force m/s^2 and angular rate rad/s, ECEF),
+    enters like the bias states do (Groves eq. 14.48: ``dv_dot = ... + df``,
+    ``psi_dot = ... + dw``), ``dx_dot = F dx + G u`` with ``G`` the 15x6 matrix
+    of identity blocks at ``dv`` and ``psi``. Held constant over the gap it gives
+    ``dx(gap) = Gamma u`` with the discrete input matrix (Groves eq. 3.36 with
+    the series of ``Phi``, eq. 14.72)::
+
+        Gamma = integral_0^gap Phi(s) ds G = (gap I + F gap^2 / 2 + F^2 gap^3 / 6) G
+
+    so ``dpsi = dw gap``, ``dv = df gap - [f x] dw gap^2 / 2`` and
+    ``dr = df gap^2 / 2 - [f x] dw gap^3 / 6`` to the orders that matter.
+
+    Parameters
+    ----------
+    F : ndarray, shape (15, 15)
+        System matrix at the gap (:func:`system_matrix_e`).
+    gap : float
+        Length of the gap, s.
+
+    Returns
+    -------
+    Gamma : ndarray, shape (15, 6)
+    """
+    G = np.zeros((N_INS_STATES, 6))
+    G[DV, 0:3] = _I3
+    G[PSI, 3:6] = _I3
+    Ft = F * gap
+    return gap * (G + (Ft @ G) / 2.0 + (Ft @ (Ft @ G)) / 6.0)
+
+
+class MotionHistory:
+    """Recent specific force and angular rate (ECEF), to size the error of bridging an IMU gap.
+
+    Fed at the covariance-propagation rate with interval means. Over a gap of
+    ``gap`` seconds the INS integrates the one sample after the gap in place of
+    the missing ones, so its input is wrong by ``e(s) = x_end - x(s)`` (``x``:
+    the specific force ``f`` or the rate ``w``, ``s`` from the start of the gap).
+    The INS errors at the end of the gap are integrals of that error (Groves
+    eq. 14.48 over the gap, ``F`` constant)::
+
+        A_x = int_0^gap e_x ds,  B_x = int_0^gap int_0^s e_x,  C_w = int_0^gap int_0^s int_0^u e_w
+        dpsi = A_w,   dv = A_f + F_vpsi B_w,   dr = B_f + F_vpsi C_w      (F_vpsi = -[f_e x])
+
+    :meth:`bridge_covariance` takes the covariance of ``[A_f, B_f, A_w, B_w, C_w]``
+    empirically from the motion seen before the gap (every window of the history
+    that long, its last value standing for the bridging sample) and maps it to
+    the 15 INS states. Waves (an oscillating rate) give a large attitude error
+    with a velocity error of its own, a steady turn almost none; a constant input
+    error would tie velocity to attitude (``dv = F_vpsi dpsi gap / 2``), which an
+    oscillating error does not do.
+
+    Parameters
+    ----------
+    span : float
+        History kept, s.
+    """
+
+    def __init__(self, span: float = 30.0) -> None:
+        self.span = span
+        self._t: deque[float] = deque()  # end of each interval, s (from 0 at the first)
+        self._tau: deque[float] = deque()
+        self._x: deque[NDArray] = deque()  # [f_e, w_e], interval means
+        self._clock = 0.0
+
+    def add(self, tau: float, f_e: NDArray, w_e: NDArray) -> None:
+        """One interval of ``tau`` s with mean specific force ``f_e`` (m/s^2) and rate ``w_e`` (rad/s)."""
+        self._clock += tau
+        self._t.append(self._clock)
+        self._tau.append(tau)
+        self._x.append(np.concatenate([f_e, w_e]))
+        while self._t and self._t[0] < self._clock - self.span:
+            self._t.popleft()
+            self._tau.popleft()
+            self._x.popleft()
+
+    def clear(self) -> None:
+        """Forget the motion (the filter restarted)."""
+        self._t.clear()
+        self._tau.clear()
+        self._x.clear()
+
+    def bridge_covariance(self, gap: float, F: NDArray) -> NDArray | None:
+        """Covariance (15x15) the bridge of a ``gap`` s gap adds to the INS errors, or None.
+
+        Windows as long as the gap are taken from the history (at most as long
+        as the history; a longer gap scales the integrals by powers of the
+        ratio). None with less than a second of history.
+
+        Parameters
+        ----------
+        gap : float
+            Length of the gap, s.
+        F : ndarray, shape (15, 15)
+            System matrix at the gap (its ``dv/psi`` block is used).
+        """
+        n = len(self._t)
+        if n < 3 or self._t[-1] - self._t[0] < 1.0:
+            return None
+        tau = np.array(self._tau)
+        x = np.array(self._x)
+        span = float(tau.sum())
+        lag = min(gap, 0.5 * span)
+        m = max(1, int(round(lag / float(np.median(tau)))))
+        if m >= n:
+            return None
+        samples = []
+        for j in range(m, n):  # window j-m+1 .. j, bridged with x[j]
+            tw = tau[j - m + 1 : j + 1, None]
+            e = x[j] - x[j - m + 1 : j + 1]
+            A = np.cumsum(tw * e, axis=0)  # angle / velocity error along the window
+            B = np.cumsum(tw * (A - 0.5 * tw * e), axis=0)  # trapezoid of A
+            C = np.sum(tw * (B - 0.5 * tw * (A - 0.5 * tw * e)), axis=0)
+            samples.append(np.concatenate([A[-1, :3], B[-1, :3], A[-1, 3:], B[-1, 3:], C[3:]]))
+        S = np.array(samples)
+        # Scale a window shorter than the gap: the k-th integral grows with (gap / lag)^k.
+        r = gap / (m * float(np.median(tau)))
+        S = S * np.repeat([r, r * r, r, r * r, r**3], 3)
+        cov = (S.T @ S) / len(S)
+        F_vpsi = F[DV, PSI]
+        M = np.zeros((N_INS_STATES, 15))
+        M[DR, 3:6] = _I3
+        M[DR, 12:15] = F_vpsi
+        M[DV, 0:3] = _I3
+        M[DV, 9:12] = F_vpsi
+        M[PSI, 6:9] = _I3
+        return M @ cov @ M.T
+
+
+def gap_covariance(F: NDArray, Sigma_u: NDArray, gap: float) -> NDArray:
+    """Covariance an IMU gap adds to the 15 INS error states: ``Gamma Sigma_u Gamma^T``.
+
+    Parameters
+    ----------
+    F : ndarray, shape (15, 15)
+        System matrix at the gap.
+    Sigma_u : ndarray, shape (6, 6)
+        Covariance of a constant bridge error ``[df_e, dw_e]`` (the white noise of the bridging sample).
+    gap : float
+        Length of the gap, s.
+    """
+    Gamma = gap_input_matrix(F, gap)
+    return Gamma @ Sigma_u @ Gamma.T
+
+
 def correct_nav(nav: NavState, dx: NDArray) -> NavState:
     """Remove the INS errors ``dx[:9] = [dr, dv, psi]`` from a solution (Groves eq. 14.7-14.8).
 
@@ -271,6 +421,14 @@ class ErrorStateEKF:
         self._acc_C = np.zeros((3, 3))
         self._acc_f_e = np.zeros(3)
         self._acc_r_e = np.zeros(3)
+        self._acc_C0: NDArray | None = None  # attitude at the start of the accumulated interval
+        self._prev_C0: NDArray | None = None
+        self._prev_tau = 0.0
+        self._prev_f_e = np.zeros(3)
+        #: System matrix of the last propagation (``F`` at the IMU gaps).
+        self.F = np.zeros((N_INS_STATES, N_INS_STATES))
+        #: Recent motion, for the covariance of IMU gaps (:meth:`add_imu_gap`).
+        self.motion = MotionHistory()
 
     def predict(self, nav: NavState, f_ib_b: NDArray, tau: float) -> None:
         """Time update over ``tau`` seconds (paper eq. 11-13; Groves eq. 3.14-3.15).
@@ -291,6 +449,8 @@ class ErrorStateEKF:
             Interval, s.
         """
         C = nav.C_b_e
+        if self._acc_C0 is None:
+            self._acc_C0 = C
         self._acc_tau += tau
         self._acc_C += tau * C
         self._acc_f_e += tau * (C @ f_ib_b)
@@ -303,10 +463,19 @@ class ErrorStateEKF:
         tau = self._acc_tau
         if tau <= 0.0:
             return
-        F = system_matrix_e(self._acc_C / tau, self._acc_f_e / tau, self._acc_r_e)
+        f_e = self._acc_f_e / tau
+        F = system_matrix_e(self._acc_C / tau, f_e, self._acc_r_e)
+        self.F = F
+        # The previous interval's mean rate, from the attitudes at the starts of the two intervals.
+        C0 = self._acc_C0
+        if self._prev_C0 is not None and C0 is not None and self._prev_tau > 0.0:
+            w_e = dcm_to_rotvec(C0 @ self._prev_C0.T) / self._prev_tau
+            self.motion.add(self._prev_tau, self._prev_f_e, w_e)
+        self._prev_C0, self._prev_tau, self._prev_f_e = C0, tau, f_e
         self._acc_tau = 0.0
         self._acc_C = np.zeros((3, 3))
         self._acc_f_e = np.zeros(3)
+        self._acc_C0 = None
         n = self.n
         Phi = np.eye(n)
         Phi[:N_INS_STATES, :N_INS_STATES] = transition_matrix(F, tau)
@@ -320,6 +489,23 @@ class ErrorStateEKF:
         self.P = Phi @ self.P @ Phi.T + Q
         self.P = 0.5 * (self.P + self.P.T)
         self.Phi_since = Phi @ self.Phi_since
+
+    def add_imu_gap(self, gap: float, noise: NDArray | None = None) -> None:
+        """Grow the covariance for an IMU gap of ``gap`` s just propagated over.
+
+        The bridge error comes from the motion seen before the gap
+        (:meth:`MotionHistory.bridge_covariance`); ``noise`` (6x6, the white
+        noise of the one bridging sample, specific force and rate) adds
+        :func:`gap_covariance`. Call after the :meth:`predict` that spans the gap.
+        """
+        self.flush()
+        Q = self.motion.bridge_covariance(gap, self.F)
+        if Q is not None:
+            self.P[:N_INS_STATES, :N_INS_STATES] += Q
+        if noise is not None:
+            self.P[:N_INS_STATES, :N_INS_STATES] += gap_covariance(self.F, noise, gap)
+        # The gap's bridged interval is no sample of the motion.
+        self._prev_C0 = None
 
     def update(
         self, z: NDArray, H: NDArray, R: NDArray, gate_probability: float | None = None

@@ -136,7 +136,9 @@ def fuse_position(
         Updated in place (the feedback is left to the caller).
     nav : NavState
         INS solution at or just after the fix time; it is moved back to ``t``
-        with its velocity (the stamp difference is below one IMU interval).
+        with its velocity (``z = r_hat - v_hat dt + C_hat l - r_gnss``, so ``H``
+        has ``-dt I`` at ``dv``; ``dt`` is below one IMU interval, or the length
+        of an IMU gap the fix fell into).
     config : FilterConfig
     t : float
         Fix time, s.
@@ -145,8 +147,11 @@ def fuse_position(
     cov_enu : ndarray, shape (3, 3)
         Reported covariance in ENU, m^2 (total error).
     """
-    nav_t = NavState(t, nav.r_e - nav.v_e * (nav.t - t), nav.v_e, nav.C_b_e)
+    dt = nav.t - t
+    nav_t = NavState(t, nav.r_e - nav.v_e * dt, nav.v_e, nav.C_b_e)
     z, H = position_measurement(nav_t, config.lever_arm, geodetic_to_ecef(lat, lon, alt))
+    # Moved back by dt with the estimated velocity: its error enters as -dt dv.
+    H[:, DV] = -dt * np.eye(3)
     R = white_gnss_covariance_e(cov_enu, lat, lon, config)
     return ekf.update(z, H, R, config.gate_probability)
 
