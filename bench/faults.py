@@ -93,9 +93,8 @@ def main() -> None:
             r = run_case(name, seed, work)
             print(
                 f"{name:22s} {seed:4d} {r['max_during']:8.1f} {r['h_back']:7.2f} {r['nees_back']:9.1f} "
-                f"{r['d_back']:7.2f} "
-                f"{100 * r['inside_3sigma_after']:12.1f}% {r['max_after']:9.2f} {r['reinitialisations']:6.0f} "
-                f"{r['rms']:6.2f}",
+                f"{r['d_back']:7.2f} {100 * r['inside_3sigma_after']:12.1f}% {r['max_after']:9.2f} "
+                f"{r['reinitialisations']:6.0f} {r['rms']:6.2f}",
                 flush=True,
             )
 

@@ -194,7 +194,9 @@ def recovery(
     if reference is not None:
         tr, er, _ = fused_errors(reference)
         ref = {round(x, 6): y for x, y in zip(tr, er, strict=True)}
-        dist = [math.hypot(*(e[i] - ref[round(t[i], 6)])) for i in np.nonzero(back)[0] if round(t[i], 6) in ref]
+        dist = [
+            math.hypot(*(e[i] - ref[round(t[i], 6)])) for i in np.nonzero(back)[0] if round(t[i], 6) in ref
+        ]
         d_back = max(dist) if dist else math.nan
 
     def peak(x: np.ndarray, sel: np.ndarray) -> float:

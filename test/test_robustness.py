@@ -236,13 +236,18 @@ def test_outlier_fix_is_gated(planar, planar_reference, tmp_path):
 
 
 def test_persistent_rejection_reinitialises_position(planar, tmp_path):
-    """The fixes jump 300 m for good (a receiver switching datum): follow them within seconds."""
+    """The fixes jump 300 m for good (a receiver switching datum). A jump right after an
+    accepted fix is the receiver's: it is believed after ``gnss.jump_reinit_after`` (here
+    30 s), then followed after one re-initialisation."""
     spoiled = rewrite(planar, tmp_path / "b", lambda s: _shift_fixes(s, 300.0, lambda t: t >= 60.0))
     out = tmp_path / "out"
-    replay_bag(spoiled, out, planar / SIM_PARAMS_FILE)
-    assert int(last_diagnostics(out)["position_reinitialisations"]) >= 1
+    params = params_without(planar / SIM_PARAMS_FILE, tmp_path / "p.yaml", gnss__jump_reinit_after=30.0)
+    replay_bag(spoiled, out, params)
+    d = last_diagnostics(out)
+    assert int(d["position_reinitialisations"]) == 1 and int(d["fixes_jumped"]) == 1
     t, h = fused_error(out)
-    shifted = np.abs(h[t > 90.0] - 300.0)  # now it follows the (shifted) fixes
+    assert np.all(h[(t > 62.0) & (t < 89.0)] < 20.0)  # the INS holds meanwhile
+    shifted = np.abs(h[t > 100.0] - 300.0)  # then it follows the (shifted) fixes
     assert np.median(shifted) < 5.0
 
 

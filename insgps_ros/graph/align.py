@@ -1,28 +1,36 @@
-"""Initial alignment without truth: levelling, gyro tracking, and a heading source.
+"""Initial alignment without truth: levelling that checks its premise, and a heading at any speed.
 
-Roll and pitch come from levelling (:func:`insgps_ros.nav.alignment.level`)
-at start-up, when the vessel is taken to be at rest (moored: the
-gyro-compensated average takes the waves out), and again after every whole
-``init.course_window`` the GNSS shows it still at rest. The heading comes, in
-order of preference, from the ``initial_heading`` parameter, the IMU driver's
-orientation, or the GNSS course over ground once the vessel runs straight
-faster than ``init.min_speed``.
+**Heading**, in order of preference: the ``initial_heading`` parameter (the
+heading at the first IMU sample, carried to the alignment epoch with the gyros),
+the IMU driver's orientation (``init.use_imu_orientation``; an identity or zero
+quaternion without covariance is no orientation), or the GNSS track
+(:mod:`insgps_ros.nav.track`): the gyro-tracked heading and the fixes of the
+last ``init.course_window`` seconds give the heading while the vessel moves, at
+any speed and through turns, as soon as its 1-sigma (with the crab angle
+``init.course_sigma``) is below ``init.max_heading_sigma``. A vessel that does
+not move has no heading from the track: the aligner waits and says so. The
+straight-run course over ground above ``init.min_speed`` remains as a fallback.
 
-For the GNSS course the vessel must already be moving, so the attitude levelled
-at rest is carried forward with the gyros in an inertially fixed level frame
-``L`` (``C_b_L``): at the alignment time ``t_a`` the frame's unknown yaw ``psi0``
-is the one that makes the body's heading equal the course, and the Earth's
-rotation since the levelling is applied exactly::
+**Roll and pitch** come from levelling the gyro-compensated specific force
+(:func:`insgps_ros.nav.alignment.level_window`), which takes the mean specific
+force for gravity. Its premise (no acceleration over the window) is checked
+at every fix on the window ending there (from 1 s up to ``init.levelling_time``):
+a window that passes is kept and carried forward with the gyros (its tilt
+1-sigma grows with the gyro bias); at the alignment epoch the vessel may be
+levelled in motion too, with the kinematic acceleration of the GNSS track
+removed (its uncertainty in the tilt sigma). The one with the smaller sigma
+is used; with neither (the vessel accelerated from the first sample and no
+track yet) the aligner waits. A wrong level is never published with a tiny
+sigma.
 
-    C_b_e(t_a) = R_earth(t_a - t_lev) C_n_e(t_lev) Rz(psi0) C_b_L(t_a)
-
-Velocity at ``t_a`` comes from a quadratic least-squares fit of the fixes.
+**Velocity** from the GNSS track fit; zero (``init.velocity_sigma``) when the
+window is still and the track agrees with rest.
 
 Everything happens at a fix's stamp: the aligner takes the IMU samples in
 stamp order with the fixes (up to the first sample at or after each fix), so
 the solution is the same whether a fix arrives before or after the IMU
 samples that follow it (live, DDS gives no order between topics) and the same
-as offline. ``t_a`` is the time of that sample.
+as offline. The alignment epoch ``t_a`` is the time of that sample.
 """
 
 from __future__ import annotations
@@ -37,10 +45,14 @@ from numpy.typing import NDArray
 
 from insgps_ros.graph.msgs import GnssFix, ImuSample
 from insgps_ros.graph.params import Value, imu_noise
-from insgps_ros.nav.alignment import level
-from insgps_ros.nav.earth import C_e_n, C_n_e, geodetic_to_ecef
+from insgps_ros.nav.alignment import LevelWindow, level_window
+from insgps_ros.nav.earth import OMEGA_IE, C_e_n, C_n_e, geodetic_to_ecef
 from insgps_ros.nav.rotation import euler_to_dcm, quat_to_dcm
-from insgps_ros.nav.strapdown import NavState, body_rotation, earth_rotation
+from insgps_ros.nav.strapdown import NavState, earth_rotation
+from insgps_ros.nav.track import TrackFit, TrackPoint, YawTracker, fit_track
+
+#: Shortest window the levelling premise is checked on, s.
+MIN_LEVEL_WINDOW = 1.0
 
 
 @dataclass(frozen=True)
@@ -50,7 +62,7 @@ class Alignment:
     Attributes
     ----------
     nav : NavState
-        IMU-origin solution at the last IMU sample.
+        IMU-origin solution at the alignment epoch.
     C_level_e : ndarray, shape (3, 3)
         Attitude at the levelling time: the tilt error is tied to the
         accelerometer bias through it (see ``FilterConfig.initial_covariance``).
@@ -62,6 +74,8 @@ class Alignment:
         Where the heading came from.
     fix : GnssFix
         The fix the position came from.
+    level : str
+        How roll and pitch were found.
     """
 
     nav: NavState
@@ -72,6 +86,18 @@ class Alignment:
     position_sigma: float
     source: str
     fix: GnssFix
+    level: str = ""
+
+
+@dataclass
+class _Still:
+    """The last window that passed the levelling premise, carried forward with the gyros."""
+
+    t: float  # end of the window, s
+    fix: GnssFix  # the fix at its end (for the Earth's rotation since)
+    C_level_n: NDArray  # attitude there, yaw 0
+    q: tuple[float, float, float, float]  # C_b_L carried since, (w, x, y, z)
+    window: LevelWindow
 
 
 def _enu(fixes: list[GnssFix]) -> tuple[NDArray, NDArray]:
@@ -108,35 +134,31 @@ def gnss_course(fixes: list[GnssFix], sigma_pos: float) -> tuple[float, float, f
     return math.hypot(v[0], v[1]), sigma_pos / math.sqrt(spread), math.atan2(v[0], v[1])
 
 
-def straight_line_residual(fixes: list[GnssFix]) -> float:
-    """RMS horizontal distance of the fixes from their least-squares straight line (m)."""
-    t, p = _enu(fixes)
-    A = np.stack([np.ones_like(t), t - t.mean()], axis=1)
-    coef, *_ = np.linalg.lstsq(A, p[:, :2], rcond=None)
-    r = p[:, :2] - A @ coef
-    dof = max(len(t) - 2, 1)
-    return math.sqrt(float(np.sum(r * r)) / (2.0 * dof))
-
-
-def velocity_at_end(fixes: list[GnssFix]) -> NDArray:
-    """ENU velocity at the last fix from a quadratic least-squares fit (m/s; up is 0)."""
-    t, p = _enu(fixes)
-    tau = t - t[-1]
-    A = (
-        np.stack([np.ones_like(tau), tau, 0.5 * tau**2], axis=1)
-        if len(t) >= 5
-        else np.stack([np.ones_like(tau), tau], axis=1)
+def _quat_mul_small(
+    q: tuple[float, float, float, float], ax: float, ay: float, az: float
+) -> tuple[float, float, float, float]:
+    """``q (x) (1, a)`` normalised: a body rotation by the small angle ``2 a`` (rad)."""
+    w, x, y, z = q
+    w, x, y, z = (
+        w - x * ax - y * ay - z * az,
+        x + w * ax + y * az - z * ay,
+        y + w * ay + z * ax - x * az,
+        z + w * az + x * ay - y * ax,
     )
-    coef, *_ = np.linalg.lstsq(A, p, rcond=None)
-    v = coef[1].copy()
-    v[2] = 0.0
-    return v
+    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    return (w * n, x * n, y * n, z * n)
 
 
-def _level(window: list[ImuSample]) -> tuple[float, float]:
-    """Roll and pitch at the last sample of ``window`` (rad)."""
-    t = np.array([s.t for s in window])
-    return level(t, np.array([s.f_ib_b for s in window]), np.array([s.w_ib_b for s in window]))
+def _quat_dcm(q: tuple[float, float, float, float]) -> NDArray:
+    w, x, y, z = q
+    return quat_to_dcm(np.array([x, y, z, w]))
+
+
+def _dcm_quat(C: NDArray) -> tuple[float, float, float, float]:
+    from insgps_ros.nav.rotation import dcm_to_quat
+
+    x, y, z, w = (float(v) for v in dcm_to_quat(C))
+    return (w, x, y, z)
 
 
 class Aligner:
@@ -158,14 +180,22 @@ class Aligner:
         self.values = values
         self.fix_covariance = fix_covariance
         self.lever_arm_b = lever_arm_b
+        self.noise = imu_noise(values)
         self.status = "waiting for IMU and a valid GNSS fix"
         self._imu: deque[ImuSample] = deque()  # tracked samples, up to the latest fix
         self._pending: deque[ImuSample] = deque()  # samples after the latest fix, not tracked yet
         self._fixes: deque[GnssFix] = deque()
-        self._t_lev = math.nan
-        self._C_b_L: NDArray | None = None  # tracked attitude in the levelling frame
-        self._C_level_n: NDArray | None = None  # attitude at the levelling time (yaw 0)
-        self._yaw_track: deque[tuple[float, float]] = deque()  # (t, yaw of C_b_L), for straightness
+        self._points: deque[TrackPoint] = deque()
+        self.tracker = YawTracker()
+        self._origin: GnssFix | None = None  # of the local ENU frame of the track points
+        self._C_origin: NDArray | None = None
+        self._r_origin: NDArray | None = None
+        self._still: _Still | None = None
+        self._first_e: complex | None = None  # tracked heading at the first sample (initial_heading)
+        self._last_window: LevelWindow | None = None
+        self.fit: TrackFit | None = None  # the best track fit at the last fix
+
+    # ------------------------------------------------------------------ samples
 
     def on_imu(self, s: ImuSample) -> None:
         """A sample in the body frame (tracked when a fix at or after its stamp comes)."""
@@ -180,154 +210,311 @@ class Aligner:
             self._track(self._pending.popleft())
 
     def _track(self, s: ImuSample) -> None:
-        """Levelling window, and the attitude carried with the gyros in the levelling frame."""
-        if self._imu and self._C_b_L is not None:
-            C_new_old, _ = body_rotation(np.asarray(s.w_ib_b) * (s.t - self._imu[-1].t))
-            self._C_b_L = self._C_b_L @ C_new_old
-            self._yaw_track.append((s.t, math.atan2(self._C_b_L[1, 0], self._C_b_L[0, 0])))
+        """Tracked heading and track integrals; the still level carried with the gyros; the window."""
+        f, w = s.f_ib_b, s.w_ib_b
+        if self._imu and self._still is not None:
+            h = 0.5 * (s.t - self._imu[-1].t)
+            self._still.q = _quat_mul_small(self._still.q, float(w[0]) * h, float(w[1]) * h, float(w[2]) * h)
+        self.tracker.update(
+            s.t, (float(f[0]), float(f[1]), float(f[2])), (float(w[0]), float(w[1]), float(w[2]))
+        )
+        if self._first_e is None:
+            self._first_e = self.tracker.e
         self._imu.append(s)
-        keep = max(float(self.values["init.levelling_time"]), float(self.values["init.course_window"])) + 1.0
+        keep = float(self.values["init.levelling_time"]) + 1.0
         while self._imu and self._imu[0].t < s.t - keep:
             self._imu.popleft()
-        while self._yaw_track and self._yaw_track[0][0] < s.t - keep:
-            self._yaw_track.popleft()
+
+    # ------------------------------------------------------------------ fixes
 
     def on_fix(self, fix: GnssFix) -> None:
-        """A valid fix: course history, and re-levelling while the vessel is slow."""
+        """A valid fix: a track point, and the levelling premise checked on the window ending here."""
         self._advance(fix.t)
-        self._fixes.append(fix)
-        while self._fixes and self._fixes[0].t < fix.t - float(self.values["init.course_window"]):
-            self._fixes.popleft()
         if not self._imu:
             return
+        window_s = float(self.values["init.course_window"])
+        self._fixes.append(fix)
+        while self._fixes and self._fixes[0].t < fix.t - window_s:
+            self._fixes.popleft()
+        if self._origin is None:
+            self._origin = fix
+            self._C_origin = C_e_n(fix.lat_rad, fix.lon_rad)
+            self._r_origin = geodetic_to_ecef(fix.lat_rad, fix.lon_rad, fix.alt_m)
+            self.tracker.earth_rate_up = OMEGA_IE * math.sin(fix.lat_rad)
+        assert self._C_origin is not None and self._r_origin is not None
+        p = self._C_origin @ (geodetic_to_ecef(fix.lat_rad, fix.lon_rad, fix.alt_m) - self._r_origin)
+        var = float(np.max(np.diag(self.fix_covariance(fix))[:2]))
+        self._points.append(self.tracker.point(fix.t, (float(p[0]), float(p[1])), var))
+        while self._points and self._points[0].t < fix.t - window_s:
+            self._points.popleft()
+        self._check_level(fix)
+        self.fit = self._best_fit()
+
+    def _window(self, span: float) -> list[ImuSample]:
+        last = self._imu[-1].t
+        return [s for s in self._imu if s.t > last - span - 1e-9]
+
+    def _check_level(self, fix: GnssFix) -> None:
+        """Level on the window ending at this fix; keep it if it passes the premise."""
         t_level = float(self.values["init.levelling_time"])
         span = self._imu[-1].t - self._imu[0].t
-        if span < t_level - 1.5 * self._interval():
+        if span < min(MIN_LEVEL_WINDOW, t_level) or len(self._imu) < 6:
             self.status = f"levelling: {span:.1f} of {t_level:.1f} s"
             return
-        # Level once at start-up (the vessel is taken to be at rest then), and again only after a
-        # whole course window at (GNSS-measured) rest: levelling while accelerating tilts the solution.
-        course = gnss_course(list(self._fixes), self._sigma_pos())
-        window_s = float(self.values["init.course_window"])
-        moored = (
-            course is not None
-            and course[0] < max(3.0 * course[1], 0.3)
-            and fix.t - self._fixes[0].t >= 0.9 * window_s
-            and self._imu[-1].t - self._t_lev > window_s
+        window = self._window(t_level)
+        lw = level_window(
+            np.array([s.t for s in window]),
+            np.array([s.f_ib_b for s in window]),
+            np.array([s.w_ib_b for s in window]),
+            self.noise.accelerometer_noise_density,
+            self.noise.gyroscope_bias_sigma,
         )
-        if self._C_b_L is None or moored:
-            window = [s for s in self._imu if s.t > self._imu[-1].t - t_level]
-            roll, pitch = _level(window)
-            self._C_level_n = euler_to_dcm(roll, pitch, 0.0)
-            self._C_b_L = self._C_level_n.copy()
-            self._t_lev = window[-1].t
-            self._lev_fix = fix
-            self._yaw_track.clear()
-
-    def _interval(self) -> float:
-        t = [s.t for s in list(self._imu)[-20:]]
-        return float(np.median(np.diff(t))) if len(t) > 1 else 0.01
+        self._last_window = lw
+        if lw.still:
+            C = euler_to_dcm(lw.roll, lw.pitch, 0.0)
+            self._still = _Still(window[-1].t, fix, C, _dcm_quat(C), lw)
 
     def _sigma_pos(self) -> float:
         return math.sqrt(float(np.mean([np.max(np.diag(self.fix_covariance(f))[:2]) for f in self._fixes])))
 
+    def _best_fit(self) -> TrackFit | None:
+        """The usable track fit with the smallest heading sigma over windows ending at the last fix.
+
+        Usable: the vessel moved throughout the window and the residuals follow
+        the model (:attr:`TrackFit.moving_throughout`, :attr:`TrackFit.consistent`).
+        Without one, the fit over the longest window (for the status: its speed).
+        """
+        pts = list(self._points)
+        if len(pts) < 5:
+            return None
+        beta = self.noise.gyroscope_bias_sigma
+        window = float(self.values["init.course_window"])
+        best: TrackFit | None = None
+        longest: TrackFit | None = None
+        n_prev = -1
+        for frac in (1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12):
+            sub = [p for p in pts if p.t >= pts[-1].t - frac * window - 1e-9]
+            if len(sub) < 5 or len(sub) == n_prev:
+                continue
+            n_prev = len(sub)
+            fit = fit_track(sub, beta)
+            if fit is None:
+                continue
+            longest = longest or fit
+            if (
+                fit.moving_throughout
+                and fit.consistent
+                and (best is None or fit.heading_sigma < best.heading_sigma)
+            ):
+                best = fit
+        return best or longest
+
+    # ------------------------------------------------------------------ solution
+
     def solve(self) -> Alignment | None:
         """The initial solution at the last IMU sample, or None (``status`` says what is missing)."""
-        if self._C_b_L is None or not self._fixes or self._C_level_n is None:
+        if not self._fixes or not self._imu:
             return None
         v = self.values
         fix, last = self._fixes[-1], self._imu[-1]
         if last.t < fix.t - 1e-6:
             return None
-        tilt0 = math.radians(float(v["init.tilt_sigma"]))
+        t_level = float(v["init.levelling_time"])
+        span = last.t - self._imu[0].t
+        if span < t_level - 1.5 * self._interval():
+            self.status = f"levelling: {span:.1f} of {t_level:.1f} s"
+            return None
+        heading = self._heading(last)
+        if heading is None:
+            return None
+        yaw, heading_sigma, source = heading  # ENU yaw of the body at the last sample, rad
+        level = self._level(fix, last, yaw)
+        if level is None:
+            return None
+        C_b_e, C_level_e, tilt_sigma, how = level
+        velocity = self._velocity()
+        if velocity is None:
+            self.status = (
+                "waiting for GNSS fixes: the vessel is not at rest and its velocity is not known yet"
+            )
+            return None
+        v_e = C_n_e(fix.lat_rad, fix.lon_rad) @ velocity[0]
+        return self._solution(
+            C_b_e, C_level_e, v_e, fix, last.t, heading_sigma, tilt_sigma, velocity[1], source, how
+        )
+
+    def _interval(self) -> float:
+        t = [s.t for s in list(self._imu)[-20:]]
+        return float(np.median(np.diff(t))) if len(t) > 1 else 0.01
+
+    def _heading(self, last: ImuSample) -> tuple[float, float, str] | None:
+        """ENU yaw of the body at the last sample, its 1-sigma (rad), and its source; None: wait."""
+        v = self.values
         heading = float(v["initial_heading"])
         if not math.isnan(heading):
-            return self._at_rest(
-                math.radians(heading), math.radians(float(v["init.heading_sigma"])), "initial_heading"
+            # The heading at the first sample, carried with the tracked heading since.
+            assert self._first_e is not None
+            turned = math.atan2((self.tracker.e / self._first_e).imag, (self.tracker.e / self._first_e).real)
+            return (
+                math.pi / 2.0 - math.radians(heading) + turned,
+                math.radians(float(v["init.heading_sigma"])),
+                ("initial_heading"),
             )
         if last.orientation_xyzw is not None and v["init.use_imu_orientation"]:
             C_b_n = quat_to_dcm(last.orientation_xyzw)  # the driver's orientation of the body in ENU
-            yaw = math.atan2(C_b_n[1, 0], C_b_n[0, 0])
             sigma = math.radians(float(v["init.imu_heading_sigma"]))
-            return self._at_rest(math.pi / 2.0 - yaw, sigma, "IMU orientation")
-        course = gnss_course(list(self._fixes), self._sigma_pos())
-        min_speed = float(v["init.min_speed"])
-        window = float(v["init.course_window"])
-        span = self._fixes[-1].t - self._fixes[0].t
-        if course is None or course[0] < min_speed or span < 0.9 * window:
-            speed = "unknown" if course is None else f"{course[0]:.1f} m/s"
+            return math.atan2(C_b_n[1, 0], C_b_n[0, 0]), sigma, "IMU orientation"
+        max_sigma = math.radians(float(v["init.max_heading_sigma"]))
+        crab = math.radians(float(v["init.course_sigma"]))
+        fit = self.fit
+        if fit is not None and fit.moving_throughout and fit.consistent:
+            sigma = math.hypot(fit.heading_sigma, crab)
+            if sigma <= max_sigma:
+                return fit.heading, sigma, f"GNSS track at {fit.speed:.2f} m/s over {fit.span:.0f} s"
+        fallback = self._straight_course()
+        if fallback is not None:
+            return fallback
+        if fit is None:
+            self.status = "waiting for heading: collecting GNSS fixes for the track"
+        elif not fit.speed > 3.0 * fit.speed_sigma:
             self.status = (
-                "waiting for heading: set initial_heading, or run straight faster than "
-                f"{min_speed:.1f} m/s for {window:.0f} s for the GNSS course (speed {speed})"
+                f"waiting for heading: not moving (GNSS speed {fit.speed:.2f} +- {fit.speed_sigma:.2f} m/s "
+                f"over {fit.span:.0f} s); set initial_heading, or get under way: the GNSS track gives the "
+                "heading at any speed"
             )
-            return None
-        yaws = [y for t, y in self._yaw_track if t >= self._fixes[0].t]
-        turned = (max(yaws) - min(yaws)) if yaws else math.inf
-        if turned > math.radians(3.0):
+        elif not (fit.moving_throughout and fit.consistent):
             self.status = (
-                f"waiting for a straight run for the GNSS course (turned {math.degrees(turned):.0f} deg)"
+                f"waiting for heading: the vessel started, stopped or changed speed (GNSS speed "
+                f"{fit.speed:.2f} m/s); the GNSS track needs a few fixes more"
             )
-            return None
-        speed, sigma_vel, course_rad = course
-        heading_sigma = math.hypot(sigma_vel / speed, math.radians(float(v["init.course_sigma"])))
-        if heading_sigma > math.radians(float(v["init.max_heading_sigma"])):
+        else:
             self.status = (
-                f"waiting for a better GNSS course: {math.degrees(heading_sigma):.1f} deg at {speed:.1f} m/s "
-                f"(init.max_heading_sigma {float(v['init.max_heading_sigma']):.1f} deg)"
+                f"waiting for heading: GNSS track heading +- "
+                f"{math.degrees(math.hypot(fit.heading_sigma, crab)):.1f} deg at {fit.speed:.2f} m/s over "
+                f"{fit.span:.0f} s (init.max_heading_sigma {math.degrees(max_sigma):.1f} deg)"
             )
-            return None
-        # Attitude at t_a: the levelling frame's yaw psi0 makes the heading equal the course.
-        T = last.t - self._t_lev
-        lf = self._lev_fix
-        C_L_e = C_n_e(lf.lat_rad, lf.lon_rad)
-        C_n_now = C_e_n(fix.lat_rad, fix.lon_rad)
-        yaw_course = math.pi / 2.0 - course_rad
-        psi0 = 0.0
-        for _ in range(3):
-            C_b_e = earth_rotation(T) @ C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ self._C_b_L
-            C_b_n = C_n_now @ C_b_e
-            psi0 += yaw_course - math.atan2(C_b_n[1, 0], C_b_n[0, 0])
-        C_b_e = earth_rotation(T) @ C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ self._C_b_L
-        C_level_e = C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ self._C_level_n
-        v_e = C_n_e(fix.lat_rad, fix.lon_rad) @ velocity_at_end(list(self._fixes))
-        tilt = math.hypot(tilt0, imu_noise(v).gyroscope_bias_sigma * T)  # gyro bias drift while tracking
-        sigma_v = math.hypot(sigma_vel * 2.0, 0.05)  # the quadratic fit's end point is ~2x noisier
-        return self._solution(
-            C_b_e,
-            C_level_e,
-            v_e,
-            fix,
-            last.t,
-            heading_sigma,
-            tilt,
-            sigma_v,
-            f"GNSS course at {speed:.1f} m/s",
-        )
+        return None
 
-    def _at_rest(self, heading: float, sigma: float, source: str) -> Alignment:
-        """Heading known: the attitude levelled now (vessel taken as at rest, velocity 0)."""
-        assert self._C_level_n is not None
-        fix, last = self._fixes[-1], self._imu[-1]
-        t_level = float(self.values["init.levelling_time"])
-        window = [s for s in self._imu if s.t > last.t - t_level]
-        roll, pitch = level(
-            np.array([s.t for s in window]),
+    def _straight_course(self) -> tuple[float, float, str] | None:
+        """Fallback: course over ground of a straight run faster than ``init.min_speed``."""
+        v = self.values
+        fixes = list(self._fixes)
+        course = gnss_course(fixes, self._sigma_pos())
+        window = float(v["init.course_window"])
+        if (
+            course is None
+            or course[0] < float(v["init.min_speed"])
+            or fixes[-1].t - fixes[0].t < 0.9 * window
+        ):
+            return None
+        first = next((p for p in self._points if p.t >= fixes[0].t - 1e-6), None)
+        if first is None:
+            return None
+        turned = abs(math.atan2((self.tracker.e / first.e).imag, (self.tracker.e / first.e).real))
+        speed, sigma_vel, course_rad = course
+        sigma = math.hypot(sigma_vel / speed, math.radians(float(v["init.course_sigma"])))
+        if turned > math.radians(3.0) or sigma > math.radians(float(v["init.max_heading_sigma"])):
+            return None
+        return math.pi / 2.0 - course_rad, sigma, f"GNSS course at {speed:.1f} m/s"
+
+    def _level(self, fix: GnssFix, last: ImuSample, yaw: float) -> tuple[NDArray, NDArray, float, str] | None:
+        """Attitude at the last sample with the given ENU yaw, the levelling attitude, tilt sigma, how."""
+        tilt0 = math.radians(float(self.values["init.tilt_sigma"]))
+        C_n = C_n_e(fix.lat_rad, fix.lon_rad)
+        options: list[tuple[float, NDArray, NDArray, str]] = []
+        still = self._still
+        if still is not None:
+            # Carried with the gyros from the still window: C_b_e = R_earth(T) C_n_e(then) Rz(psi0) C_b_L.
+            T = last.t - still.t
+            C_L_e = C_n_e(still.fix.lat_rad, still.fix.lon_rad)
+            C_b_L = _quat_dcm(still.q)
+            psi0 = 0.0
+            for _ in range(3):
+                C_b_e = earth_rotation(T) @ C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ C_b_L
+                C_b_n = C_n.T @ C_b_e
+                psi0 += yaw - math.atan2(C_b_n[1, 0], C_b_n[0, 0])
+            C_b_e = earth_rotation(T) @ C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ C_b_L
+            C_level_e = C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ still.C_level_n
+            sigma = math.hypot(tilt0, self.noise.gyroscope_bias_sigma * T)
+            how = "levelled at rest" if T < 1.0 else f"levelled {T:.0f} s before, carried by the gyros"
+            options.append((sigma, C_b_e, C_level_e, how))
+        moving = self._level_in_motion(yaw, tilt0)
+        if moving is not None:
+            sigma, roll, pitch, how = moving
+            C_b_e = C_n @ euler_to_dcm(roll, pitch, yaw)
+            options.append((sigma, C_b_e, C_b_e, how))
+        if not options:
+            lw = self._last_window
+            change = f" ({lw.change:.2f} m/s^2 change of acceleration)" if lw is not None else ""
+            self.status = (
+                f"levelling: the vessel accelerates{change}; waiting for a steady window or GNSS fixes"
+            )
+            return None
+        sigma, C_b_e, C_level_e, how = min(options, key=lambda o: o[0])
+        return C_b_e, C_level_e, sigma, how
+
+    def _level_in_motion(self, yaw: float, tilt0: float) -> tuple[float, float, float, str] | None:
+        """Level the last window with the GNSS track's kinematic acceleration removed; (sigma, roll, pitch, how)."""
+        fit = self.fit
+        if fit is None:
+            return None
+        window = self._window(float(self.values["init.levelling_time"]))
+        if len(window) < 6:
+            return None
+        t = np.array([s.t for s in window])
+        w = np.array([s.w_ib_b for s in window])
+        u_dot, sigma_u_dot = fit.along_accel
+        u = fit.speed + u_dot * (t - fit.t)
+        moving = fit.speed > 3.0 * fit.speed_sigma
+        if not moving:
+            u, u_dot, sigma_u_dot = np.zeros_like(t), 0.0, 0.0
+        # Vessel moving along its bow at speed u(t): a_b = dv_b/dt + w x v_b, v_b = [u, 0, 0].
+        a = np.stack([np.full_like(t, u_dot), u * w[:, 2], -u * w[:, 1]], axis=1)
+        lw = level_window(
+            t,
             np.array([s.f_ib_b for s in window]),
-            np.array([s.w_ib_b for s in window]),
+            w,
+            self.noise.accelerometer_noise_density,
+            self.noise.gyroscope_bias_sigma,
+            a,
         )
-        C_b_e = C_n_e(fix.lat_rad, fix.lon_rad) @ euler_to_dcm(roll, pitch, math.pi / 2.0 - heading)
-        tilt = math.radians(float(self.values["init.tilt_sigma"]))
-        return self._solution(
-            C_b_e,
-            C_b_e,
-            np.zeros(3),
-            fix,
-            last.t,
-            sigma,
-            tilt,
-            float(self.values["init.velocity_sigma"]),
-            source,
+        g = 9.8
+        rate = float(np.mean(np.abs(w[:, 2])))
+        sigma = math.sqrt(
+            tilt0**2
+            + (sigma_u_dot / g) ** 2
+            + (fit.speed_sigma * rate / g) ** 2
+            + (max(lw.change - lw.threshold, 0.0) / g) ** 2
+            + (lw.threshold / g) ** 2
         )
+        how = "levelled in motion from the GNSS track" if moving else "levelled (GNSS: at rest)"
+        return sigma, lw.roll, lw.pitch, how
+
+    def _velocity(self) -> tuple[NDArray, float] | None:
+        """ENU velocity at the last fix and its 1-sigma per axis (m/s), or None (unknown yet)."""
+        v = self.values
+        sigma0 = float(v["init.velocity_sigma"])
+        lw = self._last_window
+        still = lw is not None and lw.still
+        fit = self.fit
+        if fit is not None:
+            vel = fit.velocity_enu
+            P = fit.velocity_cov
+            try:
+                d2 = float(vel @ np.linalg.solve(P + sigma0**2 * np.eye(2), vel))
+            except np.linalg.LinAlgError:
+                d2 = math.inf
+            if still and d2 < 9.21:  # chi2(2) 99 %: the track agrees with rest
+                # Rest, sharpened by the track: information form of the two.
+                Pi = np.linalg.inv(P) + np.eye(2) / sigma0**2
+                Pv = np.linalg.inv(Pi)
+                vel = Pv @ np.linalg.solve(P, vel)
+                return np.array([vel[0], vel[1], 0.0]), math.sqrt(float(np.max(np.linalg.eigvalsh(Pv))))
+            sigma = math.sqrt(float(np.max(np.linalg.eigvalsh(P))))
+            return np.array([vel[0], vel[1], 0.0]), math.hypot(sigma, 0.02)
+        if still:
+            return np.zeros(3), sigma0
+        return None
 
     def _solution(
         self,
@@ -340,6 +527,7 @@ class Aligner:
         tilt_sigma: float,
         velocity_sigma: float,
         source: str,
+        level: str,
     ) -> Alignment:
         r_ant = geodetic_to_ecef(fix.lat_rad, fix.lon_rad, fix.alt_m)
         r = r_ant - C_b_e @ self.lever_arm_b + v_e * (t - fix.t)
@@ -354,4 +542,5 @@ class Aligner:
             math.sqrt(float(np.max(np.diag(cov)))),
             source,
             fix,
+            level,
         )

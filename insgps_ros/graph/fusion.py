@@ -54,10 +54,11 @@ from insgps_ros.graph.msgs import (
     Odom,
 )
 from insgps_ros.graph.params import Value, imu_noise
+from insgps_ros.nav.alignment import level
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
 from insgps_ros.nav.ekf import BA, BG, DR, DV, PSI, ErrorStateEKF, GnssErrorProcess, velocity_measurement
 from insgps_ros.nav.loosely_coupled import FilterConfig, fuse_position
-from insgps_ros.nav.rotation import dcm_to_euler, dcm_to_rotvec
+from insgps_ros.nav.rotation import dcm_to_euler, dcm_to_rotvec, euler_to_dcm
 from insgps_ros.nav.strapdown import NavState, mechanise
 
 #: A position jump between consecutive /ins/odom states larger than this means a correction, m.
@@ -138,6 +139,9 @@ class FusionCounters:
     velocities_accepted: int = 0
     velocities_rejected: int = 0
     reinitialisations: int = 0
+    fixes_frozen: int = 0
+    fixes_stale: int = 0
+    fixes_jumped: int = 0
     last_nis: float = math.nan
 
 
@@ -203,6 +207,14 @@ class FusionComponent:
         self.aligner = Aligner(values, self._fix_covariance, lever)
         self._navs: deque[NavState] = deque()  # recent corrected states, for late fixes
         self._rejected_since = math.inf  # first of the current run of gate rejections, s
+        self._run: deque[tuple[GnssFix, NDArray]] = deque()  # its fixes and their ENU covariances
+        self._run_jumped = False  # the run began right after an accepted fix: the fixes jumped
+        self._last_accepted_t = -math.inf  # stamp of the last fix the gate accepted, s
+        self._fix_interval = math.nan  # nominal fix interval, s (median of the recent ones)
+        self._fix_stamps: deque[float] = deque(maxlen=11)
+        self._last_stamp = -math.inf  # stamp of the newest valid fix taken, s
+        #: The last fix position, the INS antenna position and the stamp when it first came.
+        self._repeat: tuple[tuple[float, float, float], NDArray, float] | None = None
 
     # ------------------------------------------------------------------ inputs
 
@@ -396,7 +408,9 @@ class FusionComponent:
             (
                 DIAG_OK,
                 f"aligned at t={nav.t:.3f} s: roll {rpy[0]:.2f} deg, pitch {rpy[1]:.2f} deg, heading "
-                f"{(90.0 - rpy[2]) % 360.0:.1f} +- {math.degrees(a.heading_sigma):.1f} deg ({a.source})",
+                f"{(90.0 - rpy[2]) % 360.0:.1f} +- {math.degrees(a.heading_sigma):.1f} deg ({a.source}); "
+                f"tilt +- {math.degrees(a.tilt_sigma):.2f} deg ({a.level}), velocity "
+                f"{float(np.linalg.norm(nav.v_e)):.2f} +- {a.velocity_sigma:.2f} m/s",
             )
         )
         if self.recorder is not None:
@@ -481,18 +495,32 @@ class FusionComponent:
     def _fuse(self, fix: GnssFix) -> FusionOutput:
         assert self.ekf is not None and self.nav is not None and self.config is not None
         out = FusionOutput()
-        if self._pending is not None and not self.internal and self.nav.t > self._pending.sent + STAMP_TOLERANCE:
+        if (
+            self._pending is not None
+            and not self.internal
+            and self.nav.t > self._pending.sent + STAMP_TOLERANCE
+        ):
             self._recover_lost(self._pending)
             self._pending = None
             out.log.append(
                 (DIAG_WARN, f"correction at t={self.nav.t:.3f} s not applied by the INS: recovered")
             )
+        if fix.t <= self._last_stamp + STAMP_TOLERANCE:
+            self.counters.fixes_stale += 1  # a stamp not newer than the last fix's: a repeated message
+            return out
         # A late fix is used at its own stamp: the newest state at or before it.
         at_fix = next((n for n in reversed(self._navs) if n.t <= fix.t + STAMP_TOLERANCE), None)
         if at_fix is not None and fix.t - at_fix.t > 1.5 * self.gate.interval:
             at_fix = None  # stamped inside an IMU gap: no INS state to compare it with
         if at_fix is None:
             self.counters.fixes_too_old += 1
+            return out
+        self._last_stamp = fix.t
+        self._fix_stamps.append(fix.t)
+        if len(self._fix_stamps) >= 3:
+            self._fix_interval = float(np.median(np.diff(self._fix_stamps)))
+        if self._frozen(fix, at_fix):
+            self.counters.fixes_frozen += 1
             return out
         self.ekf.flush()
         before = (self.ekf.x.copy(), self.ekf.P.copy(), self.ekf.Phi_since.copy())
@@ -502,15 +530,47 @@ class FusionComponent:
         self.counters.last_nis = result.nis
         if not result.accepted:
             self.counters.fixes_rejected += 1
+            if not self._run:
+                # The fix before was accepted, one interval ago: the fixes jumped, not the INS
+                # (whose covariance covers its drift and its gaps). Believed only much later.
+                self._run_jumped = fix.t - self._last_accepted_t <= 2.5 * self._fix_interval
+                if self._run_jumped:
+                    self.counters.fixes_jumped += 1
+                    jump = float(np.linalg.norm(result.innovation))
+                    out.log.append((DIAG_WARN, f"GNSS fix jumped {jump:.1f} m at t={fix.t:.3f} s: rejected"))
+            self._run.append((fix, cov))
             self._rejected_since = min(self._rejected_since, fix.t)
-            if fix.t - self._rejected_since >= float(self.values["gnss.reinit_after"]):
-                out.extend(self._reinitialise_position(fix, cov))
+            key = "gnss.jump_reinit_after" if self._run_jumped else "gnss.reinit_after"
+            while self._run and self._run[0][0].t < fix.t - float(self.values[key]):
+                self._run.popleft()
+            if fix.t - self._rejected_since >= float(self.values[key]):
+                out.extend(self._reinitialise(fix, cov, key))
             return out
         self._rejected_since = math.inf
+        self._run.clear()
+        self._last_accepted_t = fix.t
         self.counters.fixes_accepted += 1
         self._record(before, at_fix)
         out.extend(self._feed_back(at_fix))
         return out
+
+    def _frozen(self, fix: GnssFix, at: NavState) -> bool:
+        """True if ``fix`` repeats the last position to the last digit while the INS has moved.
+
+        Some receivers repeat their last position with fresh stamps when they
+        lose lock. A repeat is believed (a receiver's static hold) while the INS
+        antenna has moved less than 3 sigma (velocity sigma times the time) since
+        that position first came.
+        """
+        assert self.ekf is not None and self.config is not None
+        pos = (fix.lat_rad, fix.lon_rad, fix.alt_m)
+        r_ant = at.r_e - at.v_e * (at.t - fix.t) + at.C_b_e @ self.config.lever_arm
+        if self._repeat is None or self._repeat[0] != pos:
+            self._repeat = (pos, r_ant, fix.t)
+            return False
+        dt = fix.t - self._repeat[2]
+        sigma = math.sqrt(dt * dt * float(np.trace(self.ekf.P[DV, DV])) + 1e-4)
+        return float(np.linalg.norm(r_ant - self._repeat[1])) > 3.0 * sigma
 
     def _feed_back(self, at: NavState) -> FusionOutput:
         """Close the loop at the update's epoch ``at`` (the state the measurement was taken with).
@@ -568,28 +628,67 @@ class FusionComponent:
             )
         )
 
-    def _reinitialise_position(self, fix: GnssFix, cov_enu: NDArray) -> FusionOutput:
-        """The gate has rejected every fix for ``gnss.reinit_after`` s: the INS has drifted away.
+    def _reinitialise(self, fix: GnssFix, cov_enu: NDArray, key: str) -> FusionOutput:
+        """The gate has rejected every fix for ``key`` seconds: start again from the fixes.
 
-        Position is reset to the fix, velocity uncertainty re-inflated, and their
-        correlations with the other states dropped, instead of locking GNSS out.
+        Position from the fix; velocity from the run of rejected fixes (a
+        least-squares quadratic in time, its end point); roll and pitch levelled
+        again from the recent samples; heading from the course over ground when
+        the fixes show the vessel moving. The covariance of position, velocity and
+        attitude is that of these sources, their correlations with the other
+        states dropped: one re-initialisation brings back what an IMU gap or a
+        drift spoiled, instead of a position reset the velocity and attitude then
+        drag away again.
         """
         assert self.ekf is not None and self.nav is not None and self.config is not None
         out = FusionOutput()
         self.counters.reinitialisations += 1
-        C_n = C_n_e(fix.lat_rad, fix.lon_rad)
-        r_ant = geodetic_to_ecef(fix.lat_rad, fix.lon_rad, fix.alt_m)
+        lat, lon = fix.lat_rad, fix.lon_rad
+        C_n = C_n_e(lat, lon)
         nav = self.nav
-        r = r_ant - nav.C_b_e @ self.config.lever_arm + nav.v_e * (nav.t - fix.t)
+        fixes = [f for f, _ in self._run]
+        sigma_h = math.sqrt(max(float(cov_enu[0, 0]), float(cov_enu[1, 1])))
+        v_enu, P_v = _track_velocity(fixes, sigma_h)
+        if P_v is None:
+            v_enu = C_n.T @ nav.v_e
+            P_v = float(self.values["init.velocity_sigma"]) ** 2 * np.eye(3)
+        v_e = C_n @ v_enu
+        C_b_n = C_n.T @ nav.C_b_e
+        roll, pitch, yaw = dcm_to_euler(C_b_n)
+        tilt_sigma = math.radians(float(self.values["init.tilt_sigma"]))
+        window = [s for s in self._imu if s.t > self._imu[-1].t - float(self.values["init.levelling_time"])]
+        if len(window) >= 3:
+            roll, pitch = level(
+                np.array([s.t for s in window]),
+                np.array([s.f_ib_b for s in window]),
+                np.array([s.w_ib_b for s in window]),
+            )
+            # Levelled while the vessel may accelerate: the fixes' acceleration bounds the error.
+            tilt_sigma = math.hypot(tilt_sigma, math.radians(1.0))
+        else:
+            tilt_sigma = math.radians(5.0)
+        speed = math.hypot(v_enu[0], v_enu[1])
+        sigma_speed = math.sqrt(max(P_v[0, 0], P_v[1, 1]))
+        heading_sigma = math.radians(float(self.values["init.max_heading_sigma"])) * 2.0
+        if speed > 5.0 * sigma_speed:
+            yaw = math.atan2(v_enu[1], v_enu[0])  # vessels move along their bow (crab: init.course_sigma)
+            heading_sigma = math.hypot(
+                sigma_speed / speed, math.radians(float(self.values["init.course_sigma"]))
+            )
+        C_b_e = C_n @ euler_to_dcm(roll, pitch, yaw)
+        r_ant = geodetic_to_ecef(lat, lon, fix.alt_m)
+        r = r_ant - C_b_e @ self.config.lever_arm + v_e * (nav.t - fix.t)
         jump = float(np.linalg.norm(r - nav.r_e))
-        self.nav = NavState(nav.t, r, nav.v_e, nav.C_b_e)
+        self.nav = NavState(nav.t, r, v_e, C_b_e)
         P = self.ekf.P
-        P[0:6, :] = 0.0
-        P[:, 0:6] = 0.0
+        P[0:9, :] = 0.0
+        P[:, 0:9] = 0.0
         P[DR, DR] = C_n @ cov_enu @ C_n.T
-        P[DV, DV] = float(self.values["init.velocity_sigma"]) ** 2 * np.eye(3)
+        P[DV, DV] = C_n @ P_v @ C_n.T
+        P[PSI, PSI] = C_n @ np.diag([tilt_sigma**2, tilt_sigma**2, heading_sigma**2]) @ C_n.T
         self.ekf.x[:15] = 0.0
         self._rejected_since = math.inf
+        self._run.clear()
         self._navs.clear()
         self._navs.append(self.nav)
         if not self.internal:
@@ -597,8 +696,9 @@ class FusionComponent:
         out.log.append(
             (
                 DIAG_WARN,
-                f"GNSS rejected for {self.values['gnss.reinit_after']} s: position "
-                f"re-initialised at t={nav.t:.3f} s (jump {jump:.1f} m)",
+                f"GNSS rejected for {self.values[key]} s ({key}): position, velocity and attitude "
+                f"re-initialised at t={nav.t:.3f} s (jump {jump:.1f} m, speed {speed:.1f} m/s, heading "
+                f"{(90.0 - math.degrees(yaw)) % 360.0:.0f} +- {math.degrees(heading_sigma):.0f} deg)",
             )
         )
         out.extend(self._send_correction(self.nav))
@@ -753,3 +853,37 @@ def _interval(samples: deque[ImuSample]) -> float:
         return 0.01
     t = np.array([s.t for s in list(samples)[-20:]])
     return float(np.median(np.diff(t)))
+
+
+def _track_velocity(fixes: list[GnssFix], sigma: float) -> tuple[NDArray, NDArray | None]:
+    """ENU velocity at the last fix from a least-squares quadratic in time (m/s), and its covariance.
+
+    Horizontal only (up is 0 with the horizontal variance). ``(zeros, None)``
+    with fewer than 4 fixes or less than 2 s of them.
+
+    Parameters
+    ----------
+    fixes : list of GnssFix
+        In time order.
+    sigma : float
+        Horizontal 1-sigma of a fix per axis, m.
+    """
+    if len(fixes) < 4 or fixes[-1].t - fixes[0].t < 2.0:
+        return np.zeros(3), None
+    f0 = fixes[-1]
+    C = C_e_n(f0.lat_rad, f0.lon_rad)
+    r0 = geodetic_to_ecef(f0.lat_rad, f0.lon_rad, f0.alt_m)
+    tau = np.array([f.t - f0.t for f in fixes])
+    p = np.array([C @ (geodetic_to_ecef(f.lat_rad, f.lon_rad, f.alt_m) - r0) for f in fixes])
+    A = (
+        np.stack([np.ones_like(tau), tau, 0.5 * tau**2], axis=1)
+        if len(fixes) >= 6
+        else np.stack([np.ones_like(tau), tau], axis=1)
+    )
+    coef, *_ = np.linalg.lstsq(A, p[:, :2], rcond=None)
+    var = sigma * sigma * float(np.linalg.inv(A.T @ A)[1, 1])
+    resid = p[:, :2] - A @ coef
+    dof = max(2 * len(fixes) - 2 * A.shape[1], 1)
+    var *= max(1.0, float(np.sum(resid * resid)) / (dof * sigma * sigma))
+    v = np.array([coef[1, 0], coef[1, 1], 0.0])
+    return v, np.diag([var, var, var])

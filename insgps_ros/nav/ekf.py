@@ -319,7 +319,7 @@ class MotionHistory:
         x = np.array(self._x)
         span = float(tau.sum())
         lag = min(gap, 0.5 * span)
-        m = max(1, int(round(lag / float(np.median(tau)))))
+        m = max(1, round(lag / float(np.median(tau))))
         if m >= n:
             return None
         samples = []
