@@ -454,7 +454,10 @@ class Aligner:
         return C_b_e, C_level_e, sigma, how
 
     def _level_in_motion(self, yaw: float, tilt0: float) -> tuple[float, float, float, str] | None:
-        """Level the last window with the GNSS track's kinematic acceleration removed; (sigma, roll, pitch, how)."""
+        """Level the last window with the GNSS track's kinematic acceleration removed.
+
+        Returns ``(tilt sigma, roll, pitch, how)`` or None without a track fit.
+        """
         fit = self.fit
         if fit is None:
             return None

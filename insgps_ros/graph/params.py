@@ -162,7 +162,9 @@ PARAMETERS: tuple[Param, ...] = (
         (FUSION,),
     ),
     Param("init.min_speed", 2.0, "m/s, speed over ground for the GNSS-course heading", (FUSION,), True),
-    Param("init.course_window", 60.0, "s, longest window of fixes for the GNSS-track heading", (FUSION,), True),
+    Param(
+        "init.course_window", 60.0, "s, longest window of fixes for the GNSS-track heading", (FUSION,), True
+    ),
     Param("init.max_heading_sigma", 5.0, "deg, wait for a GNSS-course heading this good", (FUSION,), True),
     Param("init.course_sigma", 2.0, "deg, heading minus course (crab angle) 1-sigma", (FUSION,), True),
     Param("init.levelling_time", 5.0, "s, accelerometer averaging window of the levelling", (FUSION,), True),

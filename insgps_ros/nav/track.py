@@ -103,7 +103,7 @@ class YawTracker:
         return c / a if a > 1e-9 else self.e
 
     def update(self, t: float, f_b: tuple[float, float, float], w_b: tuple[float, float, float]) -> None:
-        """One IMU sample at ``t``: specific force (m/s^2) and rate (rad/s), body FLU, means over the interval.
+        """One IMU sample at ``t``: specific force (m/s^2) and rate (rad/s), body FLU, interval means.
 
         The first sample starts the tracker levelled on its specific force.
         """
