@@ -33,6 +33,8 @@ PROG = "insgps"
 
 #: Exit status for unusable input or environment (argparse uses the same for bad usage).
 EXIT_USAGE = 2
+#: Exit status of a replay that ran to the end and fused nothing (the reason is its last line).
+EXIT_NOTHING_FUSED = 1
 
 
 class CliError(Exception):
@@ -272,12 +274,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except (BagError, ParameterError) as e:
         raise CliError(str(e)) from None
     for w in summary.warnings:
-        print(f"{PROG}: warning: {w}", file=sys.stderr)
+        if w != f"nothing fused: {summary.not_fused}":
+            print(f"{PROG}: warning: {w}", file=sys.stderr)
     rate = summary.imu_samples / max(summary.wall_time, 1e-9)
     n_odom = summary.written.get("/odometry/filtered", 0)
     print(
-        f"{summary.output}: {summary.imu_samples} IMU samples, {summary.fixes} fixes in "
-        f"{summary.wall_time:.1f} s ({rate:.0f} samples/s); /odometry/filtered: {n_odom} messages"
+        f"{summary.output}: {summary.imu_samples} IMU samples, {summary.fixes} fixes ({summary.fixes_fused} "
+        f"fused) in {summary.wall_time:.1f} s ({rate:.0f} samples/s); /odometry/filtered: {n_odom} messages"
     )
     if args.smooth:
         n_smoothed = summary.written.get("/odometry/smoothed", 0)
@@ -287,6 +290,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
             f"{PROG}: interrupted: {summary.output} is closed and holds what was processed", file=sys.stderr
         )
         return 130
+    if summary.not_fused is not None:
+        # One line, last: why the output holds no solution (what /diagnostics said meanwhile).
+        print(f"{PROG}: warning: nothing fused: {summary.not_fused}", file=sys.stderr)
+        return EXIT_NOTHING_FUSED
     return 0
 
 

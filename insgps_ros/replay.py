@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from insgps_ros.bag import BagReader, BagWriter
+from insgps_ros.bag import BagError, BagReader, BagWriter
 from insgps_ros.graph.frames import MapFrame
 from insgps_ros.graph.fusion import EpochRecord, FusionComponent, FusionOutput
 from insgps_ros.graph.gps_sim import GpsSimComponent
@@ -164,6 +164,8 @@ class ReplaySummary:
     corrections_sent: int = 0
     corrections_dropped: int = 0
     aligned_at: float | None = None
+    fixes_fused: int = 0  # accepted by the filter
+    not_fused: str | None = None  # why nothing was fused (one line), None if fixes were
     wall_time: float = 0.0
     smoothing_time: float = 0.0  # part of wall_time spent smoothing (``smooth=True``), s
     interrupted: bool = False
@@ -215,7 +217,7 @@ def replay_bag(
     Raises
     ------
     BagError
-        Unreadable input, no IMU topic.
+        Unreadable input, no IMU topic or no IMU messages.
     insgps_ros.graph.params.ParameterError
         Invalid parameter file.
     """
@@ -228,9 +230,13 @@ def replay_bag(
         imu_topic, gnss_topic = str(values["imu_topic"]), str(values["gnss_topic"])
         vel_topic = str(values["gnss_velocity_topic"]) or None
         reader.require_topic(imu_topic)
+        if reader.message_count(imu_topic) == 0:
+            raise BagError(f"{bag}: no messages on {imu_topic}: nothing to replay")
         topics = reader.topics()
+        no_gnss = None
         if gnss_topic not in topics:
-            summary.warnings.append(f"no {gnss_topic} in {bag}: INS only, no fused output")
+            fixes = ", ".join(sorted(n for n, t in topics.items() if t == MSGTYPE_NAVSATFIX)) or "none"
+            no_gnss = f"no {gnss_topic} in {bag} (NavSatFix topics: {fixes}): set gnss_topic"
         if vel_topic is not None and vel_topic not in topics:
             summary.warnings.append(f"no {vel_topic} (gnss_velocity_topic) in {bag}: positions only")
         graph = _Graph(values, ins_values, loop, summary)
@@ -266,6 +272,12 @@ def replay_bag(
             summary.written = {name: w.message_count(name) for name in OUTPUT_TOPICS}
             if smoothing is not None:
                 summary.written |= {name: w.message_count(name) for name in smoothing.topics}
+    summary.fixes_fused = graph.fusion.counters.fixes_accepted
+    if not summary.interrupted:
+        summary.not_fused = graph.fusion.nothing_fused()
+        if summary.not_fused is not None:
+            summary.not_fused = no_gnss or summary.not_fused
+            summary.warnings.append(f"nothing fused: {summary.not_fused}")
     summary.wall_time = time.perf_counter() - t_start
     if log is not None:
         for level, line in graph.log:

@@ -109,7 +109,7 @@ def test_alignment_without_heading_on_harbour_patrol(tmp_path):
     lines: list[str] = []
     no_heading = params_without(bag / SIM_PARAMS_FILE, tmp_path / "p.yaml", "initial_heading")
     replay_bag(bag, unknown, no_heading, log=lambda level, line: lines.append(line))
-    assert any("GNSS course" in line for line in lines if line.startswith("aligned"))
+    assert any("GNSS track" in line for line in lines if line.startswith("aligned"))
     # Nothing fused before alignment; /diagnostics says what it waits for, then that it is aligned.
     diags = [diagnostics_from_msg(m) for m in read(unknown, "/diagnostics")]
     first_fused = odom_from_msg(read(unknown, "/odometry/filtered")[0]).t
@@ -117,7 +117,8 @@ def test_alignment_without_heading_on_harbour_patrol(tmp_path):
     assert before and all(s.values["aligned"] == "false" for s in before)
     assert any("waiting for heading" in s.message for s in before)
     assert all(s[0].values["aligned"] == "true" for t, s in diags if t > first_fused)
-    assert first_fused > 20.0  # it had to wait for speed
+    print("first fused", first_fused)
+    assert 5.0 < first_fused < 20.0  # under way from 5 s (it waited for 28 s for 2 m/s on a straight run)
     # From 120 s on the solution is as good as with the true heading.
     ka = {round(o.t, 6): o.position for o in map(odom_from_msg, read(known, "/odometry/filtered"))}
     diff = [

@@ -49,7 +49,7 @@ from insgps_ros.nav.alignment import LevelWindow, level_window
 from insgps_ros.nav.earth import OMEGA_IE, C_e_n, C_n_e, geodetic_to_ecef
 from insgps_ros.nav.rotation import euler_to_dcm, quat_to_dcm
 from insgps_ros.nav.strapdown import NavState, earth_rotation
-from insgps_ros.nav.track import TrackFit, TrackPoint, YawTracker, fit_track
+from insgps_ros.nav.track import HeadingFit, TrackPoint, YawTracker, fit_heading
 
 #: Shortest window the levelling premise is checked on, s.
 MIN_LEVEL_WINDOW = 1.0
@@ -193,7 +193,7 @@ class Aligner:
         self._still: _Still | None = None
         self._first_e: complex | None = None  # tracked heading at the first sample (initial_heading)
         self._last_window: LevelWindow | None = None
-        self.fit: TrackFit | None = None  # the best track fit at the last fix
+        self.fit: HeadingFit | None = None  # the track fit at the last fix
 
     # ------------------------------------------------------------------ samples
 
@@ -277,37 +277,12 @@ class Aligner:
     def _sigma_pos(self) -> float:
         return math.sqrt(float(np.mean([np.max(np.diag(self.fix_covariance(f))[:2]) for f in self._fixes])))
 
-    def _best_fit(self) -> TrackFit | None:
-        """The usable track fit with the smallest heading sigma over windows ending at the last fix.
-
-        Usable: the vessel moved throughout the window and the residuals follow
-        the model (:attr:`TrackFit.moving_throughout`, :attr:`TrackFit.consistent`).
-        Without one, the fit over the longest window (for the status: its speed).
-        """
+    def _best_fit(self) -> HeadingFit | None:
+        """The constrained track fit (:func:`insgps_ros.nav.track.fit_heading`) over the course window."""
         pts = list(self._points)
         if len(pts) < 5:
             return None
-        beta = self.noise.gyroscope_bias_sigma
-        window = float(self.values["init.course_window"])
-        best: TrackFit | None = None
-        longest: TrackFit | None = None
-        n_prev = -1
-        for frac in (1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12):
-            sub = [p for p in pts if p.t >= pts[-1].t - frac * window - 1e-9]
-            if len(sub) < 5 or len(sub) == n_prev:
-                continue
-            n_prev = len(sub)
-            fit = fit_track(sub, beta)
-            if fit is None:
-                continue
-            longest = longest or fit
-            if (
-                fit.moving_throughout
-                and fit.consistent
-                and (best is None or fit.heading_sigma < best.heading_sigma)
-            ):
-                best = fit
-        return best or longest
+        return fit_heading(pts, self.noise.gyroscope_bias_sigma)
 
     # ------------------------------------------------------------------ solution
 
@@ -367,25 +342,26 @@ class Aligner:
         max_sigma = math.radians(float(v["init.max_heading_sigma"]))
         crab = math.radians(float(v["init.course_sigma"]))
         fit = self.fit
-        if fit is not None and fit.moving_throughout and fit.consistent:
+        if fit is not None and fit.moving and fit.consistent:
             sigma = math.hypot(fit.heading_sigma, crab)
             if sigma <= max_sigma:
-                return fit.heading, sigma, f"GNSS track at {fit.speed:.2f} m/s over {fit.span:.0f} s"
+                return fit.heading, sigma, f"GNSS track at {fit.mean_speed[0]:.2f} m/s over {fit.span:.0f} s"
         fallback = self._straight_course()
         if fallback is not None:
             return fallback
         if fit is None:
             self.status = "waiting for heading: collecting GNSS fixes for the track"
-        elif not fit.speed > 3.0 * fit.speed_sigma:
+        elif not fit.moving:
             self.status = (
-                f"waiting for heading: not moving (GNSS speed {fit.speed:.2f} +- {fit.speed_sigma:.2f} m/s "
-                f"over {fit.span:.0f} s); set initial_heading, or get under way: the GNSS track gives the "
+                f"waiting for heading: not moving (mean GNSS speed {fit.mean_speed[0]:.2f} +- "
+                f"{fit.mean_speed[1]:.2f} m/s over {fit.span:.0f} s); set initial_heading, or get under way: "
+                "the GNSS track gives the "
                 "heading at any speed"
             )
-        elif not (fit.moving_throughout and fit.consistent):
+        elif not fit.consistent:
             self.status = (
-                f"waiting for heading: the vessel started, stopped or changed speed (GNSS speed "
-                f"{fit.speed:.2f} m/s); the GNSS track needs a few fixes more"
+                f"waiting for heading: the GNSS track does not fit a vessel moving along its bow "
+                f"(chi2 {fit.chi2:.0f} for {fit.dof}; crabbing, or fixes in error)"
             )
         else:
             self.status = (
@@ -466,12 +442,13 @@ class Aligner:
             return None
         t = np.array([s.t for s in window])
         w = np.array([s.w_ib_b for s in window])
-        u_dot, sigma_u_dot = fit.along_accel
-        u = fit.speed + u_dot * (t - fit.t)
-        moving = fit.speed > 3.0 * fit.speed_sigma
+        u_dot, sigma_u_dot = fit.mean_accel(float(t[0]))
+        u = fit.speed_at(t)
+        moving = fit.moving
         if not moving:
             u, u_dot, sigma_u_dot = np.zeros_like(t), 0.0, 0.0
-        # Vessel moving along its bow at speed u(t): a_b = dv_b/dt + w x v_b, v_b = [u, 0, 0].
+        # Vessel moving along its bow at speed u(t): a_b = dv_b/dt + w x v_b, v_b = [u, 0, 0]
+        # (the window's mean acceleration along the bow: levelling averages over the window).
         a = np.stack([np.full_like(t, u_dot), u * w[:, 2], -u * w[:, 1]], axis=1)
         lw = level_window(
             t,
@@ -507,7 +484,7 @@ class Aligner:
                 d2 = float(vel @ np.linalg.solve(P + sigma0**2 * np.eye(2), vel))
             except np.linalg.LinAlgError:
                 d2 = math.inf
-            if still and d2 < 9.21:  # chi2(2) 99 %: the track agrees with rest
+            if still and not fit.moving and d2 < 9.21:  # chi2(2) 99 %: the track agrees with rest
                 # Rest, sharpened by the track: information form of the two.
                 Pi = np.linalg.inv(P) + np.eye(2) / sigma0**2
                 Pv = np.linalg.inv(Pi)

@@ -61,6 +61,8 @@ from insgps_ros.nav.loosely_coupled import FilterConfig, fuse_position
 from insgps_ros.nav.rotation import dcm_to_euler, dcm_to_rotvec, euler_to_dcm
 from insgps_ros.nav.strapdown import NavState, mechanise
 
+#: While not aligned, the status line is logged again after this many seconds, s.
+NOT_ALIGNED_REPORT = 10.0
 #: A position jump between consecutive /ins/odom states larger than this means a correction, m.
 JUMP_THRESHOLD = 1e-6
 
@@ -200,6 +202,11 @@ class FusionComponent:
         self._missing_reported = 0  # IMU samples found missing up to the last /diagnostics
         self._align_status = "waiting for IMU and a valid GNSS fix"
         self._last_logged = ""
+        self._last_logged_t = -math.inf  # stamp of the last status logged while nothing is fused, s
+        self._fixes_received = 0  # on the GNSS topic, valid or not
+        self._fixes_valid = 0
+        self._invalid_reason = ""
+        self._default_sigma_logged = False
         self._dt = 0.01  # IMU interval, s (measured at alignment)
         self.gate = ImuGate(float(values["imu.loop_threshold"]), float(values["imu.gap_warning"]))
         self.mounting = Mounting.from_rpy_deg(values["imu.mounting_rpy"])  # type: ignore[arg-type]
@@ -213,6 +220,7 @@ class FusionComponent:
         self._fix_interval = math.nan  # nominal fix interval, s (median of the recent ones)
         self._fix_stamps: deque[float] = deque(maxlen=11)
         self._last_stamp = -math.inf  # stamp of the newest valid fix taken, s
+        self._frozen_run = 0  # frozen fixes in a row
         #: The last fix position, the INS antenna position and the stamp when it first came.
         self._repeat: tuple[tuple[float, float, float], NDArray, float] | None = None
 
@@ -265,9 +273,13 @@ class FusionComponent:
         result is the same, and the same as offline, where the bag's log time
         orders them.
         """
-        if fix_problem(fix) is not None:
+        self._fixes_received += 1
+        problem = fix_problem(fix)
+        if problem is not None:
             self.counters.fixes_invalid += 1
+            self._invalid_reason = problem
             return FusionOutput()
+        self._fixes_valid += 1
         if not self._imu or self._imu[-1].t < fix.t - STAMP_TOLERANCE:
             self._early.append(fix)
             while self._early[0].t < fix.t - float(self.values["ins.buffer_length"]):
@@ -279,6 +291,17 @@ class FusionComponent:
     def _take_fix(self, fix: GnssFix) -> FusionOutput:
         """A valid fix the IMU has caught up with: to the aligner, fused, or queued for its INS state."""
         out = FusionOutput()
+        if fix.cov_type == COVARIANCE_TYPE_UNKNOWN and not self._default_sigma_logged:
+            self._default_sigma_logged = True
+            out.log.append(
+                (
+                    DIAG_WARN,
+                    f"{self.values['gnss_topic']}: covariance type UNKNOWN, using gnss.default_sigma_h "
+                    f"{float(self.values['gnss.default_sigma_h']):.2f} m and gnss.default_sigma_v "
+                    f"{float(self.values['gnss.default_sigma_v']):.2f} m (set them to the receiver's "
+                    "accuracy)",
+                )
+            )
         if not self.aligned:
             self.aligner.on_fix(fix)
         if self.aligned and self.navs_cover(fix.t):
@@ -521,7 +544,9 @@ class FusionComponent:
             self._fix_interval = float(np.median(np.diff(self._fix_stamps)))
         if self._frozen(fix, at_fix):
             self.counters.fixes_frozen += 1
+            self._frozen_run += 1
             return out
+        self._frozen_run = 0
         self.ekf.flush()
         before = (self.ekf.x.copy(), self.ekf.P.copy(), self.ekf.Phi_since.copy())
         cov = self._fix_covariance(fix)
@@ -788,7 +813,7 @@ class FusionComponent:
         if imu_silence > timeout:
             return DIAG_ERROR, f"no {imu_topic} for {imu_silence:.1f} s"
         if not self.aligned:
-            return DIAG_WARN, self._align_status
+            return DIAG_WARN, self.waiting_for()
         if not self.internal and not (ins_silence is not None and ins_silence <= timeout):
             never = ins_silence is None or math.isinf(ins_silence)
             silent = "received" if never else f"for {ins_silence:.1f} s"
@@ -801,9 +826,39 @@ class FusionComponent:
                 f"{missing} IMU samples missing since the last report ({self.gate.missing} in all): "
                 "input queue overflow or driver"
             )
+        if self._run and self._run_jumped:
+            return DIAG_WARN, (
+                f"GNSS jumped at t={self._rejected_since:.3f} s: {len(self._run)} fixes rejected, believed "
+                f"after gnss.jump_reinit_after {float(self.values['gnss.jump_reinit_after']):.0f} s"
+            )
+        if self._frozen_run > 0:
+            return DIAG_WARN, (
+                f"GNSS frozen: the receiver repeats its position while the vessel moves ({self._frozen_run} "
+                "fixes not used)"
+            )
         if self._gnss_age() > 2.0:
             return DIAG_WARN, f"GNSS outage for {self._gnss_age():.1f} s: INS only"
         return DIAG_OK, "aligned"
+
+    def waiting_for(self) -> str:
+        """What the filter waits for before it can publish (not aligned yet), as one line."""
+        gnss = str(self.values["gnss_topic"])
+        if self._fixes_received == 0:
+            return f"waiting for GNSS: nothing received on {gnss}"
+        if self._fixes_valid == 0:
+            return (
+                f"waiting for a valid GNSS fix: all {self._fixes_received} fixes on {gnss} were invalid "
+                f"({self._invalid_reason})"
+            )
+        return self._align_status
+
+    def nothing_fused(self) -> str | None:
+        """Why nothing fused was published (one line), or None if the filter fused fixes."""
+        if self.counters.fixes_accepted > 0:
+            return None
+        if not self.aligned:
+            return f"never aligned: {self.waiting_for()}"
+        return f"aligned but no fix accepted ({self.counters.fixes_rejected} rejected by the gate)"
 
     def _diagnostics(
         self, t: float, force: bool, silence: tuple[float | None, float | None] | None = None
@@ -830,6 +885,9 @@ class FusionComponent:
             "velocities_accepted": str(c.velocities_accepted),
             "velocities_rejected_by_gate": str(c.velocities_rejected),
             "position_reinitialisations": str(c.reinitialisations),
+            "fixes_frozen": str(c.fixes_frozen),
+            "fixes_stale": str(c.fixes_stale),
+            "fixes_jumped": str(c.fixes_jumped),
             "imu_samples_dropped": str(sum(self.gate.counts.values())),
             "imu_samples_missing": str(self.gate.missing),
             "imu_gaps": str(self.gate.gaps),
@@ -840,7 +898,10 @@ class FusionComponent:
             values[f"gyro_bias_{axis}_rad_s"] = f"{g:.3e}"
         out.diagnostics.append((t, [DiagStatus("insgps_ros: fusion", level_, message, "insgps_ros", values)]))
         key = re.sub(r"[0-9.]+", "#", message.split(" for ")[0].split(":")[0])  # the kind, not the numbers
-        if level_ != DIAG_OK and key != self._last_logged:
+        # While nothing is fused the line is repeated now and then (a live node says why it is silent).
+        repeat = not self.aligned and t - self._last_logged_t >= NOT_ALIGNED_REPORT
+        if level_ != DIAG_OK and (key != self._last_logged or repeat):
+            self._last_logged_t = t
             # Progress of the alignment is news, not a warning, in the log; a missing input is.
             out.log.append((DIAG_OK if level_ == DIAG_WARN and not self.aligned else level_, message))
         self._last_logged = key if level_ != DIAG_OK else ""

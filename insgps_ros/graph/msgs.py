@@ -446,11 +446,26 @@ class ImuSample:
     frame_id: str = "imu_link"
 
 
+def _orientation(q: NDArray, cov: Any) -> NDArray | None:
+    """The driver's orientation, or None when it gives none.
+
+    None for a zero quaternion, and for the identity with an all-zero
+    covariance: what a driver that fills nothing publishes (the message's
+    defaults), which must not be taken for a heading of due East, level.
+    """
+    if not q.any():
+        return None
+    if q[0] == q[1] == q[2] == 0.0 and abs(q[3]) == 1.0 and not any(float(c) for c in cov):
+        return None
+    return q
+
+
 def imu_from_msg(msg: Any) -> ImuSample:
     """``sensor_msgs/Imu`` to :class:`ImuSample`.
 
     The orientation is taken as absent (None) when ``orientation_covariance[0]``
-    is -1 (REP-145) or the quaternion is all zeros.
+    is -1 (REP-145), the quaternion is all zeros, or it is the identity with an
+    all-zero covariance (a driver that fills nothing).
 
     Parameters
     ----------
@@ -469,9 +484,7 @@ def imu_from_msg(msg: Any) -> ImuSample:
             pass
     q = None
     if msg.orientation_covariance[0] != -1.0:
-        q = _xyzw(msg.orientation)
-        if not q.any():
-            q = None
+        q = _orientation(_xyzw(msg.orientation), msg.orientation_covariance)
     return ImuSample(
         t=stamp_to_t(msg.header.stamp),
         f_ib_b=_xyz(msg.linear_acceleration),
@@ -1052,9 +1065,7 @@ def imu_from_cdr(data: bytes | memoryview) -> ImuSample:
     v = _IMU_BODY.unpack_from(data, 4 + pos + (-pos % 8))
     q = None
     if v[4] != -1.0:
-        q = np.array(v[0:4])
-        if not q.any():
-            q = None
+        q = _orientation(np.array(v[0:4]), v[4:13])
     return ImuSample(
         t=STAMPS.remember(ns),
         f_ib_b=np.array(v[25:28]),

@@ -383,3 +383,288 @@ def fit_track(points: list[TrackPoint], beta_sigma: float = math.inf) -> TrackFi
         n,
         last.t - points[0].t,
     )
+
+
+@dataclass(frozen=True)
+class HeadingFit:
+    """The constrained track model fitted over a window, at its last point (:func:`fit_heading`).
+
+    Attributes
+    ----------
+    t : float
+        Epoch of the solution (the last point), s.
+    heading : float
+        ENU yaw of the body x axis at :attr:`t` (counter-clockwise from East), rad.
+    heading_sigma : float
+        Its 1-sigma from the fit (crab angle not included), rad.
+    times, speeds : ndarray, shape (n,)
+        Fix epochs (s) and the speed along the bow there (m/s).
+    speed_cov : ndarray, shape (n, n)
+        Covariance of :attr:`speeds`, m^2/s^2.
+    drift : float
+        Drift rate of the tracked heading (gyro bias), rad/s.
+    chi2 : float
+        Weighted residual sum of squares of the fixes.
+    dof : int
+        Degrees of freedom of the fixes' residuals.
+    e : complex
+        ``exp(i yaw_L(t))`` of the tracker.
+    cov_heading_speed : float
+        Covariance of the heading and the last speed, rad m/s.
+    """
+
+    t: float
+    heading: float
+    heading_sigma: float
+    times: NDArray
+    speeds: NDArray
+    speed_cov: NDArray
+    drift: float
+    chi2: float
+    dof: int
+    e: complex
+    cov_heading_speed: float
+
+    @property
+    def n(self) -> int:
+        """Number of fixes."""
+        return len(self.times)
+
+    @property
+    def span(self) -> float:
+        """Time spanned, s."""
+        return float(self.times[-1] - self.times[0])
+
+    @property
+    def speed(self) -> float:
+        """Speed along the bow at :attr:`t`, m/s."""
+        return float(self.speeds[-1])
+
+    @property
+    def speed_sigma(self) -> float:
+        """1-sigma of :attr:`speed`, m/s."""
+        return math.sqrt(float(self.speed_cov[-1, -1]))
+
+    @property
+    def mean_speed(self) -> tuple[float, float]:
+        """Mean speed over the window and its 1-sigma, m/s."""
+        g = np.zeros(self.n)
+        dt = np.diff(self.times)
+        g[:-1] += 0.5 * dt
+        g[1:] += 0.5 * dt
+        g /= self.span
+        return float(g @ self.speeds), math.sqrt(max(float(g @ self.speed_cov @ g), 0.0))
+
+    @property
+    def moving(self) -> bool:
+        """True if the mean speed over the window is positive beyond 3 sigma."""
+        v, sigma = self.mean_speed
+        return v > 3.0 * sigma
+
+    @property
+    def velocity_enu(self) -> NDArray:
+        """Horizontal velocity (East, North) at :attr:`t`, m/s."""
+        return self.speed * np.array([math.cos(self.heading), math.sin(self.heading)])
+
+    @property
+    def velocity_cov(self) -> NDArray:
+        """2x2 covariance of :attr:`velocity_enu` (speed along, heading across), m^2/s^2."""
+        u = np.array([math.cos(self.heading), math.sin(self.heading)])
+        n = np.array([-u[1], u[0]])
+        s = self.speed
+        return (
+            self.speed_cov[-1, -1] * np.outer(u, u)
+            + (s * self.heading_sigma) ** 2 * np.outer(n, n)
+            + s * self.cov_heading_speed * (np.outer(u, n) + np.outer(n, u))
+        )
+
+    def speed_at(self, t: float | NDArray) -> NDArray:
+        """Speed along the bow at ``t`` (s), linear between the fixes, m/s."""
+        return np.interp(t, self.times, self.speeds)
+
+    def mean_accel(self, since: float) -> tuple[float, float]:
+        """Mean along-bow acceleration from ``since`` to :attr:`t` and its 1-sigma, m/s^2."""
+        T = self.t - since
+        if T <= 0.0:
+            return 0.0, math.inf
+        w = np.interp(since, self.times, np.arange(self.n, dtype=float))
+        j0 = int(min(math.floor(w), self.n - 2))
+        lam = w - j0
+        g = np.zeros(self.n)
+        g[-1] += 1.0 / T
+        g[j0] -= (1.0 - lam) / T
+        g[j0 + 1] -= lam / T
+        return float(g @ self.speeds), math.sqrt(max(float(g @ self.speed_cov @ g), 0.0))
+
+    @property
+    def consistent(self) -> bool:
+        """True if the fixes' residuals pass the chi-square test at 99.9 % (the model holds)."""
+        from scipy.stats import chi2
+
+        return self.dof <= 0 or self.chi2 <= float(chi2.ppf(0.999, self.dof))
+
+
+def fit_heading(
+    points: list[TrackPoint],
+    beta_sigma: float = math.inf,
+    accel_sigma: float = 0.3,
+    max_points: int = 40,
+) -> HeadingFit | None:
+    """Fit the track with one heading offset for the whole window and a free speed profile.
+
+    The model (module docstring) with the speed ``s_j`` at every fix, linear
+    between fixes, one heading offset ``psi0`` and a constant drift ``beta`` of
+    the tracked heading (about the last fix, ``t_m``)::
+
+        p_k = p0 + sum_{j<k} exp(i psi0) (1 + i beta (tbar_j - t_m)) (s_j A_j + s_{j+1} B_j)
+        A_j = integral_j (1 - lambda) exp(i yaw_L),  B_j = integral_j lambda exp(i yaw_L)
+
+    (``lambda`` from 0 to 1 over segment ``j``; both from the tracker's ``D0``,
+    ``D1``). Unlike the linear model of :func:`fit_track` every segment shares
+    ``psi0``, and a vessel at rest has ``s = 0`` there (the fixes at rest tell
+    nothing about the heading, and the fit knows it): starting from the
+    quay, stopping, speeding up are in the model. Priors: speed changes
+    ``s_{j+1} - s_j`` of ``0 +- accel_sigma dt``, and ``beta`` of
+    ``0 +- beta_sigma``. Gauss-Newton from the linear fit's solution (forward
+    motion: a vessel going astern is taken for one going ahead on the
+    opposite heading). The covariance is scaled up by the residuals when they
+    exceed the fixes' noise.
+
+    Parameters
+    ----------
+    points : list of TrackPoint
+        In time order; at least 5 (runs of consecutive fixes merged into their
+        means down to ``max_points``; the last one kept).
+    beta_sigma : float
+        1-sigma of the drift of the tracked heading, rad/s.
+    accel_sigma : float
+        1-sigma of the along-bow acceleration, m/s^2.
+    max_points : int
+        Largest number of (merged) points used.
+
+    Returns
+    -------
+    HeadingFit or None
+        None with fewer than 5 points, or when the vessel does not move enough
+        for the linear fit to give a direction.
+    """
+    if len(points) > max_points:
+        points = _merge_points(points, math.ceil(len(points) / max_points))
+    lin = fit_track(points, beta_sigma)
+    if lin is None or abs(lin.c) == 0.0:
+        return None
+    n = len(points)
+    last = points[-1]
+    t = np.array([p.t for p in points])
+    t_m = last.t
+    dt = np.diff(t)
+    dD0 = np.array([points[j + 1].d0 - points[j].d0 for j in range(n - 1)])
+    dD1 = np.array([points[j + 1].d1 - points[j].d1 for j in range(n - 1)])
+    # integral of lambda e over segment j: (integral (tau - t0) e - (t_j - t0) integral e) / dt_j
+    B = (dD1 - (t[:-1] - last.t0) * dD0) / dt
+    A = dD0 - B
+    tbar = 0.5 * (t[:-1] + t[1:]) - t_m
+    z = np.array([p.p for p in points])
+    sig = np.sqrt(np.array([p.var for p in points]))
+    # Initial guess from the linear fit: heading offset of c, speeds from the linear model.
+    psi0 = math.atan2(lin.c.imag, lin.c.real)
+    u = np.array([lin.c.real, lin.c.imag]) / abs(lin.c)
+    s = (u[0] * lin.c.real + u[1] * lin.c.imag) + (u[0] * lin.w1.real + u[1] * lin.w1.imag) * (t - t_m)
+    beta = 0.0
+    p0 = complex(z[0])
+    nu = n + 4  # p0 (2), psi0, beta, s_0..s_{n-1}
+    n_prior = (n - 1) + (1 if math.isfinite(beta_sigma) else 0)
+    cov = np.eye(nu)
+    chi2 = math.inf
+    lower = np.tri(n, n - 1, -1)  # lower[k, j] = 1 for j < k
+    for _ in range(8):
+        rot = complex(math.cos(psi0), math.sin(psi0))
+        drift = 1.0 + 1j * beta * tbar
+        seg_s = s[:-1] * A + s[1:] * B  # (n-1,) complex, without rot and drift
+        seg = rot * drift * seg_s
+        p = p0 + np.concatenate([[0.0], np.cumsum(seg)])
+        # Jacobian of the complex positions: columns p0x, p0y, psi0, beta, s_j.
+        Jc = np.zeros((n, nu), complex)
+        Jc[:, 0] = 1.0
+        Jc[:, 1] = 1j
+        Jc[:, 2] = 1j * (p - p0)
+        Jc[1:, 3] = np.cumsum(rot * 1j * tbar * seg_s)
+        # p_k takes d seg_j / d s_j = rot drift A_j and d seg_j / d s_{j+1} = rot drift B_j for every j < k.
+        Jc[:, 4 : 3 + n] += lower * (rot * drift * A)
+        Jc[:, 5 : 4 + n] += lower * (rot * drift * B)
+        r = (z - p) / sig
+        J = np.zeros((2 * n + n_prior, nu))
+        res = np.zeros(2 * n + n_prior)
+        J[0 : 2 * n : 2] = Jc.real / sig[:, None]
+        J[1 : 2 * n : 2] = Jc.imag / sig[:, None]
+        res[0 : 2 * n : 2] = r.real
+        res[1 : 2 * n : 2] = r.imag
+        k = 2 * n
+        rows = np.arange(n - 1)
+        wa = 1.0 / (accel_sigma * dt)
+        J[k + rows, 4 + rows] = -wa
+        J[k + rows, 5 + rows] = wa
+        res[k : k + n - 1] = -(s[1:] - s[:-1]) * wa
+        if math.isfinite(beta_sigma):
+            J[-1, 3] = 1.0 / max(beta_sigma, 1e-12)
+            res[-1] = -beta / max(beta_sigma, 1e-12)
+        N = J.T @ J
+        try:
+            cov = np.linalg.inv(N)
+        except np.linalg.LinAlgError:
+            return None
+        step = cov @ (J.T @ res)
+        p0 += complex(step[0], step[1])
+        psi0 += float(step[2])
+        beta += float(step[3])
+        s = s + step[4:]
+        chi2 = float(res[: 2 * n] @ res[: 2 * n])
+        if abs(step[2]) < 1e-7 and np.max(np.abs(step[4:])) < 1e-6:
+            break
+    dof = max(2 * n - nu + n_prior, 1)
+    cov = cov * max(1.0, chi2 / max(2 * n - 4, 1))
+    e = last.e
+    heading = psi0 + math.atan2(e.imag, e.real)
+    heading = math.atan2(math.sin(heading), math.cos(heading))
+    return HeadingFit(
+        t_m,
+        heading,
+        math.sqrt(float(cov[2, 2])),
+        t,
+        s,
+        cov[4:, 4:],
+        beta,
+        chi2,
+        max(2 * n - 4, 1) if dof > 0 else 1,
+        e,
+        float(cov[2, 4 + n - 1]),
+    )
+
+
+def _merge_points(points: list[TrackPoint], m: int) -> list[TrackPoint]:
+    """Runs of ``m`` consecutive points merged into their means (variance / m), the last point kept alone.
+
+    The model is nearly linear over a run (a second or two), so the mean
+    position and the mean integrals make one point with the information of
+    ``m`` (:func:`fit_heading` stays small at high fix rates).
+    """
+    last = points[-1]
+    body = points[:-1]
+    out = []
+    for i in range(0, len(body), m):
+        run = body[i : i + m]
+        k = len(run)
+        e = sum(p.e for p in run) / k
+        out.append(
+            TrackPoint(
+                sum(p.t for p in run) / k,
+                sum(p.p for p in run) / k,
+                sum(p.var for p in run) / (k * k),
+                sum(p.d0 for p in run) / k,
+                sum(p.d1 for p in run) / k,
+                e / abs(e) if abs(e) > 0.0 else run[-1].e,
+                last.t0,
+            )
+        )
+    out.append(last)
+    return out
