@@ -22,30 +22,17 @@ from pathlib import Path
 
 import yaml
 
-from insgps_ros.faults import Edit, drop_imu, freeze_fixes, offset_fixes, recovery, rewrite
+from insgps_ros.faults import (
+    STRAIGHT_5,
+    TURN_WAVES,
+    Edit,
+    drop_imu,
+    freeze_fixes,
+    offset_fixes,
+    recovery,
+    rewrite,
+)
 from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
-
-#: A turn in waves (harbour_patrol's sea and receiver): under way at 4.25 m/s from 25 s,
-#: a 5 deg/s turn from 60 s to 110 s.
-TURN_WAVES = {
-    "base": "harbour_patrol",
-    "name": "turn_waves",
-    "duration": 160.0,
-    "pulses": [
-        {"start": 5.0, "end": 25.0, "surge_accel": 0.25, "ramp": 3.0},
-        {"start": 60.0, "end": 110.0, "yaw_rate": 5.0, "ramp": 3.0},
-    ],
-    "gnss": {"outages": [], "no_fix_probability": 0.0},
-}
-#: Straight at 5 m/s from the start, a gentle turn later.
-STRAIGHT_5 = {
-    "base": "harbour_patrol",
-    "name": "straight_5",
-    "duration": 140.0,
-    "start": {"speed": 5.0},
-    "pulses": [{"start": 110.0, "end": 130.0, "yaw_rate": 3.0, "ramp": 3.0}],
-    "gnss": {"outages": [], "no_fix_probability": 0.0},
-}
 
 #: name -> (scenario, extra GNSS outages, edit, fault interval)
 CASES: dict[str, tuple[dict, tuple[tuple[float, float], ...], Edit | None, tuple[float, float]]] = {
@@ -53,6 +40,7 @@ CASES: dict[str, tuple[dict, tuple[tuple[float, float], ...], Edit | None, tuple
     "gap_0.5s": (TURN_WAVES, (), drop_imu(70.0, 0.5), (70.0, 70.5)),
     "gap_2s": (TURN_WAVES, (), drop_imu(70.0, 2.0), (70.0, 72.0)),
     "gap_5s": (TURN_WAVES, (), drop_imu(70.0, 5.0), (70.0, 75.0)),
+    "gap_5s_50hz": ({**TURN_WAVES, "imu_rate": 50.0}, (), drop_imu(70.0, 5.0), (70.0, 75.0)),
     "gap_0.6s_in_outage": (TURN_WAVES, ((60.0, 90.0),), drop_imu(75.0, 0.6), (60.0, 90.0)),
     "offset_300m_40s": (TURN_WAVES, (), offset_fixes(70.0, 110.0, 300.0), (70.0, 110.0)),
     "frozen_20s_5mps": (STRAIGHT_5, (), freeze_fixes(60.0, 80.0), (60.0, 80.0)),

@@ -9,6 +9,8 @@ stream (``(topic, log_ns, msg)`` in log-time order):
 * :func:`offset_fixes`: the fixes are offset (a multipath trap, a datum switch);
 * :func:`invalid_fixes`: every fix carries another status (``STATUS_UNKNOWN`` ...).
 
+:data:`TURN_WAVES` and :data:`STRAIGHT_5` are the scenarios the faults are crafted on.
+
 :func:`recovery` measures an output bag against its ``/ground_truth/odom``:
 horizontal error, whether it lies inside the published 3-sigma ellipse, and the
 re-initialisations counted on ``/diagnostics``.
@@ -31,6 +33,29 @@ Edit = Callable[[Iterator[Message]], Iterator[Message]]
 
 #: chi-square(2) point of the 3-sigma (99.73 %) ellipse, ``-2 ln(1 - 0.9973)``.
 CHI2_2DOF_3SIGMA = -2.0 * math.log(1.0 - 0.9973)
+
+
+#: A turn in waves (harbour_patrol's sea and receiver): under way at 4.25 m/s from 25 s,
+#: a 5 deg/s turn from 60 s to 110 s.
+TURN_WAVES = {
+    "base": "harbour_patrol",
+    "name": "turn_waves",
+    "duration": 160.0,
+    "pulses": [
+        {"start": 5.0, "end": 25.0, "surge_accel": 0.25, "ramp": 3.0},
+        {"start": 60.0, "end": 110.0, "yaw_rate": 5.0, "ramp": 3.0},
+    ],
+    "gnss": {"outages": [], "no_fix_probability": 0.0},
+}
+#: Straight at 5 m/s from the start, a gentle turn later.
+STRAIGHT_5 = {
+    "base": "harbour_patrol",
+    "name": "straight_5",
+    "duration": 140.0,
+    "start": {"speed": 5.0},
+    "pulses": [{"start": 110.0, "end": 130.0, "yaw_rate": 3.0, "ramp": 3.0}],
+    "gnss": {"outages": [], "no_fix_probability": 0.0},
+}
 
 
 def rewrite(src: str | Path, dst: str | Path, edit: Edit, sensor_topics: tuple[str, ...] = ()) -> Path:
@@ -175,7 +200,8 @@ def recovery(
         ``max_during``: largest horizontal error during the fault, m;
         ``h_back``: RMS horizontal error over the judging window, m;
         ``nees_back``: largest horizontal NEES there (inside the published 3-sigma
-        ellipse: below :data:`CHI2_2DOF_3SIGMA`, 11.8);
+        ellipse: below :data:`CHI2_2DOF_3SIGMA`, 11.8); ``inside_back``: the share of
+        its epochs inside that ellipse;
         ``d_back``: largest horizontal distance from the fault-free run there, m
         (NaN without ``reference``); ``inside_3sigma_after``: fraction of the epochs
         from ``end + settle`` on inside the 3-sigma ellipse; ``max_after``: largest
@@ -206,6 +232,7 @@ def recovery(
         "max_during": peak(h, during),
         "h_back": float(np.sqrt(np.mean(h[back] ** 2))) if back.any() else math.nan,
         "nees_back": peak(nees, back),
+        "inside_back": float(np.mean(nees[back] <= CHI2_2DOF_3SIGMA)) if back.any() else math.nan,
         "d_back": d_back,
         "inside_3sigma_after": float(np.mean(nees[after] <= CHI2_2DOF_3SIGMA)) if after.any() else math.nan,
         "max_after": peak(h, after),

@@ -221,8 +221,8 @@ class FusionComponent:
         self._fix_stamps: deque[float] = deque(maxlen=11)
         self._last_stamp = -math.inf  # stamp of the newest valid fix taken, s
         self._frozen_run = 0  # frozen fixes in a row
-        #: The last fix position, the INS antenna position and the stamp when it first came.
-        self._repeat: tuple[tuple[float, float, float], NDArray, float] | None = None
+        #: The last fix position and the stamp when it first came.
+        self._repeat: tuple[tuple[float, float, float], float] | None = None
 
     # ------------------------------------------------------------------ inputs
 
@@ -583,19 +583,22 @@ class FusionComponent:
         """True if ``fix`` repeats the last position to the last digit while the INS has moved.
 
         Some receivers repeat their last position with fresh stamps when they
-        lose lock. A repeat is believed (a receiver's static hold) while the INS
-        antenna has moved less than 3 sigma (velocity sigma times the time) since
-        that position first came.
+        lose lock. A repeat is believed (a receiver's static hold) unless the INS
+        has moved more than 3 sigma since that position first came: its
+        horizontal speed times the time, against the speed's sigma times the
+        time (and 0.1 m).
         """
-        assert self.ekf is not None and self.config is not None
+        assert self.ekf is not None
         pos = (fix.lat_rad, fix.lon_rad, fix.alt_m)
-        r_ant = at.r_e - at.v_e * (at.t - fix.t) + at.C_b_e @ self.config.lever_arm
         if self._repeat is None or self._repeat[0] != pos:
-            self._repeat = (pos, r_ant, fix.t)
+            self._repeat = (pos, fix.t)
             return False
-        dt = fix.t - self._repeat[2]
-        sigma = math.sqrt(dt * dt * float(np.trace(self.ekf.P[DV, DV])) + 1e-4)
-        return float(np.linalg.norm(r_ant - self._repeat[1])) > 3.0 * sigma
+        dt = fix.t - self._repeat[1]
+        C = C_e_n(fix.lat_rad, fix.lon_rad)
+        v_h = (C @ at.v_e)[:2]
+        P_h = (C @ self.ekf.P[DV, DV] @ C.T)[:2, :2]
+        moved = float(np.linalg.norm(v_h)) * dt
+        return moved > max(3.0 * math.sqrt(float(np.trace(P_h))) * dt, 0.1)
 
     def _feed_back(self, at: NavState) -> FusionOutput:
         """Close the loop at the update's epoch ``at`` (the state the measurement was taken with).

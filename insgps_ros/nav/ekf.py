@@ -260,10 +260,11 @@ class MotionHistory:
         A_x = int_0^gap e_x ds,  B_x = int_0^gap int_0^s e_x,  C_w = int_0^gap int_0^s int_0^u e_w
         dpsi = A_w,   dv = A_f + F_vpsi B_w,   dr = B_f + F_vpsi C_w      (F_vpsi = -[f_e x])
 
-    :meth:`bridge_covariance` takes the covariance of ``[A_f, B_f, A_w, B_w, C_w]``
-    empirically from the motion seen before the gap (every window of the history
-    that long, its last value standing for the bridging sample) and maps it to
-    the 15 INS states. Waves (an oscillating rate) give a large attitude error
+    :meth:`bridge_covariance` takes the covariance of each of ``A_f, B_f, A_w, B_w,
+    C_w`` empirically from the motion seen before the gap (every window of the
+    history that long, its last value standing for the bridging sample; the
+    correlations between them are left out, see there) and maps it to the 15
+    INS states. Waves (an oscillating rate) give a large attitude error
     with a velocity error of its own, a steady turn almost none; a constant input
     error would tie velocity to attitude (``dv = F_vpsi dpsi gap / 2``), which an
     oscillating error does not do.
@@ -335,6 +336,11 @@ class MotionHistory:
         r = gap / (m * float(np.median(tau)))
         S = S * np.repeat([r, r * r, r, r * r, r**3], 3)
         cov = (S.T @ S) / len(S)
+        # Keep only the covariance within each integral: the history's few independent windows give
+        # noisy cross-correlations, which would let the first fix after the gap turn a velocity
+        # error into a tilt of the wrong axis. Without them the tilt comes from the velocity growth.
+        mask = np.kron(np.eye(5), np.ones((3, 3)))
+        cov = cov * mask
         F_vpsi = F[DV, PSI]
         M = np.zeros((N_INS_STATES, 15))
         M[DR, 3:6] = _I3
