@@ -48,6 +48,7 @@ DEMO_SCENARIOS: tuple[str, ...] = (
     "paper_planar",
     "paper_planar_outage",
     "harbour_patrol",
+    "survey_slow",
 )
 
 #: 95 % point of the chi-square distribution with 2 degrees of freedom, ``-2 ln 0.05``.

@@ -91,12 +91,12 @@ class Alignment:
 
 @dataclass
 class _Still:
-    """The last window that passed the levelling premise, carried forward with the gyros."""
+    """A window that passed the levelling premise; carried forward with the gyros when used."""
 
     t: float  # end of the window, s
     fix: GnssFix  # the fix at its end (for the Earth's rotation since)
     C_level_n: NDArray  # attitude there, yaw 0
-    q: tuple[float, float, float, float]  # C_b_L carried since, (w, x, y, z)
+    q: tuple[float, float, float, float]  # the gyro-integrated attitude (inertial) there, (w, x, y, z)
     window: LevelWindow
 
 
@@ -154,13 +154,6 @@ def _quat_dcm(q: tuple[float, float, float, float]) -> NDArray:
     return quat_to_dcm(np.array([x, y, z, w]))
 
 
-def _dcm_quat(C: NDArray) -> tuple[float, float, float, float]:
-    from insgps_ros.nav.rotation import dcm_to_quat
-
-    x, y, z, w = (float(v) for v in dcm_to_quat(C))
-    return (w, x, y, z)
-
-
 class Aligner:
     """Collects IMU samples and fixes until an initial solution can be given.
 
@@ -190,7 +183,8 @@ class Aligner:
         self._origin: GnssFix | None = None  # of the local ENU frame of the track points
         self._C_origin: NDArray | None = None
         self._r_origin: NDArray | None = None
-        self._still: _Still | None = None
+        self._stills: deque[_Still] = deque()  # windows that passed the premise, one per fix
+        self._q = (1.0, 0.0, 0.0, 0.0)  # body attitude integrated with the gyros alone (inertial)
         self._first_e: complex | None = None  # tracked heading at the first sample (initial_heading)
         self._last_window: LevelWindow | None = None
         self.fit: HeadingFit | None = None  # the track fit at the last fix
@@ -212,9 +206,9 @@ class Aligner:
     def _track(self, s: ImuSample) -> None:
         """Tracked heading and track integrals; the still level carried with the gyros; the window."""
         f, w = s.f_ib_b, s.w_ib_b
-        if self._imu and self._still is not None:
+        if self._imu:
             h = 0.5 * (s.t - self._imu[-1].t)
-            self._still.q = _quat_mul_small(self._still.q, float(w[0]) * h, float(w[1]) * h, float(w[2]) * h)
+            self._q = _quat_mul_small(self._q, float(w[0]) * h, float(w[1]) * h, float(w[2]) * h)
         self.tracker.update(
             s.t, (float(f[0]), float(f[1]), float(f[2])), (float(w[0]), float(w[1]), float(w[2]))
         )
@@ -272,7 +266,10 @@ class Aligner:
         self._last_window = lw
         if lw.still:
             C = euler_to_dcm(lw.roll, lw.pitch, 0.0)
-            self._still = _Still(window[-1].t, fix, C, _dcm_quat(C), lw)
+            self._stills.append(_Still(window[-1].t, fix, C, self._q, lw))
+        window_s = float(self.values["init.course_window"])
+        while self._stills and self._stills[0].t < fix.t - window_s:
+            self._stills.popleft()
 
     def _sigma_pos(self) -> float:
         return math.sqrt(float(np.mean([np.max(np.diag(self.fix_covariance(f))[:2]) for f in self._fixes])))
@@ -398,22 +395,8 @@ class Aligner:
         tilt0 = math.radians(float(self.values["init.tilt_sigma"]))
         C_n = C_n_e(fix.lat_rad, fix.lon_rad)
         options: list[tuple[float, NDArray, NDArray, str]] = []
-        still = self._still
-        if still is not None:
-            # Carried with the gyros from the still window: C_b_e = R_earth(T) C_n_e(then) Rz(psi0) C_b_L.
-            T = last.t - still.t
-            C_L_e = C_n_e(still.fix.lat_rad, still.fix.lon_rad)
-            C_b_L = _quat_dcm(still.q)
-            psi0 = 0.0
-            for _ in range(3):
-                C_b_e = earth_rotation(T) @ C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ C_b_L
-                C_b_n = C_n.T @ C_b_e
-                psi0 += yaw - math.atan2(C_b_n[1, 0], C_b_n[0, 0])
-            C_b_e = earth_rotation(T) @ C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ C_b_L
-            C_level_e = C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ still.C_level_n
-            sigma = math.hypot(tilt0, self.noise.gyroscope_bias_sigma * T)
-            how = "levelled at rest" if T < 1.0 else f"levelled {T:.0f} s before, carried by the gyros"
-            options.append((sigma, C_b_e, C_level_e, how))
+        for still in self._stills:
+            options.append(self._carried(still, fix, last, yaw, tilt0))
         moving = self._level_in_motion(yaw, tilt0)
         if moving is not None:
             sigma, roll, pitch, how = moving
@@ -428,6 +411,38 @@ class Aligner:
             return None
         sigma, C_b_e, C_level_e, how = min(options, key=lambda o: o[0])
         return C_b_e, C_level_e, sigma, how
+
+    def _carried(
+        self, still: _Still, fix: GnssFix, last: ImuSample, yaw: float, tilt0: float
+    ) -> tuple[float, NDArray, NDArray, str]:
+        """A still window's level carried with the gyros to the last sample: (sigma, C_b_e, C_level_e, how).
+
+        ``C_b_e = R_earth(T) C_n_e(then) Rz(psi0) C_level_n C_b_now^b_then`` with ``psi0`` such that
+        the heading is ``yaw``, the body rotation from the gyro-integrated attitudes.
+        """
+        T = last.t - still.t
+        C_n = C_n_e(fix.lat_rad, fix.lon_rad)
+        C_L_e = C_n_e(still.fix.lat_rad, still.fix.lon_rad)
+        C_b_L = still.C_level_n @ _quat_dcm(still.q).T @ _quat_dcm(self._q)
+        psi0 = 0.0
+        for _ in range(3):
+            C_b_e = earth_rotation(T) @ C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ C_b_L
+            C_b_n = C_n.T @ C_b_e
+            psi0 += yaw - math.atan2(C_b_n[1, 0], C_b_n[0, 0])
+        C_b_e = earth_rotation(T) @ C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ C_b_L
+        C_level_e = C_L_e @ euler_to_dcm(0.0, 0.0, psi0) @ still.C_level_n
+        sigma = math.hypot(tilt0, self.noise.gyroscope_bias_sigma * T)
+        # The window passed the IMU's check, which cannot see a steady acceleration: unless the
+        # track shows the vessel at rest then, the level is as uncertain as the track's
+        # acceleration over the window.
+        fit = self.fit
+        if fit is not None:
+            v, sv = fit.mean_speed_over(still.t - still.window.span - 5.0, still.t)
+            if v > 3.0 * sv:
+                _, sa = fit.accel_over(still.t - still.window.span, still.t)
+                sigma = math.hypot(sigma, sa / 9.8)
+        how = "levelled at rest" if T < 1.0 else f"levelled {T:.0f} s before, carried by the gyros"
+        return sigma, C_b_e, C_level_e, how
 
     def _level_in_motion(self, yaw: float, tilt0: float) -> tuple[float, float, float, str] | None:
         """Level the last window with the GNSS track's kinematic acceleration removed.

@@ -54,13 +54,24 @@ from insgps_ros.graph.msgs import (
     Odom,
 )
 from insgps_ros.graph.params import Value, imu_noise
-from insgps_ros.nav.alignment import level
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
-from insgps_ros.nav.ekf import BA, BG, DR, DV, PSI, ErrorStateEKF, GnssErrorProcess, velocity_measurement
-from insgps_ros.nav.loosely_coupled import FilterConfig, fuse_position
+from insgps_ros.nav.ekf import (
+    BA,
+    BG,
+    DR,
+    DV,
+    PSI,
+    ErrorStateEKF,
+    GnssErrorProcess,
+    chi2_threshold,
+    velocity_measurement,
+)
+from insgps_ros.nav.loosely_coupled import FilterConfig, fuse_position, white_gnss_covariance_e
 from insgps_ros.nav.rotation import dcm_to_euler, dcm_to_rotvec, euler_to_dcm
 from insgps_ros.nav.strapdown import NavState, mechanise
 
+#: Roll and pitch 1-sigma (at least) after a re-initialisation, deg.
+REINIT_TILT_SIGMA = 2.0
 #: While not aligned, the status line is logged again after this many seconds, s.
 NOT_ALIGNED_REPORT = 10.0
 #: A position jump between consecutive /ins/odom states larger than this means a correction, m.
@@ -217,6 +228,7 @@ class FusionComponent:
         self._run: deque[tuple[GnssFix, NDArray]] = deque()  # its fixes and their ENU covariances
         self._run_jumped = False  # the run began right after an accepted fix: the fixes jumped
         self._last_accepted_t = -math.inf  # stamp of the last fix the gate accepted, s
+        self._last_innovation: tuple[NDArray, NDArray] | None = None  # its innovation and R, ECEF
         self._fix_interval = math.nan  # nominal fix interval, s (median of the recent ones)
         self._fix_stamps: deque[float] = deque(maxlen=11)
         self._last_stamp = -math.inf  # stamp of the newest valid fix taken, s
@@ -556,9 +568,12 @@ class FusionComponent:
         if not result.accepted:
             self.counters.fixes_rejected += 1
             if not self._run:
-                # The fix before was accepted, one interval ago: the fixes jumped, not the INS
-                # (whose covariance covers its drift and its gaps). Believed only much later.
-                self._run_jumped = fix.t - self._last_accepted_t <= 2.5 * self._fix_interval
+                # The fix before was accepted one interval ago and the innovation stepped beyond both
+                # fixes' noise: the fixes jumped, not the INS (an INS that drifts away makes the
+                # innovations grow from fix to fix, not step). Believed only much later.
+                self._run_jumped = fix.t - self._last_accepted_t <= 2.5 * self._fix_interval and (
+                    self._innovation_stepped(result.innovation, fix, cov)
+                )
                 if self._run_jumped:
                     self.counters.fixes_jumped += 1
                     jump = float(np.linalg.norm(result.innovation))
@@ -574,10 +589,25 @@ class FusionComponent:
         self._rejected_since = math.inf
         self._run.clear()
         self._last_accepted_t = fix.t
+        self._last_innovation = (result.innovation, self._white_R(fix, cov))
         self.counters.fixes_accepted += 1
         self._record(before, at_fix)
         out.extend(self._feed_back(at_fix))
         return out
+
+    def _white_R(self, fix: GnssFix, cov: NDArray) -> NDArray:
+        assert self.config is not None
+        return white_gnss_covariance_e(cov, fix.lat_rad, fix.lon_rad, self.config)
+
+    def _innovation_stepped(self, innovation: NDArray, fix: GnssFix, cov: NDArray) -> bool:
+        """True if the innovation differs from the last accepted one beyond both fixes' white noise."""
+        if self._last_innovation is None:
+            return False
+        y0, R0 = self._last_innovation
+        d = innovation - y0
+        S = R0 + self._white_R(fix, cov)
+        gate = chi2_threshold(float(self.values["gnss.gate_probability"]), 3)
+        return float(d @ np.linalg.solve(S, d)) > gate
 
     def _frozen(self, fix: GnssFix, at: NavState) -> bool:
         """True if ``fix`` repeats the last position to the last digit while the INS has moved.
@@ -660,10 +690,9 @@ class FusionComponent:
         """The gate has rejected every fix for ``key`` seconds: start again from the fixes.
 
         Position from the fix; velocity from the run of rejected fixes (a
-        least-squares quadratic in time, its end point); roll and pitch levelled
-        again from the recent samples; heading from the course over ground when
-        the fixes show the vessel moving. The covariance of position, velocity and
-        attitude is that of these sources, their correlations with the other
+        least-squares quadratic in time, its end point); the attitude kept with
+        its covariance opened. The covariance of position, velocity
+        and attitude is that of these sources, their correlations with the other
         states dropped: one re-initialisation brings back what an IMU gap or a
         drift spoiled, instead of a position reset the velocity and attitude then
         drag away again.
@@ -683,26 +712,16 @@ class FusionComponent:
         v_e = C_n @ v_enu
         C_b_n = C_n.T @ nav.C_b_e
         roll, pitch, yaw = dcm_to_euler(C_b_n)
-        tilt_sigma = math.radians(float(self.values["init.tilt_sigma"]))
-        window = [s for s in self._imu if s.t > self._imu[-1].t - float(self.values["init.levelling_time"])]
-        if len(window) >= 3:
-            roll, pitch = level(
-                np.array([s.t for s in window]),
-                np.array([s.f_ib_b for s in window]),
-                np.array([s.w_ib_b for s in window]),
-            )
-            # Levelled while the vessel may accelerate: the fixes' acceleration bounds the error.
-            tilt_sigma = math.hypot(tilt_sigma, math.radians(1.0))
-        else:
-            tilt_sigma = math.radians(5.0)
+        # Attitude kept, its covariance opened: roll and pitch to REINIT_TILT_SIGMA, the heading to
+        # twice init.max_heading_sigma (levelling again could not tell a steady acceleration from a
+        # tilt, and the course over ground is not the heading of a vessel that crabs).
+        P_psi_n = C_n.T @ self.ekf.P[PSI, PSI] @ C_n
+        tilt_sigma = max(
+            math.sqrt(max(float(P_psi_n[0, 0]), float(P_psi_n[1, 1]), 0.0)), math.radians(REINIT_TILT_SIGMA)
+        )
+        opened = 2.0 * math.radians(float(self.values["init.max_heading_sigma"]))
+        heading_sigma = max(math.sqrt(max(float(P_psi_n[2, 2]), 0.0)), opened)
         speed = math.hypot(v_enu[0], v_enu[1])
-        sigma_speed = math.sqrt(max(P_v[0, 0], P_v[1, 1]))
-        heading_sigma = math.radians(float(self.values["init.max_heading_sigma"])) * 2.0
-        if speed > 5.0 * sigma_speed:
-            yaw = math.atan2(v_enu[1], v_enu[0])  # vessels move along their bow (crab: init.course_sigma)
-            heading_sigma = math.hypot(
-                sigma_speed / speed, math.radians(float(self.values["init.course_sigma"]))
-            )
         C_b_e = C_n @ euler_to_dcm(roll, pitch, yaw)
         r_ant = geodetic_to_ecef(lat, lon, fix.alt_m)
         r = r_ant - C_b_e @ self.config.lever_arm + v_e * (nav.t - fix.t)

@@ -482,19 +482,42 @@ class HeadingFit:
         """Speed along the bow at ``t`` (s), linear between the fixes, m/s."""
         return np.interp(t, self.times, self.speeds)
 
+    def mean_speed_over(self, t0: float, t1: float) -> tuple[float, float]:
+        """Mean speed along the bow over ``[t0, t1]`` (clipped to the window) and its 1-sigma, m/s."""
+        t0, t1 = max(t0, float(self.times[0])), min(t1, float(self.times[-1]))
+        if t1 <= t0:
+            return float(self.speed_at(t1)), math.inf
+        grid = np.linspace(t0, t1, 21)
+        idx = np.arange(self.n, dtype=float)
+        g = np.zeros(self.n)
+        for w in np.interp(grid, self.times, idx):
+            j = int(min(math.floor(w), self.n - 2))
+            lam = w - j
+            g[j] += 1.0 - lam
+            g[j + 1] += lam
+        g /= len(grid)
+        return float(g @ self.speeds), math.sqrt(max(float(g @ self.speed_cov @ g), 0.0))
+
+    def _weights(self, t: float) -> NDArray:
+        """Weights of the speeds that interpolate the speed at ``t``."""
+        w = float(np.interp(t, self.times, np.arange(self.n, dtype=float)))
+        j = int(min(math.floor(w), self.n - 2))
+        g = np.zeros(self.n)
+        g[j] += 1.0 - (w - j)
+        g[j + 1] += w - j
+        return g
+
+    def accel_over(self, t0: float, t1: float) -> tuple[float, float]:
+        """Mean along-bow acceleration over ``[t0, t1]`` (clipped to the window) and its 1-sigma, m/s^2."""
+        t0, t1 = max(t0, float(self.times[0])), min(t1, float(self.times[-1]))
+        if t1 <= t0:
+            return 0.0, math.inf
+        g = (self._weights(t1) - self._weights(t0)) / (t1 - t0)
+        return float(g @ self.speeds), math.sqrt(max(float(g @ self.speed_cov @ g), 0.0))
+
     def mean_accel(self, since: float) -> tuple[float, float]:
         """Mean along-bow acceleration from ``since`` to :attr:`t` and its 1-sigma, m/s^2."""
-        T = self.t - since
-        if T <= 0.0:
-            return 0.0, math.inf
-        w = np.interp(since, self.times, np.arange(self.n, dtype=float))
-        j0 = int(min(math.floor(w), self.n - 2))
-        lam = w - j0
-        g = np.zeros(self.n)
-        g[-1] += 1.0 / T
-        g[j0] -= (1.0 - lam) / T
-        g[j0 + 1] -= lam / T
-        return float(g @ self.speeds), math.sqrt(max(float(g @ self.speed_cov @ g), 0.0))
+        return self.accel_over(since, self.t)
 
     @property
     def consistent(self) -> bool:
