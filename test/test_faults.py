@@ -364,3 +364,22 @@ def test_live_node_repeats_why_it_is_silent():
             out.extend(fc.check_inputs(t, 0.0))
         said += [(t, line) for _, line in out.log if "nothing received on /gps/fix" in line]
     assert len(said) == 4 and said[1][0] - said[0][0] == pytest.approx(10.0, abs=1.0)  # 100, 110, 120, 130 s
+
+
+def test_stale_stamps_are_rejected_and_counted(short, tmp_path):
+    """Every fix sent twice with the same stamp (a driver republishing): the repeats are not fused."""
+
+    def twice(stream):
+        for topic, ns, msg in stream:
+            yield topic, ns, msg
+            if topic == "/gps/fix":
+                yield topic, ns + 1000, msg
+
+    reference, out = tmp_path / "reference", tmp_path / "out"
+    replay_bag(short, reference, short / SIM_PARAMS_FILE)
+    replay_bag(rewrite(short, tmp_path / "twice", twice), out, short / SIM_PARAMS_FILE)
+    d, ref = last_diagnostics(out), last_diagnostics(reference)
+    assert int(d["fixes_stale"]) >= int(ref["fixes_accepted"]) - 1
+    assert d["fixes_accepted"] == ref["fixes_accepted"]
+    e, er = fused_errors(out)[1], fused_errors(reference)[1]
+    assert np.max(np.abs(e - er)) < 1e-9

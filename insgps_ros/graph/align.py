@@ -224,7 +224,7 @@ class Aligner:
     def on_fix(self, fix: GnssFix) -> None:
         """A valid fix: a track point, and the levelling premise checked on the window ending here."""
         self._advance(fix.t)
-        if not self._imu:
+        if not self._imu or (self._fixes and fix.t <= self._fixes[-1].t):
             return
         window_s = float(self.values["init.course_window"])
         self._fixes.append(fix)

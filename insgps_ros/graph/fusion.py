@@ -303,6 +303,10 @@ class FusionComponent:
     def _take_fix(self, fix: GnssFix) -> FusionOutput:
         """A valid fix the IMU has caught up with: to the aligner, fused, or queued for its INS state."""
         out = FusionOutput()
+        if fix.t <= self._last_stamp + STAMP_TOLERANCE:
+            self.counters.fixes_stale += 1  # a stamp not newer than the last fix's: a repeated message
+            return out
+        self._last_stamp = fix.t
         if fix.cov_type == COVARIANCE_TYPE_UNKNOWN and not self._default_sigma_logged:
             self._default_sigma_logged = True
             out.log.append(
@@ -540,9 +544,6 @@ class FusionComponent:
             out.log.append(
                 (DIAG_WARN, f"correction at t={self.nav.t:.3f} s not applied by the INS: recovered")
             )
-        if fix.t <= self._last_stamp + STAMP_TOLERANCE:
-            self.counters.fixes_stale += 1  # a stamp not newer than the last fix's: a repeated message
-            return out
         # A late fix is used at its own stamp: the newest state at or before it.
         at_fix = next((n for n in reversed(self._navs) if n.t <= fix.t + STAMP_TOLERANCE), None)
         if at_fix is not None and fix.t - at_fix.t > 1.5 * self.gate.interval:
@@ -550,7 +551,6 @@ class FusionComponent:
         if at_fix is None:
             self.counters.fixes_too_old += 1
             return out
-        self._last_stamp = fix.t
         self._fix_stamps.append(fix.t)
         if len(self._fix_stamps) >= 3:
             self._fix_interval = float(np.median(np.diff(self._fix_stamps)))
