@@ -20,7 +20,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-jazzy-$(ROS)
 
-.PHONY: venv test demo bench lint clean
+.PHONY: venv test demo bench faults lint clean
 
 $(STAMP): requirements.txt requirements-dev.txt requirements-ros.txt setup.py
 	@test -n "$(PYTHON)" || { echo "make: no Python 3.12 found (ROS 2 Jazzy's Python): install it" \
@@ -45,6 +45,12 @@ demo: $(STAMP)
 # bags into bench/out/ once (~2 GB with the outputs), prints the table, writes bench/results.json.
 bench: $(STAMP)
 	$(BIN)/python bench/bench.py
+
+# `make faults`: the fault and alignment evaluations (not part of `make test`; about 10 min):
+# IMU gaps, a loss in an outage, a GNSS offset, a frozen receiver; alignment at 0.4 and 5 m/s.
+faults: $(STAMP)
+	$(BIN)/python bench/faults.py
+	$(BIN)/python bench/alignment.py
 
 # `make lint`: ruff over everything, and mypy over the rclpy layer (insgps_ros/ros) against the
 # real Jazzy rclpy in .venv.

@@ -239,3 +239,48 @@ def recovery(
         "reinitialisations": float(d.get("position_reinitialisations", "nan")),
         "rms": float(np.sqrt(np.mean(h**2))) if len(h) else math.nan,
     }
+
+
+def alignment_scenario(
+    grade: str, speed: float, start_at: float = 10.0, duration: float = 80.0
+) -> dict[str, Any]:
+    """A vessel moored until ``start_at`` (s), then under way at ``speed`` (m/s), a 90 deg turn later.
+
+    1 m fixes at 1 Hz, small waves, a 1 m antenna pole; ``start_at = 0`` is under way from the
+    first sample. The scenario of the alignment tests and of ``bench/alignment.py``.
+    """
+    pulses: list[dict[str, float]] = []
+    start = {"lat": 59.9, "lon": 10.7, "heading": 200.0, "speed": 0.0}
+    if speed > 0.0 and start_at > 0.0:
+        pulses.append({"start": start_at, "end": start_at + 4.0, "surge_accel": speed / 3.0, "ramp": 1.0})
+    elif speed > 0.0:
+        start["speed"] = speed
+    if speed > 0.0 and duration > start_at + 40.0:
+        pulses.append({"start": start_at + 30.0, "end": start_at + 60.0, "yaw_rate": 3.0, "ramp": 3.0})
+    return {
+        "name": f"align_{grade}_{speed:g}",
+        "duration": duration,
+        "imu_rate": 50.0,
+        "start": start,
+        "pulses": pulses,
+        "waves": [{"period": 5.0, "roll": 2.0, "pitch": 1.0, "heave": 0.15}],
+        "lever_arm": [0.0, 0.0, 1.0],
+        "imu": {"grade": grade},
+        "gnss": {"rate_hz": 1.0, "sigma_h": 1.0, "sigma_v": 2.0},
+        "initial_error": {"levelling_time": 5.0},
+    }
+
+
+def first_fused_heading(out: str | Path) -> tuple[float, float, float] | None:
+    """Stamp of the first fused message, its heading error against the truth and its 1-sigma (deg)."""
+    from insgps_ros.nav.rotation import dcm_to_euler, quat_to_dcm
+
+    fused = read_topic(out, "/odometry/filtered")
+    if not fused:
+        return None
+    o = odom_from_msg(fused[0])
+    truth = {round(x.t, 6): x for x in map(odom_from_msg, read_topic(out, "/ground_truth/odom"))}
+    g = truth[round(o.t, 6)]
+    err = dcm_to_euler(quat_to_dcm(o.orientation_xyzw) @ quat_to_dcm(g.orientation_xyzw).T)[2]
+    sigma = math.sqrt(np.asarray(fused[0].pose.covariance).reshape(6, 6)[5, 5])
+    return o.t, math.degrees(float(err)), math.degrees(sigma)

@@ -10,7 +10,6 @@ same cases over more seeds.
 from __future__ import annotations
 
 import copy
-import math
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +22,9 @@ from insgps_ros.cli import main
 from insgps_ros.faults import (
     STRAIGHT_5,
     TURN_WAVES,
+    alignment_scenario,
     drop_imu,
+    first_fused_heading,
     freeze_fixes,
     fused_errors,
     invalid_fixes,
@@ -43,10 +44,8 @@ from insgps_ros.graph.msgs import (
     fix_to_msg,
     imu_from_msg,
     imu_to_msg,
-    odom_from_msg,
 )
 from insgps_ros.graph.params import parse
-from insgps_ros.nav.rotation import dcm_to_euler, quat_to_dcm
 from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
 
 
@@ -190,40 +189,10 @@ def test_levelling_while_the_vessel_accelerates(tmp_path):
 # ------------------------------------------------------------------ alignment at any speed
 
 
-def _slow(grade: str) -> dict[str, Any]:
-    """Moored 10 s, then 0.4 m/s (1 m fixes at 1 Hz), a 90 deg turn from 40 s; small waves."""
-    return {
-        "name": f"slow_{grade}",
-        "duration": 80.0,
-        "imu_rate": 50.0,
-        "start": {"lat": 59.9, "lon": 10.7, "heading": 200.0, "speed": 0.0},
-        "pulses": [
-            {"start": 10.0, "end": 14.0, "surge_accel": 0.4 / 3.0, "ramp": 1.0},
-            {"start": 40.0, "end": 70.0, "yaw_rate": 3.0, "ramp": 3.0},
-        ],
-        "waves": [{"period": 5.0, "roll": 2.0, "pitch": 1.0, "heave": 0.15}],
-        "lever_arm": [0.0, 0.0, 1.0],
-        "imu": {"grade": grade},
-        "gnss": {"rate_hz": 1.0, "sigma_h": 1.0, "sigma_v": 2.0},
-        "initial_error": {"levelling_time": 5.0},
-    }
-
-
-def _first_fused_heading(out: Path) -> tuple[float, float, float]:
-    """Stamp of the first fused message, its heading error against the truth and its 1-sigma (deg)."""
-    first = read_topic(out, "/odometry/filtered")[0]
-    o = odom_from_msg(first)
-    truth = {round(x.t, 6): x for x in map(odom_from_msg, read_topic(out, "/ground_truth/odom"))}
-    g = truth[round(o.t, 6)]
-    err = dcm_to_euler(quat_to_dcm(o.orientation_xyzw) @ quat_to_dcm(g.orientation_xyzw).T)[2]
-    sigma = math.sqrt(np.asarray(first.pose.covariance).reshape(6, 6)[5, 5])
-    return o.t, math.degrees(float(err)), math.degrees(sigma)
-
-
 @pytest.mark.parametrize(("grade", "seed"), [("consumer", 21), ("industrial", 22)])
 def test_aligns_at_walking_speed(grade, seed, tmp_path):
     """0.4 m/s, no heading given. Main: never (it waited for 2 m/s on a straight run)."""
-    bag = _scenario(tmp_path, _slow(grade), seed)
+    bag = _scenario(tmp_path, alignment_scenario(grade, 0.4), seed)
     out = tmp_path / "out"
     lines: list[str] = []
     replay_bag(
@@ -232,7 +201,7 @@ def test_aligns_at_walking_speed(grade, seed, tmp_path):
         _params(bag, tmp_path / "p.yaml", drop=("initial_heading", "init.levelling_time")),
         log=lambda level, line: lines.append(line),
     )
-    t_a, err, sigma = _first_fused_heading(out)
+    t_a, err, sigma = first_fused_heading(out)
     assert t_a - 10.0 <= 60.0  # within 60 s of moving
     assert abs(err) < 3.0 * sigma and sigma <= 5.0 + 1e-6
     assert any("GNSS track" in line for line in lines if line.startswith("aligned"))
@@ -243,19 +212,15 @@ def test_aligns_at_walking_speed(grade, seed, tmp_path):
 
 @pytest.mark.parametrize(("grade", "seed"), [("consumer", 23), ("industrial", 24)])
 def test_aligns_fast_at_5_mps(grade, seed, tmp_path):
-    doc = _slow(grade)
-    doc.update(duration=30.0, start={**doc["start"], "speed": 5.0}, pulses=[])
-    bag = _scenario(tmp_path, doc, seed)
+    bag = _scenario(tmp_path, alignment_scenario(grade, 5.0, start_at=0.0, duration=30.0), seed)
     out = tmp_path / "out"
     replay_bag(bag, out, _params(bag, tmp_path / "p.yaml", drop=("initial_heading", "init.levelling_time")))
-    t_a, err, sigma = _first_fused_heading(out)
+    t_a, err, sigma = first_fused_heading(out)
     assert t_a <= 15.0 and abs(err) < 3.0 * sigma
 
 
 def test_a_platform_that_does_not_move_waits_and_says_so(tmp_path, capsys):
-    doc = _slow("industrial")
-    doc.update(duration=90.0, pulses=[])
-    bag = _scenario(tmp_path, doc, 25)
+    bag = _scenario(tmp_path, alignment_scenario("industrial", 0.0, duration=90.0), 25)
     params = _params(bag, tmp_path / "p.yaml", drop=("initial_heading",))
     assert (
         main(["replay", str(bag), "--out", str(tmp_path / "out"), "--params", str(params), "--no-progress"])

@@ -1,7 +1,7 @@
 """Initial alignment without truth: levelling that checks its premise, and a heading at any speed.
 
 **Heading**, in order of preference: the ``initial_heading`` parameter (the
-heading at the first IMU sample, carried to the alignment epoch with the gyros),
+heading at the alignment epoch),
 the IMU driver's orientation (``init.use_imu_orientation``; an identity or zero
 quaternion without covariance is no orientation), or the GNSS track
 (:mod:`insgps_ros.nav.track`): the gyro-tracked heading and the fixes of the
@@ -185,7 +185,6 @@ class Aligner:
         self._r_origin: NDArray | None = None
         self._stills: deque[_Still] = deque()  # windows that passed the premise, one per fix
         self._q = (1.0, 0.0, 0.0, 0.0)  # body attitude integrated with the gyros alone (inertial)
-        self._first_e: complex | None = None  # tracked heading at the first sample (initial_heading)
         self._last_window: LevelWindow | None = None
         self.fit: HeadingFit | None = None  # the track fit at the last fix
 
@@ -212,8 +211,6 @@ class Aligner:
         self.tracker.update(
             s.t, (float(f[0]), float(f[1]), float(f[2])), (float(w[0]), float(w[1]), float(w[2]))
         )
-        if self._first_e is None:
-            self._first_e = self.tracker.e
         self._imu.append(s)
         keep = float(self.values["init.levelling_time"]) + 1.0
         while self._imu and self._imu[0].t < s.t - keep:
@@ -324,14 +321,9 @@ class Aligner:
         v = self.values
         heading = float(v["initial_heading"])
         if not math.isnan(heading):
-            # The heading at the first sample, carried with the tracked heading since.
-            assert self._first_e is not None
-            turned = math.atan2((self.tracker.e / self._first_e).imag, (self.tracker.e / self._first_e).real)
-            return (
-                math.pi / 2.0 - math.radians(heading) + turned,
-                math.radians(float(v["init.heading_sigma"])),
-                ("initial_heading"),
-            )
+            # The heading at the alignment epoch (after the levelling window), as given.
+            sigma = math.radians(float(v["init.heading_sigma"]))
+            return math.pi / 2.0 - math.radians(heading), sigma, "initial_heading"
         if last.orientation_xyzw is not None and v["init.use_imu_orientation"]:
             C_b_n = quat_to_dcm(last.orientation_xyzw)  # the driver's orientation of the body in ENU
             sigma = math.radians(float(v["init.imu_heading_sigma"]))
@@ -500,11 +492,7 @@ class Aligner:
             except np.linalg.LinAlgError:
                 d2 = math.inf
             if still and not fit.moving and d2 < 9.21:  # chi2(2) 99 %: the track agrees with rest
-                # Rest, sharpened by the track: information form of the two.
-                Pi = np.linalg.inv(P) + np.eye(2) / sigma0**2
-                Pv = np.linalg.inv(Pi)
-                vel = Pv @ np.linalg.solve(P, vel)
-                return np.array([vel[0], vel[1], 0.0]), math.sqrt(float(np.max(np.linalg.eigvalsh(Pv))))
+                return np.zeros(3), sigma0
             sigma = math.sqrt(float(np.max(np.linalg.eigvalsh(P))))
             return np.array([vel[0], vel[1], 0.0]), math.hypot(sigma, 0.02)
         if still:
