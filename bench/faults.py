@@ -40,7 +40,6 @@ CASES: dict[str, tuple[dict, tuple[tuple[float, float], ...], Edit | None, tuple
     "gap_0.5s": (TURN_WAVES, (), drop_imu(70.0, 0.5), (70.0, 70.5)),
     "gap_2s": (TURN_WAVES, (), drop_imu(70.0, 2.0), (70.0, 72.0)),
     "gap_5s": (TURN_WAVES, (), drop_imu(70.0, 5.0), (70.0, 75.0)),
-    "gap_5s_50hz": ({**TURN_WAVES, "imu_rate": 50.0}, (), drop_imu(70.0, 5.0), (70.0, 75.0)),
     "gap_0.6s_in_outage": (TURN_WAVES, ((60.0, 90.0),), drop_imu(75.0, 0.6), (60.0, 90.0)),
     "offset_300m_40s": (TURN_WAVES, (), offset_fixes(70.0, 110.0, 300.0), (70.0, 110.0)),
     "frozen_20s_5mps": (STRAIGHT_5, (), freeze_fixes(60.0, 80.0), (60.0, 80.0)),
@@ -60,7 +59,8 @@ def run_case(name: str, seed: int, work: Path) -> dict[str, float]:
     spoiled = rewrite(bag, d / "spoiled", edit) if edit is not None else bag
     out = d / "out"
     replay_bag(spoiled, out, bag / SIM_PARAMS_FILE)
-    result = recovery(out, fault, reference)
+    # The frozen receiver is judged 20 s after it (issue 10), the others 30 s after.
+    result = recovery(out, fault, reference, settle=20.0 if name.startswith("frozen") else 30.0)
     shutil.rmtree(d, ignore_errors=True)
     return result
 

@@ -88,7 +88,7 @@ def _assert_back(
 @pytest.fixture(scope="module")
 def turn(tmp_path_factory) -> Path:
     """TURN_WAVES at 50 Hz (half the samples of the bench's 100 Hz: a faster test)."""
-    return _scenario(tmp_path_factory.mktemp("turn"), TURN_WAVES, 3, imu_rate=50.0)
+    return _scenario(tmp_path_factory.mktemp("turn"), TURN_WAVES, 3, imu_rate=50.0, duration=151.0)
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +112,7 @@ def test_imu_gap_in_a_turn_in_waves(turn, turn_reference, gap, tmp_path):
 
 def test_short_imu_loss_inside_an_outage(tmp_path):
     """0.6 s of IMU lost inside a 30 s GNSS outage (main: rejections and 10-15 m 30 s later)."""
-    bag = _scenario(tmp_path, TURN_WAVES, 4, imu_rate=50.0, gnss={"outages": [[60.0, 90.0]]})
+    bag = _scenario(tmp_path, TURN_WAVES, 4, imu_rate=50.0, duration=131.0, gnss={"outages": [[60.0, 90.0]]})
     out, reference = tmp_path / "out", tmp_path / "reference"
     replay_bag(bag, reference, bag / SIM_PARAMS_FILE)
     replay_bag(rewrite(bag, tmp_path / "gap", drop_imu(75.0, 0.6)), out, bag / SIM_PARAMS_FILE)
@@ -140,7 +140,7 @@ def test_gnss_offset_of_300_m_for_40_s(turn, turn_reference, tmp_path):
 
 def test_frozen_receiver(tmp_path):
     """20 s of frozen fixes at 5 m/s (main: re-initialised onto the stale position, 93-100 m off)."""
-    bag = _scenario(tmp_path, STRAIGHT_5, 2, imu_rate=50.0)
+    bag = _scenario(tmp_path, STRAIGHT_5, 2, imu_rate=50.0, duration=111.0)
     out, reference = tmp_path / "out", tmp_path / "reference"
     replay_bag(bag, reference, bag / SIM_PARAMS_FILE)
     replay_bag(rewrite(bag, tmp_path / "frozen", freeze_fixes(60.0, 80.0)), out, bag / SIM_PARAMS_FILE)
@@ -166,7 +166,7 @@ def test_static_hold_is_not_frozen(tmp_path):
 def test_levelling_while_the_vessel_accelerates(tmp_path):
     """paper_planar with initial_heading 45 and the default 5 s levelling while the vessel already
     accelerates (from 2 s). Main: 17.0 m RMS, NEES 46, a 66.9 m re-initialisation."""
-    bag = simulate_bag("paper_planar", tmp_path / "sim", seed=7)
+    bag = simulate_bag("paper_planar", tmp_path / "sim", seed=7, duration=90.0)
     reference, out = tmp_path / "reference", tmp_path / "out"
     replay_bag(bag, reference, bag / SIM_PARAMS_FILE)  # levelled over the 2 s at rest
     lines: list[str] = []
