@@ -109,7 +109,7 @@ def test_alignment_without_heading_on_harbour_patrol(tmp_path):
     lines: list[str] = []
     no_heading = params_without(bag / SIM_PARAMS_FILE, tmp_path / "p.yaml", "initial_heading")
     replay_bag(bag, unknown, no_heading, log=lambda level, line: lines.append(line))
-    assert any("GNSS course" in line for line in lines if line.startswith("aligned"))
+    assert any("GNSS track" in line for line in lines if line.startswith("aligned"))
     # Nothing fused before alignment; /diagnostics says what it waits for, then that it is aligned.
     diags = [diagnostics_from_msg(m) for m in read(unknown, "/diagnostics")]
     first_fused = odom_from_msg(read(unknown, "/odometry/filtered")[0]).t
@@ -117,7 +117,7 @@ def test_alignment_without_heading_on_harbour_patrol(tmp_path):
     assert before and all(s.values["aligned"] == "false" for s in before)
     assert any("waiting for heading" in s.message for s in before)
     assert all(s[0].values["aligned"] == "true" for t, s in diags if t > first_fused)
-    assert first_fused > 20.0  # it had to wait for speed
+    assert 5.0 < first_fused < 28.0  # under way from 5 s (main waited for 2 m/s on a straight run: 28 s)
     # From 120 s on the solution is as good as with the true heading.
     ka = {round(o.t, 6): o.position for o in map(odom_from_msg, read(known, "/odometry/filtered"))}
     diff = [
@@ -236,13 +236,18 @@ def test_outlier_fix_is_gated(planar, planar_reference, tmp_path):
 
 
 def test_persistent_rejection_reinitialises_position(planar, tmp_path):
-    """The fixes jump 300 m for good (a receiver switching datum): follow them within seconds."""
+    """The fixes jump 300 m for good (a receiver switching datum). A jump right after an
+    accepted fix is the receiver's: it is believed after ``gnss.jump_reinit_after`` (here
+    30 s), then followed after one re-initialisation."""
     spoiled = rewrite(planar, tmp_path / "b", lambda s: _shift_fixes(s, 300.0, lambda t: t >= 60.0))
     out = tmp_path / "out"
-    replay_bag(spoiled, out, planar / SIM_PARAMS_FILE)
-    assert int(last_diagnostics(out)["position_reinitialisations"]) >= 1
+    params = params_without(planar / SIM_PARAMS_FILE, tmp_path / "p.yaml", gnss__jump_reinit_after=30.0)
+    replay_bag(spoiled, out, params)
+    d = last_diagnostics(out)
+    assert int(d["position_reinitialisations"]) == 1 and int(d["fixes_jumped"]) >= 1
     t, h = fused_error(out)
-    shifted = np.abs(h[t > 90.0] - 300.0)  # now it follows the (shifted) fixes
+    assert np.all(h[(t > 62.0) & (t < 89.0)] < 20.0)  # the INS holds meanwhile
+    shifted = np.abs(h[t > 100.0] - 300.0)  # then it follows the (shifted) fixes
     assert np.median(shifted) < 5.0
 
 

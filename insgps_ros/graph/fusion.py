@@ -58,11 +58,25 @@ from insgps_ros.graph.msgs import (
 )
 from insgps_ros.graph.params import Value, imu_noise
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
-from insgps_ros.nav.ekf import BA, BG, DR, DV, PSI, ErrorStateEKF, GnssErrorProcess, velocity_measurement
-from insgps_ros.nav.loosely_coupled import FilterConfig, fuse_position
-from insgps_ros.nav.rotation import dcm_to_euler, dcm_to_rotvec, quat_to_dcm
+from insgps_ros.nav.ekf import (
+    BA,
+    BG,
+    DR,
+    DV,
+    PSI,
+    ErrorStateEKF,
+    GnssErrorProcess,
+    chi2_threshold,
+    velocity_measurement,
+)
+from insgps_ros.nav.loosely_coupled import FilterConfig, fuse_position, white_gnss_covariance_e
+from insgps_ros.nav.rotation import dcm_to_euler, dcm_to_rotvec, euler_to_dcm, quat_to_dcm
 from insgps_ros.nav.strapdown import NavState, mechanise
 
+#: Roll and pitch 1-sigma (at least) after a re-initialisation, deg.
+REINIT_TILT_SIGMA = 2.0
+#: While not aligned, the status line is logged again after this many seconds, s.
+NOT_ALIGNED_REPORT = 10.0
 #: A position jump between consecutive /ins/odom states larger than this means a correction, m.
 JUMP_THRESHOLD = 1e-6
 #: GNSS age beyond which the diagnostics report an outage, s.
@@ -97,6 +111,7 @@ class _Correction:
     d_b_a: NDArray  # bias-estimate changes it made, m/s^2 and rad/s
     d_b_g: NDArray
     shadow: NavState  # the state the INS will have once it applies the correction
+    sent: float = -math.inf  # stamp of the newest state when it was sent, s
 
 
 @dataclass(frozen=True)
@@ -145,6 +160,9 @@ class FusionCounters:
     velocities_accepted: int = 0
     velocities_rejected: int = 0
     reinitialisations: int = 0
+    fixes_frozen: int = 0
+    fixes_stale: int = 0
+    fixes_jumped: int = 0
     last_nis: float = math.nan
 
 
@@ -204,6 +222,11 @@ class FusionComponent:
         self._missing_reported = 0  # IMU samples found missing up to the last /diagnostics
         self._align_status = "waiting for IMU and a valid GNSS fix"
         self._last_logged = ""
+        self._last_logged_t = -math.inf  # stamp of the last status logged while nothing is fused, s
+        self._fixes_received = 0  # on the GNSS topic, valid or not
+        self._fixes_valid = 0
+        self._invalid_reason = ""
+        self._default_sigma_logged = False
         self._dt = 0.01  # IMU interval, s (measured at alignment)
         self.gate = ImuGate(float(values["imu.loop_threshold"]), float(values["imu.gap_warning"]))
         self.mounting = Mounting.from_rpy_deg(values["imu.mounting_rpy"])  # type: ignore[arg-type]
@@ -212,6 +235,16 @@ class FusionComponent:
         self._navs: deque[NavState] = deque()  # recent corrected states, for late fixes
         self._rejected_since = math.inf  # first of the current run of gate rejections, s
         self._init_frames()
+        self._run: deque[tuple[GnssFix, NDArray]] = deque()  # its fixes and their ENU covariances
+        self._run_jumped = False  # the run began right after an accepted fix: the fixes jumped
+        self._last_accepted_t = -math.inf  # stamp of the last fix the gate accepted, s
+        self._last_innovation: tuple[NDArray, NDArray] | None = None  # its innovation and R, ECEF
+        self._fix_interval = math.nan  # nominal fix interval, s (median of the recent ones)
+        self._fix_stamps: deque[float] = deque(maxlen=11)
+        self._last_stamp = -math.inf  # stamp of the newest valid fix taken, s
+        self._frozen_run = 0  # frozen fixes in a row
+        #: The last fix position and the stamp when it first came.
+        self._repeat: tuple[tuple[float, float, float], float] | None = None
 
     # ------------------------------------------------------------------ inputs
 
@@ -296,9 +329,13 @@ class FusionComponent:
         result is the same, and the same as offline, where the bag's log time
         orders them.
         """
-        if fix_problem(fix) is not None:
+        self._fixes_received += 1
+        problem = fix_problem(fix)
+        if problem is not None:
             self.counters.fixes_invalid += 1
+            self._invalid_reason = problem
             return FusionOutput()
+        self._fixes_valid += 1
         if not self._imu or self._imu[-1].t < fix.t - STAMP_TOLERANCE:
             self._early.append(fix)
             while self._early[0].t < fix.t - float(self.values["ins.buffer_length"]):
@@ -310,6 +347,21 @@ class FusionComponent:
     def _take_fix(self, fix: GnssFix) -> FusionOutput:
         """A valid fix the IMU has caught up with: to the aligner, fused, or queued for its INS state."""
         out = FusionOutput()
+        if fix.t <= self._last_stamp + STAMP_TOLERANCE:
+            self.counters.fixes_stale += 1  # a stamp not newer than the last fix's: a repeated message
+            return out
+        self._last_stamp = fix.t
+        if fix.cov_type == COVARIANCE_TYPE_UNKNOWN and not self._default_sigma_logged:
+            self._default_sigma_logged = True
+            out.log.append(
+                (
+                    DIAG_WARN,
+                    f"{self.values['gnss_topic']}: covariance type UNKNOWN, using gnss.default_sigma_h "
+                    f"{float(self.values['gnss.default_sigma_h']):.2f} m and gnss.default_sigma_v "
+                    f"{float(self.values['gnss.default_sigma_v']):.2f} m (set them to the receiver's "
+                    "accuracy)",
+                )
+            )
         if not self.aligned:
             self.aligner.on_fix(fix)
         if self.aligned and self.navs_cover(fix.t):
@@ -444,7 +496,9 @@ class FusionComponent:
             (
                 DIAG_OK,
                 f"aligned at t={nav.t:.3f} s: roll {rpy[0]:.2f} deg, pitch {rpy[1]:.2f} deg, heading "
-                f"{(90.0 - rpy[2]) % 360.0:.1f} +- {math.degrees(a.heading_sigma):.1f} deg ({a.source})",
+                f"{(90.0 - rpy[2]) % 360.0:.1f} +- {math.degrees(a.heading_sigma):.1f} deg ({a.source}); "
+                f"tilt +- {math.degrees(a.tilt_sigma):.2f} deg ({a.level}), velocity "
+                f"{float(np.linalg.norm(nav.v_e)):.2f} +- {a.velocity_sigma:.2f} m/s",
             )
         )
         if self.recorder is not None:
@@ -489,6 +543,9 @@ class FusionComponent:
         f = np.asarray(sample.f_ib_b, float) - self.b_a
         tau = nav.t - prev.t
         self.ekf.predict(prev, f, tau)
+        interval = self.gate.interval
+        if tau > 1.5 * interval:
+            self._bridge_gap(tau - interval, interval)
         self.nav = nav
         self._navs.append(nav)
         while self._navs[0].t < nav.t - float(self.values["ins.buffer_length"]):
@@ -501,6 +558,20 @@ class FusionComponent:
             out.extend(self._fuse(self._fixes.popleft()))
         return out
 
+    def _bridge_gap(self, gap: float, interval: float) -> None:
+        """IMU samples were missing for ``gap`` s: the covariance covers what the motion may have done.
+
+        The INS bridged the gap with the sample after it; the error of that bridge
+        is sized from the motion seen before the gap (:meth:`ErrorStateEKF.add_imu_gap`),
+        so the fixes after it pull the solution back instead of being rejected.
+        """
+        assert self.ekf is not None and self.config is not None
+        n = self.config.noise
+        white = np.diag(
+            [n.accelerometer_noise_density**2 / interval] * 3 + [n.gyroscope_noise_density**2 / interval] * 3
+        )
+        self.ekf.add_imu_gap(gap, white)
+
     def _fix_covariance(self, fix: GnssFix) -> NDArray:
         """The fix covariance to use (ENU, m^2): reported, or the parameters' when UNKNOWN."""
         if fix.cov_type == COVARIANCE_TYPE_UNKNOWN or not np.all(np.isfinite(fix.cov_enu)):
@@ -512,7 +583,11 @@ class FusionComponent:
     def _fuse(self, fix: GnssFix) -> FusionOutput:
         assert self.ekf is not None and self.nav is not None and self.config is not None
         out = FusionOutput()
-        if self._pending is not None and not self.internal:
+        if (
+            self._pending is not None
+            and not self.internal
+            and self.nav.t > self._pending.sent + STAMP_TOLERANCE
+        ):
             self._recover_lost(self._pending)
             self._pending = None
             out.log.append(
@@ -520,9 +595,19 @@ class FusionComponent:
             )
         # A late fix is used at its own stamp: the newest state at or before it.
         at_fix = next((n for n in reversed(self._navs) if n.t <= fix.t + STAMP_TOLERANCE), None)
+        if at_fix is not None and fix.t - at_fix.t > 1.5 * self.gate.interval:
+            at_fix = None  # stamped inside an IMU gap: no INS state to compare it with
         if at_fix is None:
             self.counters.fixes_too_old += 1
             return out
+        self._fix_stamps.append(fix.t)
+        if len(self._fix_stamps) >= 3:
+            self._fix_interval = float(np.median(np.diff(self._fix_stamps)))
+        if self._frozen(fix, at_fix):
+            self.counters.fixes_frozen += 1
+            self._frozen_run += 1
+            return out
+        self._frozen_run = 0
         self.ekf.flush()
         before = (self.ekf.x.copy(), self.ekf.P.copy(), self.ekf.Phi_since.copy())
         cov = self._fix_covariance(fix)
@@ -532,15 +617,68 @@ class FusionComponent:
         self.counters.last_nis = result.nis
         if not result.accepted:
             self.counters.fixes_rejected += 1
+            if not self._run:
+                # The fix before was accepted one interval ago and the innovation stepped beyond both
+                # fixes' noise: the fixes jumped, not the INS (an INS that drifts away makes the
+                # innovations grow from fix to fix, not step). Believed only much later.
+                self._run_jumped = fix.t - self._last_accepted_t <= 2.5 * self._fix_interval and (
+                    self._innovation_stepped(result.innovation, fix, cov)
+                )
+                if self._run_jumped:
+                    self.counters.fixes_jumped += 1
+                    jump = float(np.linalg.norm(result.innovation))
+                    out.log.append((DIAG_WARN, f"GNSS fix jumped {jump:.1f} m at t={fix.t:.3f} s: rejected"))
+            self._run.append((fix, cov))
             self._rejected_since = min(self._rejected_since, fix.t)
-            if fix.t - self._rejected_since >= float(self.values["gnss.reinit_after"]):
-                out.extend(self._reinitialise_position(fix, cov))
+            key = "gnss.jump_reinit_after" if self._run_jumped else "gnss.reinit_after"
+            while self._run and self._run[0][0].t < fix.t - float(self.values[key]):
+                self._run.popleft()
+            if fix.t - self._rejected_since >= float(self.values[key]):
+                out.extend(self._reinitialise(fix, cov, key))
             return out
         self._rejected_since = math.inf
+        self._run.clear()
+        self._last_accepted_t = fix.t
+        self._last_innovation = (result.innovation, self._white_R(fix, cov))
         self.counters.fixes_accepted += 1
         self._record(before, at_fix)
         out.extend(self._feed_back(at_fix))
         return out
+
+    def _white_R(self, fix: GnssFix, cov: NDArray) -> NDArray:
+        assert self.config is not None
+        return white_gnss_covariance_e(cov, fix.lat_rad, fix.lon_rad, self.config)
+
+    def _innovation_stepped(self, innovation: NDArray, fix: GnssFix, cov: NDArray) -> bool:
+        """True if the innovation differs from the last accepted one beyond both fixes' white noise."""
+        if self._last_innovation is None:
+            return False
+        y0, R0 = self._last_innovation
+        d = innovation - y0
+        S = R0 + self._white_R(fix, cov)
+        gate = chi2_threshold(float(self.values["gnss.gate_probability"]), 3)
+        return float(d @ np.linalg.solve(S, d)) > gate
+
+    def _frozen(self, fix: GnssFix, at: NavState) -> bool:
+        """True if ``fix`` repeats the last position to the last digit while the INS has moved.
+
+        Some receivers repeat their last position with fresh stamps when they
+        lose lock. A repeat is believed (a receiver's static hold) unless the INS
+        has moved more than 3 sigma since that position first came: its
+        horizontal speed times the time, against the speed's sigma times the
+        time (and 0.1 m).
+        """
+        assert self.ekf is not None
+        pos = (fix.lat_rad, fix.lon_rad, fix.alt_m)
+        if self._repeat is None or self._repeat[0] != pos:
+            self._repeat = (pos, fix.t)
+            return False
+        dt = fix.t - self._repeat[1]
+        C = C_e_n(fix.lat_rad, fix.lon_rad)
+        v_h = (C @ at.v_e)[:2]
+        P_h = (C @ self.ekf.P[DV, DV] @ C.T)[:2, :2]
+        moved = float(np.linalg.norm(v_h)) * dt
+        return moved > max(3.0 * math.sqrt(float(np.trace(P_h))) * dt, 0.1)
 
     def _feed_back(self, at: NavState) -> FusionOutput:
         """Close the loop at the update's epoch ``at`` (the state the measurement was taken with).
@@ -561,7 +699,11 @@ class FusionComponent:
             self._navs.append(nav)
         self.nav = nav
         if not self.internal:
-            self._pending = _Correction(corrected.t, self.b_a - b_a, self.b_g - b_g, nav)
+            # A correction sent at this same instant (fixes fused one after the other) and not
+            # yet seen applied is superseded: this one is absolute, the bias changes add up.
+            prev = self._pending if self._pending is not None and self._pending.sent >= nav.t else None
+            d_a, d_g = (prev.d_b_a, prev.d_b_g) if prev is not None else (0.0, 0.0)
+            self._pending = _Correction(corrected.t, self.b_a - b_a + d_a, self.b_g - b_g + d_g, nav, nav.t)
         return self._send_correction(corrected)
 
     def _samples_after(self, t0: float, t1: float) -> list[ImuSample]:
@@ -594,37 +736,66 @@ class FusionComponent:
             )
         )
 
-    def _reinitialise_position(self, fix: GnssFix, cov_enu: NDArray) -> FusionOutput:
-        """The gate has rejected every fix for ``gnss.reinit_after`` s: the INS has drifted away.
+    def _reinitialise(self, fix: GnssFix, cov_enu: NDArray, key: str) -> FusionOutput:
+        """The gate has rejected every fix for ``key`` seconds: start again from the fixes.
 
-        Position is reset to the fix, velocity uncertainty re-inflated, and their
-        correlations with the other states dropped, instead of locking GNSS out.
+        Position from the fix; velocity from the run of rejected fixes (a
+        least-squares quadratic in time, its end point); the attitude kept with
+        its covariance opened. The covariance of position, velocity
+        and attitude is that of these sources, their correlations with the other
+        states dropped: one re-initialisation brings back what an IMU gap or a
+        drift spoiled, instead of a position reset the velocity and attitude then
+        drag away again.
         """
         assert self.ekf is not None and self.nav is not None and self.config is not None
         out = FusionOutput()
         self.counters.reinitialisations += 1
-        C_n = C_n_e(fix.lat_rad, fix.lon_rad)
-        r_ant = geodetic_to_ecef(fix.lat_rad, fix.lon_rad, fix.alt_m)
+        lat, lon = fix.lat_rad, fix.lon_rad
+        C_n = C_n_e(lat, lon)
         nav = self.nav
-        r = r_ant - nav.C_b_e @ self.config.lever_arm + nav.v_e * (nav.t - fix.t)
+        fixes = [f for f, _ in self._run]
+        sigma_h = math.sqrt(max(float(cov_enu[0, 0]), float(cov_enu[1, 1])))
+        v_enu, P_v = _track_velocity(fixes, sigma_h)
+        if P_v is None:
+            v_enu = C_n.T @ nav.v_e
+            P_v = float(self.values["init.velocity_sigma"]) ** 2 * np.eye(3)
+        v_e = C_n @ v_enu
+        C_b_n = C_n.T @ nav.C_b_e
+        roll, pitch, yaw = dcm_to_euler(C_b_n)
+        # Attitude kept, its covariance opened: roll and pitch to REINIT_TILT_SIGMA, the heading to
+        # twice init.max_heading_sigma (levelling again could not tell a steady acceleration from a
+        # tilt, and the course over ground is not the heading of a vessel that crabs).
+        P_psi_n = C_n.T @ self.ekf.P[PSI, PSI] @ C_n
+        tilt_sigma = max(
+            math.sqrt(max(float(P_psi_n[0, 0]), float(P_psi_n[1, 1]), 0.0)), math.radians(REINIT_TILT_SIGMA)
+        )
+        opened = 2.0 * math.radians(float(self.values["init.max_heading_sigma"]))
+        heading_sigma = max(math.sqrt(max(float(P_psi_n[2, 2]), 0.0)), opened)
+        speed = math.hypot(v_enu[0], v_enu[1])
+        C_b_e = C_n @ euler_to_dcm(roll, pitch, yaw)
+        r_ant = geodetic_to_ecef(lat, lon, fix.alt_m)
+        r = r_ant - C_b_e @ self.config.lever_arm + v_e * (nav.t - fix.t)
         jump = float(np.linalg.norm(r - nav.r_e))
-        self.nav = NavState(nav.t, r, nav.v_e, nav.C_b_e)
+        self.nav = NavState(nav.t, r, v_e, C_b_e)
         P = self.ekf.P
-        P[0:6, :] = 0.0
-        P[:, 0:6] = 0.0
+        P[0:9, :] = 0.0
+        P[:, 0:9] = 0.0
         P[DR, DR] = C_n @ cov_enu @ C_n.T
-        P[DV, DV] = float(self.values["init.velocity_sigma"]) ** 2 * np.eye(3)
+        P[DV, DV] = C_n @ P_v @ C_n.T
+        P[PSI, PSI] = C_n @ np.diag([tilt_sigma**2, tilt_sigma**2, heading_sigma**2]) @ C_n.T
         self.ekf.x[:15] = 0.0
         self._rejected_since = math.inf
+        self._run.clear()
         self._navs.clear()
         self._navs.append(self.nav)
         if not self.internal:
-            self._pending = _Correction(self.nav.t, np.zeros(3), np.zeros(3), self.nav)
+            self._pending = _Correction(self.nav.t, np.zeros(3), np.zeros(3), self.nav, self.nav.t)
         out.log.append(
             (
                 DIAG_WARN,
-                f"GNSS rejected for {self.values['gnss.reinit_after']} s: position "
-                f"re-initialised at t={nav.t:.3f} s (jump {jump:.1f} m)",
+                f"GNSS rejected for {self.values[key]} s ({key}): position, velocity and attitude "
+                f"re-initialised at t={nav.t:.3f} s (jump {jump:.1f} m, speed {speed:.1f} m/s, heading "
+                f"{(90.0 - math.degrees(yaw)) % 360.0:.0f} +- {math.degrees(heading_sigma):.0f} deg)",
             )
         )
         out.extend(self._send_correction(self.nav))
@@ -814,7 +985,7 @@ class FusionComponent:
         if imu_silence > timeout:
             return DIAG_ERROR, f"no {imu_topic} for {imu_silence:.1f} s"
         if not self.aligned:
-            return DIAG_WARN, self._align_status
+            return DIAG_WARN, self.waiting_for()
         if not self.internal and not (ins_silence is not None and ins_silence <= timeout):
             never = ins_silence is None or math.isinf(ins_silence)
             silent = "received" if never else f"for {ins_silence:.1f} s"
@@ -827,9 +998,39 @@ class FusionComponent:
                 f"{missing} IMU samples missing since the last report ({self.gate.missing} in all): "
                 "input queue overflow or driver"
             )
+        if self._run and self._run_jumped:
+            return DIAG_WARN, (
+                f"GNSS jumped at t={self._rejected_since:.3f} s: {len(self._run)} fixes rejected, believed "
+                f"after gnss.jump_reinit_after {float(self.values['gnss.jump_reinit_after']):.0f} s"
+            )
+        if self._frozen_run > 0:
+            return DIAG_WARN, (
+                f"GNSS frozen: the receiver repeats its position while the vessel moves ({self._frozen_run} "
+                "fixes not used)"
+            )
         if self._gnss_age() > 2.0:
             return DIAG_WARN, f"GNSS outage for {self._gnss_age():.1f} s: INS only"
         return DIAG_OK, "aligned"
+
+    def waiting_for(self) -> str:
+        """What the filter waits for before it can publish (not aligned yet), as one line."""
+        gnss = str(self.values["gnss_topic"])
+        if self._fixes_received == 0:
+            return f"waiting for GNSS: nothing received on {gnss}"
+        if self._fixes_valid == 0:
+            return (
+                f"waiting for a valid GNSS fix: all {self._fixes_received} fixes on {gnss} were invalid "
+                f"({self._invalid_reason})"
+            )
+        return self._align_status
+
+    def nothing_fused(self) -> str | None:
+        """Why nothing fused was published (one line), or None if the filter fused fixes."""
+        if self.counters.fixes_accepted > 0:
+            return None
+        if not self.aligned:
+            return f"never aligned: {self.waiting_for()}"
+        return f"aligned but no fix accepted ({self.counters.fixes_rejected} rejected by the gate)"
 
     def _diagnostics(
         self, t: float, force: bool, silence: tuple[float | None, float | None] | None = None
@@ -856,6 +1057,9 @@ class FusionComponent:
             "velocities_accepted": str(c.velocities_accepted),
             "velocities_rejected_by_gate": str(c.velocities_rejected),
             "position_reinitialisations": str(c.reinitialisations),
+            "fixes_frozen": str(c.fixes_frozen),
+            "fixes_stale": str(c.fixes_stale),
+            "fixes_jumped": str(c.fixes_jumped),
             "imu_samples_dropped": str(sum(self.gate.counts.values())),
             "imu_samples_missing": str(self.gate.missing),
             "imu_gaps": str(self.gate.gaps),
@@ -866,7 +1070,10 @@ class FusionComponent:
             values[f"gyro_bias_{axis}_rad_s"] = f"{g:.3e}"
         out.diagnostics.append((t, [DiagStatus("insgps_ros: fusion", level_, message, "insgps_ros", values)]))
         key = re.sub(r"[0-9.]+", "#", message.split(" for ")[0].split(":")[0])  # the kind, not the numbers
-        if level_ != DIAG_OK and key != self._last_logged:
+        # While nothing is fused the line is repeated now and then (a live node says why it is silent).
+        repeat = not self.aligned and t - self._last_logged_t >= NOT_ALIGNED_REPORT
+        if level_ != DIAG_OK and (key != self._last_logged or repeat):
+            self._last_logged_t = t
             # Progress of the alignment is news, not a warning, in the log; a missing input is.
             progress = level_ == DIAG_WARN and not self.aligned and not message.startswith("no ")
             out.log.append((DIAG_OK if progress else level_, message))
@@ -880,3 +1087,37 @@ def _interval(samples: deque[ImuSample]) -> float:
         return 0.01
     t = np.array([s.t for s in list(samples)[-20:]])
     return float(np.median(np.diff(t)))
+
+
+def _track_velocity(fixes: list[GnssFix], sigma: float) -> tuple[NDArray, NDArray | None]:
+    """ENU velocity at the last fix from a least-squares quadratic in time (m/s), and its covariance.
+
+    Horizontal only (up is 0 with the horizontal variance). ``(zeros, None)``
+    with fewer than 4 fixes or less than 2 s of them.
+
+    Parameters
+    ----------
+    fixes : list of GnssFix
+        In time order.
+    sigma : float
+        Horizontal 1-sigma of a fix per axis, m.
+    """
+    if len(fixes) < 4 or fixes[-1].t - fixes[0].t < 2.0:
+        return np.zeros(3), None
+    f0 = fixes[-1]
+    C = C_e_n(f0.lat_rad, f0.lon_rad)
+    r0 = geodetic_to_ecef(f0.lat_rad, f0.lon_rad, f0.alt_m)
+    tau = np.array([f.t - f0.t for f in fixes])
+    p = np.array([C @ (geodetic_to_ecef(f.lat_rad, f.lon_rad, f.alt_m) - r0) for f in fixes])
+    A = (
+        np.stack([np.ones_like(tau), tau, 0.5 * tau**2], axis=1)
+        if len(fixes) >= 6
+        else np.stack([np.ones_like(tau), tau], axis=1)
+    )
+    coef, *_ = np.linalg.lstsq(A, p[:, :2], rcond=None)
+    var = sigma * sigma * float(np.linalg.inv(A.T @ A)[1, 1])
+    resid = p[:, :2] - A @ coef
+    dof = max(2 * len(fixes) - 2 * A.shape[1], 1)
+    var *= max(1.0, float(np.sum(resid * resid)) / (dof * sigma * sigma))
+    v = np.array([coef[1, 0], coef[1, 1], 0.0])
+    return v, np.diag([var, var, var])

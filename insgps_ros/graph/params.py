@@ -145,7 +145,14 @@ PARAMETERS: tuple[Param, ...] = (
     Param(
         "gnss.reinit_after",
         10.0,
-        "s of gate rejections after which position is reset to GNSS",
+        "s of gate rejections after which position, velocity and attitude are re-initialised on GNSS",
+        (FUSION,),
+        True,
+    ),
+    Param(
+        "gnss.jump_reinit_after",
+        60.0,
+        "s of gate rejections after a fix jump (receiver fault) before the filter re-initialises on GNSS",
         (FUSION,),
         True,
     ),
@@ -174,7 +181,9 @@ PARAMETERS: tuple[Param, ...] = (
         (FUSION,),
     ),
     Param("init.min_speed", 2.0, "m/s, speed over ground for the GNSS-course heading", (FUSION,), True),
-    Param("init.course_window", 30.0, "s of fixes for the GNSS course", (FUSION,), True),
+    Param(
+        "init.course_window", 60.0, "s, longest window of fixes for the GNSS-track heading", (FUSION,), True
+    ),
     Param("init.max_heading_sigma", 5.0, "deg, wait for a GNSS-course heading this good", (FUSION,), True),
     Param("init.course_sigma", 2.0, "deg, heading minus course (crab angle) 1-sigma", (FUSION,), True),
     Param("init.levelling_time", 5.0, "s, accelerometer averaging window of the levelling", (FUSION,), True),
