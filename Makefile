@@ -22,7 +22,7 @@ STAMP  := $(VENV)/.installed-jazzy-$(ROS)
 
 .PHONY: venv test demo bench faults lint clean
 
-$(STAMP): requirements.txt requirements-dev.txt requirements-ros.txt setup.py
+$(STAMP): requirements.txt requirements-dev.txt requirements-ros.txt requirements-cluster.txt setup.py
 	@test -n "$(PYTHON)" || { echo "make: no Python 3.12 found (ROS 2 Jazzy's Python): install it" \
 		"(apt install python3.12, or pyenv install 3.12) or give make PYTHON=/path/to/python3.12" >&2; exit 2; }
 	$(PYTHON) -m venv --clear $(VENV_FLAGS) $(VENV)

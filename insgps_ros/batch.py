@@ -1,24 +1,18 @@
-"""Replay many bags at once: one process per bag, a combined progress line, a summary table.
+"""Replay many bags at once: one task per bag, a combined progress line, a summary table.
 
-``insgps replay BAG... --out-dir DIR -j N`` runs :func:`replay_many`. Each bag
-is replayed by :func:`replay_one` (:func:`insgps_ros.replay.replay_bag` with
-the errors caught) in a worker process of a
-:class:`~concurrent.futures.ProcessPoolExecutor`; a bag that fails is reported
-in its row of the summary and does not stop the others.
+``insgps replay BAG... --out-dir DIR -j N`` runs :func:`replay_many` on this
+machine: each bag is replayed by :func:`replay_one`
+(:func:`insgps_ros.replay.replay_bag` with the errors caught) in a worker
+process of a :class:`~concurrent.futures.ProcessPoolExecutor`.
+``--scheduler tcp://HOST:8786`` sends the same tasks to a Dask distributed
+cluster instead (:func:`replay_many` with ``scheduler=``): one task per bag,
+progress through a ``distributed.Queue``, the same summary. A bag that fails
+is reported in its row either way and does not stop the others.
 
 :func:`replay_one` is self-contained (paths in, a picklable
-:class:`BagResult` out), so the same runs can be spread over a cluster by any
-task scheduler without new code here, e.g. with Dask::
-
-    from dask.distributed import Client
-    from insgps_ros.batch import replay_one
-
-    client = Client("scheduler:8786")
-    futures = client.map(replay_one, bags, [f"out/{Path(b).name}" for b in bags])
-    results = client.gather(futures)            # list of BagResult
-
-or with Ray: ``ray.get([ray.remote(replay_one).remote(b, o) for b, o in zip(bags, outs)])``.
-The bags and the output directory must be on storage the workers see.
+:class:`BagResult` out). On a cluster the bags and the output directory must
+be on storage every worker sees at the same path, and the workers need the
+package installed (``pip install -e .`` and ``requirements-cluster.txt``).
 """
 
 from __future__ import annotations
@@ -32,6 +26,7 @@ import signal
 import sys
 import time
 import traceback
+import uuid
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
@@ -44,6 +39,7 @@ __all__ = [
     "BAG_PARAMS",
     "BagResult",
     "BatchProgress",
+    "ClusterError",
     "format_table",
     "output_paths",
     "replay_many",
@@ -53,6 +49,10 @@ __all__ = [
 
 #: Parameter file ``insgps simulate`` writes into a bag; used per bag with ``params=BAG_PARAMS``.
 BAG_PARAMS = "insgps_params.yaml"
+
+
+class ClusterError(Exception):
+    """The Dask cluster cannot be used (dask.distributed not installed, scheduler unreachable)."""
 
 
 @dataclass
@@ -355,6 +355,7 @@ def replay_many(
     show_progress: bool = True,
     stream: TextIO | None = None,
     smooth: bool = False,
+    scheduler: str | None = None,
 ) -> list[BagResult]:
     """Replay ``bags`` into ``out_dir/<bag name>``, ``jobs`` at a time in worker processes.
 
@@ -369,12 +370,16 @@ def replay_many(
     jobs : int, optional
         Worker processes; default the number of CPUs, at most one per bag.
         ``jobs=1`` still uses one worker process (a crash cannot take the caller down).
+        Not used with ``scheduler`` (the cluster's workers set the parallelism).
     latency, drop_every, compress, smooth
         As for :func:`replay_one`.
     show_progress : bool
         Draw the combined progress line (:class:`BatchProgress`).
     stream : text stream, optional
         Where progress goes (``sys.stderr``).
+    scheduler : str, optional
+        Address of a Dask distributed scheduler (``tcp://host:8786``): one task
+        per bag on its workers instead of local processes.
 
     Returns
     -------
@@ -386,30 +391,51 @@ def replay_many(
     ------
     ValueError
         Output names collide (see :func:`output_paths`).
+    ClusterError
+        ``scheduler`` given and dask.distributed missing or the scheduler unreachable.
     """
     bags = [Path(b) for b in bags]
     outs = output_paths(bags, out_dir)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
-    jobs = max(1, min(jobs or os.cpu_count() or 1, len(bags)))
-    results: list[BagResult | None] = [None] * len(bags)
+    common = dict(
+        params=None if params is None else str(params),
+        latency=latency,
+        drop_every=drop_every,
+        compress=compress,
+        smooth=smooth,
+    )
+    tasks = [
+        dict(bag=str(bag.resolve()), out=str(out.resolve()), **common)
+        for bag, out in zip(bags, outs, strict=True)
+    ]
     display = BatchProgress([_expected_samples(b, params) for b in bags], stream, enabled=show_progress)
+    try:
+        if scheduler is not None:
+            results = _run_on_cluster(scheduler, tasks, display)
+        else:
+            results = _run_locally(max(1, min(jobs or os.cpu_count() or 1, len(bags))), tasks, display)
+    finally:
+        display.close()
+    return [
+        r if r is not None else BagResult(t["bag"], t["out"], "cancelled")
+        for r, t in zip(results, tasks, strict=True)
+    ]
+
+
+def _run_locally(jobs: int, tasks: list[dict[str, Any]], display: BatchProgress) -> list[BagResult | None]:
+    """The tasks in ``jobs`` worker processes of this machine."""
+    results: list[BagResult | None] = [None] * len(tasks)
     ctx = multiprocessing.get_context("spawn")  # clean workers: no inherited locks, threads or handlers
     q = ctx.Queue()
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(q,))
-    pending: dict[Future[BagResult], int] = {}
+    pending: dict[Future[BagResult], int] = {pool.submit(_run_job, i, kw): i for i, kw in enumerate(tasks)}
     try:
-        for i, (bag, out) in enumerate(zip(bags, outs, strict=True)):
-            kwargs = dict(
-                bag=str(bag), out=str(out), params=None if params is None else str(params),
-                latency=latency, drop_every=drop_every, compress=compress, smooth=smooth,
-            )  # fmt: skip
-            pending[pool.submit(_run_job, i, kwargs)] = i
         while pending:
             finished, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
             _drain(q, display)
             for fut in finished:
                 i = pending.pop(fut)
-                results[i] = _result_of(fut, bags[i], outs[i])
+                results[i] = _result_of(fut, tasks[i])
                 display.finished(i, results[i])  # type: ignore[arg-type]
     except KeyboardInterrupt:
         # The workers got the Ctrl-C too: running replays close their bags and return.
@@ -417,20 +443,82 @@ def replay_many(
             fut.cancel()
         for fut, i in pending.items():
             if fut.cancelled():
-                results[i] = BagResult(str(bags[i]), str(outs[i]), status="cancelled")
+                results[i] = BagResult(tasks[i]["bag"], tasks[i]["out"], status="cancelled")
             else:
                 try:
                     results[i] = fut.result(timeout=60.0)
                 except Exception:
-                    results[i] = BagResult(str(bags[i]), str(outs[i]), status="interrupted")
+                    results[i] = BagResult(tasks[i]["bag"], tasks[i]["out"], status="interrupted")
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
-        display.close()
         q.close()
-    return [
-        r if r is not None else BagResult(str(b), str(o), "cancelled")
-        for r, b, o in zip(results, bags, outs, strict=True)
-    ]
+    return results
+
+
+# --------------------------------------------------------------------------- a Dask cluster
+
+#: Seconds between two progress reports of a task on a cluster (each is a message to the scheduler).
+CLUSTER_PROGRESS_PERIOD = 0.5
+
+
+def _run_cluster_job(index: int, kwargs: dict[str, Any], queue_name: str) -> BagResult:
+    """One bag on a Dask worker, its progress put on the ``distributed.Queue`` ``queue_name``."""
+    from distributed import Queue
+
+    q = Queue(queue_name)
+    last = [-math.inf]
+
+    def progress(fraction: float) -> None:
+        now = time.monotonic()
+        if now - last[0] >= CLUSTER_PROGRESS_PERIOD:
+            last[0] = now
+            q.put((index, fraction))
+
+    return replay_one(progress=progress, **kwargs)
+
+
+def _run_on_cluster(
+    address: str, tasks: list[dict[str, Any]], display: BatchProgress
+) -> list[BagResult | None]:
+    """The tasks on the Dask distributed cluster whose scheduler is at ``address``."""
+    try:
+        from distributed import Client, Queue
+    except ImportError:
+        raise ClusterError(
+            "--scheduler needs dask.distributed: pip install -r requirements-cluster.txt"
+        ) from None
+    try:
+        client = Client(address, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ClusterError(f"cannot reach the Dask scheduler at {address}: {_one_line(exc)}") from None
+    results: list[BagResult | None] = [None] * len(tasks)
+    run = uuid.uuid4().hex[:8]
+    with client:
+        q = Queue(f"insgps-progress-{run}", client=client)
+        pending = {
+            client.submit(
+                _run_cluster_job, i, kw, q.name, key=f"insgps-replay-{i}-{Path(kw['bag']).name}-{run}",
+                pure=False, retries=0,
+            ): i
+            for i, kw in enumerate(tasks)
+        }  # fmt: skip
+        try:
+            while pending:
+                time.sleep(0.2)
+                for index, fraction in q.get(batch=True):
+                    display.update(index, fraction)
+                for fut in [f for f in pending if f.done()]:
+                    i = pending.pop(fut)
+                    results[i] = _result_of(fut, tasks[i])
+                    display.finished(i, results[i])  # type: ignore[arg-type]
+        except KeyboardInterrupt:
+            # A cluster's workers do not get this Ctrl-C: the tasks are cancelled; a replay already
+            # running there ends where the worker stops it (its output bag may be incomplete).
+            client.cancel(list(pending))
+            for fut, i in pending.items():
+                status = "interrupted" if fut.status == "processing" else "cancelled"
+                results[i] = BagResult(tasks[i]["bag"], tasks[i]["out"], status=status)
+    return results
 
 
 def _drain(q: Any, display: BatchProgress) -> None:
@@ -442,11 +530,12 @@ def _drain(q: Any, display: BatchProgress) -> None:
         display.update(index, fraction)
 
 
-def _result_of(fut: Future[BagResult], bag: Path, out: Path) -> BagResult:
+def _result_of(fut: Any, task: dict[str, Any]) -> BagResult:
+    """The task's result; a worker that died (killed, out of memory, package missing) is an error row."""
     try:
         return fut.result()
-    except Exception as exc:  # the worker process died (killed, out of memory)
-        return BagResult(str(bag), str(out), status="error", error=_one_line(f"worker failed: {exc!r}"))
+    except Exception as exc:
+        return BagResult(task["bag"], task["out"], status="error", error=_one_line(f"worker failed: {exc!r}"))
 
 
 # --------------------------------------------------------------------------- summary

@@ -226,6 +226,13 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="with --out-dir: bags replayed at once (default: the number of CPUs)",
     )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="with --out-dir: one task per bag on a Dask distributed cluster (tcp://HOST:8786); "
+        "bags and DIR on storage the workers share",
+    )
     params = p.add_mutually_exclusive_group()
     params.add_argument(
         "--params", type=Path, default=None, metavar="FILE", help="ROS 2 parameter file (YAML)"
@@ -267,6 +274,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return _replay_many(args)
     if len(args.bag) > 1:
         raise CliError(f"{len(args.bag)} bags given with --out: use --out-dir DIR for several bags")
+    if args.scheduler is not None:
+        raise CliError("--scheduler needs --out-dir DIR (one task per bag on the cluster)")
     args.bag = args.bag[0]
     if args.bag_params:
         own = args.bag / "insgps_params.yaml"
@@ -312,10 +321,12 @@ def _replay_many(args: argparse.Namespace) -> int:
     """``insgps replay BAG... --out-dir DIR [-j N]``: parallel replays, a summary table and JSON."""
     import time
 
-    from insgps_ros.batch import BAG_PARAMS, format_table, replay_many, write_summary
+    from insgps_ros.batch import BAG_PARAMS, ClusterError, format_table, replay_many, write_summary
 
     if args.jobs is not None and args.jobs < 1:
         raise CliError(f"-j must be at least 1, got {args.jobs}")
+    if args.jobs is not None and args.scheduler is not None:
+        raise CliError("-j does not apply with --scheduler: the cluster's workers set how many run at once")
     for bag in args.bag:  # every input checked before any work starts
         if not bag.exists():
             raise CliError(f"{bag}: no such file or directory")
@@ -334,9 +345,10 @@ def _replay_many(args: argparse.Namespace) -> int:
             args.latency,
             args.drop_every,
             show_progress=not args.no_progress,
+            scheduler=args.scheduler,
             **extra,
         )
-    except ValueError as e:
+    except (ValueError, ClusterError) as e:
         raise CliError(str(e)) from None
     wall = time.perf_counter() - t0
     print(format_table(results))

@@ -130,3 +130,50 @@ def test_replay_one_reports_a_bug_as_an_error(bags, tmp_path, monkeypatch):
     r = replay_one(bags[0], tmp_path / "x")
     assert r.status == "error" and r.error.startswith("ZeroDivisionError: boom (test_batch.py:")
     shutil.rmtree(tmp_path / "x", ignore_errors=True)
+
+
+# --------------------------------------------------------------------------- a Dask cluster
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A real Dask distributed cluster: a scheduler and 2 worker processes on this machine."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
+    ) as c:
+        yield c
+
+
+def test_dask_cluster_replays_each_bag_as_local_processes_do(bags, tmp_path, cluster, capsys):
+    """``--scheduler ADDRESS``: one task per bag on the cluster's workers, the same outputs, table and
+    JSON as ``-j``; the broken bag is an error in its row and the others go on."""
+    out = tmp_path / "dask"
+    argv = ["replay", *map(str, bags), "--out-dir", str(out), "--bag-params", "--no-progress"]
+    assert main([*argv, "--scheduler", cluster.scheduler_address]) == 1  # the broken bag failed
+    text = capsys.readouterr().out
+    assert "2/3 ok" in text and "run1" in text and "broken" in text
+    doc = json.loads((out / "replay_summary.json").read_text())
+    assert [b["status"] for b in doc["bags"]] == ["ok", "ok", "error"]
+    assert "broken" in doc["bags"][2]["error"] and "\n" not in doc["bags"][2]["error"]
+    local = replay_many(bags[:2], tmp_path / "local", BAG_PARAMS, jobs=2, show_progress=False)
+    for r, b in zip(local, doc["bags"][:2], strict=True):
+        assert b["imu_samples"] == r.imu_samples and b["fused"] == r.fused and b["odometry"] == r.odometry
+        np.testing.assert_array_equal(_positions(Path(b["out"])), _positions(Path(r.out)))
+    # progress reaches the client from the workers (a distributed.Queue), one line per bag off a tty
+    buf = io.StringIO()
+    replay_many(bags[:1], tmp_path / "dask2", BAG_PARAMS, stream=buf, scheduler=cluster.scheduler_address)
+    assert buf.getvalue().startswith("[1/1] run1: ok in ")
+
+
+def test_dask_scheduler_errors_are_one_line(bags, tmp_path, capsys):
+    pytest.importorskip("distributed")
+    a, o = str(bags[0]), str(tmp_path / "o")
+    for argv, message in (
+        (["replay", a, "--out-dir", o, "--scheduler", "tcp://127.0.0.1:9"], "cannot reach the Dask"),
+        (["replay", a, "--out-dir", o, "-j", "2", "--scheduler", "tcp://127.0.0.1:9"], "-j does not apply"),
+        (["replay", a, "--out", o, "--scheduler", "tcp://127.0.0.1:9"], "needs --out-dir"),
+    ):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("insgps: error:") and message in err[0], err
