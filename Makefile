@@ -35,8 +35,11 @@ $(STAMP): requirements.txt requirements-dev.txt requirements-ros.txt requirement
 
 venv: $(STAMP)
 
+# The offline tests in one process per core (pytest-xdist, a file per worker); then the live tests
+# (marker `live`: node processes over real DDS) alone, so that no other test starves them.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q test
+	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not live" test
+	$(BIN)/python -m pytest -q -m live test
 
 demo: $(STAMP)
 	$(BIN)/insgps demo --out results

@@ -323,6 +323,18 @@ class PlayStats:
         return sum(self.published.values())
 
 
+#: Longest single sleep, s: a signal taken by another thread (DDS's) interrupts no sleep of the main
+#: thread, so Ctrl-C is acted on only when the main thread wakes.
+MAX_NAP = 0.05
+
+
+def nap(seconds: float) -> None:
+    """``time.sleep`` in slices of at most :data:`MAX_NAP` s (Ctrl-C acted on within one slice)."""
+    end = time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0.0:
+        time.sleep(min(left, MAX_NAP))
+
+
 class Pacer:
     """Publishes messages at their log time scaled by ``rate``, on a monotonic clock.
 
@@ -335,7 +347,7 @@ class Pacer:
     now_ns : callable
         Monotonic clock, ns (``time.monotonic_ns``; a fake one in tests).
     sleep : callable
-        Sleeps for a number of seconds (``time.sleep``).
+        Sleeps for a number of seconds (:func:`nap`).
 
     Attributes
     ----------
@@ -348,7 +360,7 @@ class Pacer:
         rate: float = 1.0,
         clock_hz: float = 0.0,
         now_ns: Callable[[], int] = time.monotonic_ns,
-        sleep: Callable[[float], None] = time.sleep,
+        sleep: Callable[[float], None] = nap,
     ) -> None:
         if not (rate > 0.0 and math.isfinite(rate)):
             raise ValueError(f"rate must be > 0, got {rate!r}")

@@ -26,6 +26,8 @@ pytest.importorskip("ament_index_python")
 
 from live import NodeProcess
 
+pytestmark = pytest.mark.live  # node processes over DDS: make test runs these alone
+
 ROOT = Path(__file__).resolve().parents[1]
 COLCON = Path(sys.executable).parent / "colcon"
 #: Not copied into the workspace: VCS, venvs, build outputs, caches, benchmark bags.

@@ -31,6 +31,8 @@ from insgps_ros.report import report_bag
 from insgps_ros.ros.common import OUTPUT_QOS, SENSOR_QOS
 from insgps_ros.sim.scenario import load_scenario_dict
 
+pytestmark = pytest.mark.live  # node processes over DDS: make test runs these alone
+
 #: Speed of the played bags and of the simulators: fast, with room on a loaded 2-core machine.
 RATE = "4"
 #: Outputs recorded from the live graph.

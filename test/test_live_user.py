@@ -35,6 +35,8 @@ from insgps_ros.graph.params import FUSION, declared
 from insgps_ros.replay import SIM_PARAMS_FILE, simulate_bag
 from insgps_ros.ros.common import DATUM_QOS, OUTPUT_QOS
 
+pytestmark = pytest.mark.live  # node processes over DDS: make test runs these alone
+
 HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
 
 

@@ -25,6 +25,8 @@ from sensor_msgs.msg import Imu, NavSatFix  # noqa: E402
 from insgps_ros.bag import BagReader  # noqa: E402
 from insgps_ros.replay import simulate_bag  # noqa: E402
 
+pytestmark = pytest.mark.live  # node processes over DDS: make test runs these alone
+
 TYPES = {"/imu/data": Imu, "/gps/fix": NavSatFix, "/ground_truth/odom": Odometry}
 #: Subscriptions deep enough for a whole test bag: nothing is overwritten before the listener takes it.
 BEST_EFFORT = QoSProfile(

@@ -260,3 +260,24 @@ def test_pacer_pass_lasts_the_bags_span_when_the_topics_played_end_earlier():
     assert ticks[-1] == (t0 + 1_000_000_000, msgs[0][1] + 2_000_000_000)
     bag_times = [ns for _, ns in ticks]
     assert bag_times == sorted(bag_times) and len(ticks) >= 10  # the clock went on after the last message
+
+
+def test_ctrl_c_taken_by_another_thread_ends_a_long_wait_at_once():
+    """A SIGINT that the kernel hands to another thread (one of DDS's) interrupts no sleep of the main
+    thread: ``insgps play --rate 0.01`` then slept until its next message (100 s) before acting on
+    Ctrl-C. The pacer's sleeps are sliced (:func:`nap`), so it acts within one slice."""
+    import signal
+    import threading
+    import time
+
+    from insgps_ros.playback import MAX_NAP, nap
+
+    def interrupt_from_this_thread() -> None:
+        time.sleep(0.2)
+        signal.pthread_kill(threading.get_ident(), signal.SIGINT)
+
+    t0 = time.monotonic()
+    threading.Thread(target=interrupt_from_this_thread, daemon=True).start()
+    with pytest.raises(KeyboardInterrupt):
+        nap(30.0)
+    assert time.monotonic() - t0 < 0.2 + 10 * MAX_NAP

@@ -26,6 +26,8 @@ from insgps_ros.ros.bringup import Options, build_nodes, make_executor  # noqa: 
 from insgps_ros.ros.common import OUTPUT_QOS  # noqa: E402
 from insgps_ros.ros.fusion_node import FusionNode  # noqa: E402
 
+pytestmark = pytest.mark.live  # node processes over DDS: make test runs these alone
+
 #: Compass heading (deg clockwise from North) at the start: ENU yaw 45 deg -> 45, 20 deg -> 70.
 HEADING = {"paper_planar": 45.0, "harbour_patrol": 70.0}
 

@@ -15,7 +15,6 @@ import math
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
-from importlib import metadata
 from pathlib import Path
 
 import pytest
@@ -330,18 +329,11 @@ def test_typed_accessors():
 
 
 def test_mypy_of_the_rclpy_layer():
-    """``make lint``'s mypy command, where ``make lint`` has created ``.venv-lint``."""
-    mypy = ROOT / ".venv-lint" / "bin" / "mypy"
-    if not mypy.exists():
-        pytest.skip("no .venv-lint (run `make lint` once)")
-    cmd = [str(mypy), "--follow-untyped-imports", "--check-untyped-defs", "insgps_ros/ros"]
-    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    """``make lint``'s mypy: insgps_ros/ros against the real Jazzy rclpy of this venv (pyproject's config)."""
+    pytest.importorskip("mypy")
+    pytest.importorskip("rclpy")
+    res = subprocess.run(
+        [sys.executable, "-m", "mypy"], cwd=ROOT, capture_output=True, text=True, timeout=600
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     assert "Success" in res.stdout
-
-
-def test_rclpy_intellisense_is_not_in_the_test_venv():
-    """rclpy-intellisense (API only, it cannot run) belongs in .venv-lint, never where tests run."""
-    with pytest.raises(metadata.PackageNotFoundError):
-        metadata.distribution("rclpy-intellisense")
-    assert ".venv-lint" not in sys.prefix

@@ -72,13 +72,13 @@ def test_no_gnss_in_outages(solved):
 
 
 def test_monte_carlo_consistency_harbour_patrol():
-    """20 seeds in parallel: the filter's horizontal covariance is honest.
+    """10 seeds in parallel: the filter's horizontal covariance is honest (``make eval`` runs more).
 
     For a consistent filter the horizontal NEES is chi-square with 2 DOF: mean 2,
     86.5 % of epochs inside the Mahalanobis 2-sigma ellipse (NEES < 4) and 95 %
     inside the 95 % ellipse (NEES < 5.99).
     """
-    mc = monte_carlo_nees("harbour_patrol", range(20))
+    mc = monte_carlo_nees("harbour_patrol", range(10))
     assert 1.0 <= mc["nees_h_mean"] <= 3.0
     assert mc["inside_95"] >= 0.90
     assert mc["inside_2sigma"] >= 0.80
