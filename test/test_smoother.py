@@ -16,7 +16,8 @@ from insgps_ros.graph.fusion import EpochRecord
 from insgps_ros.graph.msgs import fix_from_msg, odom_from_msg
 from insgps_ros.nav.strapdown import NavState
 from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
-from insgps_ros.report import _consistency, smoothing_comparison, solutions_from_bag
+from insgps_ros.report import smoothing_comparison, solutions_from_bag
+from insgps_ros.report.consistency import _consistency
 from insgps_ros.smoother import EpochStore, bytes_per_epoch, bytes_per_hour, rts_backward
 
 AFTER = 30.0  # convergence of the forward filter, s (as the report)
