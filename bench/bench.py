@@ -301,18 +301,41 @@ def time_components(events: list[tuple[bool, Any]], params: Path) -> dict[str, A
 # --------------------------------------------------------------------------- accuracy
 
 
-def path_rows(out_bag: Path) -> list[list[float]]:
-    """``[t, x, y, z, vx, vy, vz]`` of ``/odometry/filtered`` at whole seconds (map frame, body velocity)."""
+#: IMU-rate topics whose whole-second rows the reference also holds (positions compared to 1 mm).
+REFERENCE_TOPICS = ("/ins/odom", "/ins_free/odom", "/gps/filtered")
+
+
+def path_rows(out_bag: Path, topic: str = "/odometry/filtered") -> list[list[float]]:
+    """``[t, x, y, z, vx, vy, vz]`` of an Odometry topic at whole seconds (its frames), or of a NavSatFix
+    topic ``[t, x, y, z]`` (ECEF of its latitude, longitude, altitude, m)."""
     from insgps_ros.bag import BagReader
-    from insgps_ros.graph.msgs import odom_from_msg
+    from insgps_ros.graph.msgs import fix_from_msg, odom_from_msg
+    from insgps_ros.nav.earth import geodetic_to_ecef
 
     rows = []
     with BagReader(out_bag) as r:
-        for _, _, msg in r.messages(["/odometry/filtered"]):
+        if topic not in r.topics():
+            return rows
+        fix = r.topics()[topic] == "sensor_msgs/msg/NavSatFix"
+        for _, _, msg in r.messages([topic]):
+            if fix:
+                f = fix_from_msg(msg)
+                if abs(f.t - round(f.t)) < 1e-6:
+                    rows.append([round(f.t, 6), *geodetic_to_ecef(f.lat_rad, f.lon_rad, f.alt_m).tolist()])
+                continue
             o = odom_from_msg(msg)
             if abs(o.t - round(o.t)) < 1e-6:
                 rows.append([round(o.t, 6), *o.position.tolist(), *o.linear.tolist()])
     return rows
+
+
+def _max_deviation(rows: list[list[float]], ref_rows: list[list[float]]) -> tuple[int, float, float]:
+    """Epochs in common, max position and (Odometry) velocity deviation of ``rows`` from ``ref_rows``."""
+    mine = {r[0]: np.array(r[1:]) for r in rows}
+    common = [r for r in ref_rows if r[0] in mine]
+    dp = [float(np.linalg.norm(mine[r[0]][:3] - np.array(r[1:4]))) for r in common]
+    dv = [float(np.linalg.norm(mine[r[0]][3:] - np.array(r[4:]))) for r in common if len(r) > 4]
+    return len(common), max(dp, default=math.nan), max(dv, default=0.0)
 
 
 def truth_rms(out_bag: Path, rows: list[list[float]]) -> float:
@@ -372,6 +395,12 @@ def compare_reference(out_bag: Path, digest: str, reference: Path) -> dict[str, 
     result["max_dp_m"] = max(dp, default=math.nan)
     result["max_dv_m_s"] = max(dv, default=math.nan)
     same = len(common) == len(ref["rows"]) == len(rows) and result["max_dp_m"] < 1e-3
+    result["topics"] = {}
+    for topic, ref_rows in ref.get("topics", {}).items():
+        rows_t = path_rows(out_bag, topic)
+        n, dp_t, dv_t = _max_deviation(rows_t, ref_rows)
+        result["topics"][topic] = {"epochs": n, "max_dp_m": dp_t, "max_dv_m_s": dv_t}
+        same = same and n == len(ref_rows) == len(rows_t) and dp_t < 1e-3
     result["status"] = "same path as the reference (< 1 mm)" if same else "PATH DIFFERS from the reference"
     return result
 
@@ -381,10 +410,12 @@ def write_reference(out_bag: Path, digest: str, reference: Path) -> None:
     rows = path_rows(out_bag)
     doc = {
         "what": f"/odometry/filtered of replay_bag on {SCENARIO} seed {SEED}, at whole seconds: "
-        "[t, x, y, z (map, m), vx, vy, vz (base_link, m/s)]",
+        "[t, x, y, z (map, m), vx, vy, vz (base_link, m/s)]; topics: the same of /ins/odom and "
+        "/ins_free/odom (earth, base_link), /gps/filtered [t, x, y, z (ECEF of lat, lon, alt, m)]",
         "input_sha256": digest,
         "rms_h_m": truth_rms(out_bag, rows),
         "rows": [[round(x, 9) for x in r] for r in rows],
+        "topics": {t: [[round(x, 9) for x in r] for r in path_rows(out_bag, t)] for t in REFERENCE_TOPICS},
     }
     reference.parent.mkdir(parents=True, exist_ok=True)
     reference.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
