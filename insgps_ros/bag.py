@@ -35,6 +35,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
 from rosbags.interfaces import (
     Connection,
     MessageDefinitionFormat,
@@ -214,6 +216,13 @@ def _append_mcap(writer: Writer, storage: McapWriter, cid: int, ns: int, data: b
         writer.max_timestamp = ns
     if bio.tell() > _MCAP_CHUNK_SIZE:
         storage.close_chunk()
+
+
+@cache
+def _mcap_block_dtype(size: int) -> Any:
+    """numpy record of an MCAP Message record (header as :data:`_MCAP_MESSAGE`) with ``size`` data bytes."""
+    fields = [("op", "u1"), ("len", "<u8"), ("cid", "<u2"), ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8")]
+    return np.dtype([*fields, ("data", f"V{size}")])
 
 
 class BagWriter:
@@ -439,6 +448,79 @@ class BagWriter:
         if len(data) < 4 or data[0] != 0 or data[1] not in (0, 1):
             raise BagError(f"topic {topic}: not CDR data (no encapsulation header)")
         self._append(topic, conn, int(stamp_ns), data)
+
+    def write_block(self, topic: str, stamps_ns: ArrayLike, records: NDArray) -> None:
+        """Append many messages of one length at once: the CDR records are the rows of a uint8 array.
+
+        The same bag as :meth:`write_cdr` per message (checked by the tests),
+        with the MCAP record headers made in one numpy call and the block
+        written in one piece (the offline host writes its IMU-rate outputs so).
+
+        Parameters
+        ----------
+        topic : str
+            A topic registered with :meth:`add_topic`.
+        stamps_ns : array_like of int, shape (N,)
+            Log times, ns.
+        records : ndarray of uint8, shape (N, L)
+            One CDR record (with its encapsulation header) per row.
+
+        Raises
+        ------
+        BagError
+            Unknown topic, or records without a CDR encapsulation header.
+        """
+        conn = self._target(topic)[0]
+        records = np.asarray(records, np.uint8)
+        ns = np.asarray(stamps_ns, np.int64).reshape(-1)
+        n = len(ns)
+        if n == 0:
+            return
+        if records.ndim != 2 or len(records) != n or records.shape[1] < 4:
+            raise BagError(f"topic {topic}: records must be an (N, L) uint8 array for N stamps")
+        if np.any(records[:, 0] != 0) or np.any(records[:, 1] > 1):
+            raise BagError(f"topic {topic}: not CDR data (no encapsulation header)")
+        writer = self._require_open()
+        storage = self._mcap
+        if storage is None or "write" in writer.__dict__:
+            for k in range(n):
+                self._append(topic, conn, int(ns[k]), records[k].tobytes())
+            return
+        size = records.shape[1]
+        rec = np.empty(n, _mcap_block_dtype(size))
+        rec["op"] = 0x05
+        rec["len"] = 22 + size
+        rec["cid"] = conn.id
+        rec["seq"] = 0
+        rec["log"] = ns
+        rec["pub"] = ns
+        rec["data"] = records.view(f"V{size}").reshape(n)
+        sigint = self._sigint
+        sigint.active = True
+        try:
+            chunk = storage.chunk
+            bio = chunk.bio
+            start = bio.tell()
+            stride = 31 + size
+            ns_list = ns.tolist()
+            chunk.msgs[conn.id].extend(zip(ns_list, range(start, start + n * stride, stride), strict=True))
+            bio.write(rec.tobytes())
+            lo, hi = min(ns_list), max(ns_list)
+            chunk.message_start_time = min(chunk.message_start_time, lo)
+            chunk.message_end_time = max(chunk.message_end_time, hi)
+            storage.message_start_time = min(storage.message_start_time, lo)
+            storage.message_end_time = max(storage.message_end_time, hi)
+            storage.channel_stats[conn.id] += n
+            writer.counts[conn.id] += n
+            writer.min_timestamp = min(writer.min_timestamp, lo)
+            writer.max_timestamp = max(writer.max_timestamp, hi)
+            if bio.tell() > _MCAP_CHUNK_SIZE:
+                storage.close_chunk()
+        finally:
+            sigint.active = False
+            if sigint.pending:
+                sigint.release()
+        self._counts[topic] += n
 
     def _target(self, topic: str) -> tuple[Connection, type, Any]:
         try:
@@ -676,7 +758,26 @@ class BagReader:
         for c in conns:
             if c.msgtype not in self.typestore.types:
                 raise BagError(f"{self.path}: topic {c.topic} has unknown message type {c.msgtype}")
-        return self._iter(reader, conns)
+        return _Messages(self._iter(reader, conns), reader, conns)
+
+    def raw_messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """:meth:`messages` as ``(topic, stamp_ns, cdr_bytes)``: no message objects (the offline host's loop).
+
+        Raises
+        ------
+        BagError
+            As :meth:`messages`.
+        """
+        it = self.messages(topics)
+        if not isinstance(it, _Messages):
+            return
+        try:
+            for conn, stamp_ns, data in it.reader.messages(connections=it.conns):
+                yield conn.topic, stamp_ns, data
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
 
     def _iter(self, reader: Reader, conns: list[Connection]) -> Iterator[tuple[str, int, BagMessage]]:
         ts, path = self.typestore, self.path
@@ -687,6 +788,21 @@ class BagReader:
             raise
         except Exception as exc:
             raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
+
+
+class _Messages:
+    """The iterator :meth:`BagReader.messages` returns, with the reader and connections behind it."""
+
+    def __init__(
+        self, it: Iterator[tuple[str, int, BagMessage]], reader: Reader, conns: list[Connection]
+    ) -> None:
+        self.it, self.reader, self.conns = it, reader, conns
+
+    def __iter__(self) -> Iterator[tuple[str, int, BagMessage]]:
+        return self.it
+
+    def __next__(self) -> tuple[str, int, BagMessage]:
+        return next(self.it)
 
 
 class BagMessage:

@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from insgps_ros.bag import BagError, BagReader, BagWriter
-from insgps_ros.graph.frames import MapFrame
+from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter
+from insgps_ros.graph.blocks import FixTemplate, OdomTemplate, fused_arrays, imu_block_from_cdr, nav_arrays
+from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import EpochRecord, FusionComponent, FusionOutput
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
@@ -34,12 +35,15 @@ from insgps_ros.graph.msgs import (
     MSGTYPE_ODOMETRY,
     MSGTYPE_POSE_COV_STAMPED,
     MSGTYPE_TF,
+    STAMPS,
+    STATUS_FIX,
     ImuSample,
     Odom,
     diagnostics_to_msg,
     fix_from_msg,
     fix_to_cdr,
     fix_to_msg,
+    imu_from_cdr,
     imu_from_msg,
     imu_to_cdr,
     imu_to_msg,
@@ -256,7 +260,11 @@ def replay_bag(
             no_gnss = f"no {gnss_topic} in {bag} (NavSatFix topics: {fixes}): set gnss_topic"
         if vel_topic is not None and vel_topic not in topics:
             summary.warnings.append(f"no {vel_topic} (gnss_velocity_topic) in {bag}: positions only")
-        graph = _Graph(values, ins_values, loop, summary)
+        # Corrections delivered at once and none lost: one mechanisation serves the INS and the fusion.
+        fast = loop.latency <= 0.0 and not loop.drop_every
+        graph: _Graph | _BlockGraph = (
+            _BlockGraph(values, ins_values, summary) if fast else _Graph(values, ins_values, loop, summary)
+        )
         graph.fusion.recorder = recorder
         smoothing = _Smoothing(graph.fusion, Path(out), recorder, progress) if smooth else None
         if smoothing is not None:
@@ -277,20 +285,11 @@ def replay_bag(
                 smoothing.add_topics(w)
             graph.writer = w
             try:
-                for n, (topic, stamp_ns, msg) in enumerate(reader.messages()):
-                    if topic in copied:
-                        w.write(topic, msg, stamp_ns)
-                    if topic == imu_topic:
-                        graph.imu(imu_from_msg(msg))
-                    elif topic == gnss_topic:
-                        summary.fixes += 1
-                        graph.emit(graph.fusion.on_fix(fix_from_msg(msg)))
-                    elif topic == vel_topic:
-                        graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
-                    elif topic == set_pose:
-                        graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
-                    if progress is not None and n % 2000 == 0:
-                        progress(n / total)
+                inputs = (imu_topic, gnss_topic, vel_topic, set_pose)
+                if isinstance(graph, _BlockGraph):
+                    _block_loop(graph, reader, copied, inputs, progress, total)
+                else:
+                    _message_loop(graph, reader, copied, inputs, progress, total)
             except KeyboardInterrupt:
                 summary.interrupted = True
             if smoothing is not None:
@@ -312,6 +311,229 @@ def replay_bag(
         for level, line in graph.log:
             log(level, line)
     return summary
+
+
+_Inputs = tuple[str, str, "str | None", "str | None"]  # IMU, GNSS, GNSS velocity, set_pose topics
+
+
+def _message_loop(
+    graph: _Graph,
+    reader: BagReader,
+    copied: dict[str, str],
+    inputs: _Inputs,
+    progress: Callable[[float], None] | None,
+    total: int,
+) -> None:
+    """The replay's message loop, one message at a time (corrections with latency or loss)."""
+    imu_topic, gnss_topic, vel_topic, set_pose = inputs
+    w = graph.writer
+    assert w is not None
+    for n, (topic, stamp_ns, msg) in enumerate(reader.messages()):
+        if topic in copied:
+            w.write(topic, msg, stamp_ns)
+        if topic == imu_topic:
+            graph.imu(imu_from_msg(msg))
+        elif topic == gnss_topic:
+            graph.summary.fixes += 1
+            graph.emit(graph.fusion.on_fix(fix_from_msg(msg)))
+        elif topic == vel_topic:
+            graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
+        elif topic == set_pose:
+            graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
+        if progress is not None and n % 2000 == 0:
+            progress(n / total)
+
+
+def _block_loop(
+    graph: _BlockGraph,
+    reader: BagReader,
+    copied: dict[str, str],
+    inputs: _Inputs,
+    progress: Callable[[float], None] | None,
+    total: int,
+) -> None:
+    """The replay's message loop with IMU samples in blocks (between the other inputs' messages)."""
+    imu_topic, gnss_topic, vel_topic, set_pose = inputs
+    try:
+        for n, (topic, stamp_ns, data) in enumerate(reader.raw_messages()):
+            if topic == imu_topic:
+                graph.add_imu(data, stamp_ns)
+                if topic in copied:
+                    graph.copy(topic, data, stamp_ns)
+                if len(graph.block) >= _BlockGraph.BLOCK:
+                    graph.flush()
+            elif topic == gnss_topic or topic == vel_topic or topic == set_pose:
+                graph.flush()
+                if topic in copied:
+                    graph.copy(topic, data, stamp_ns)
+                msg = BagMessage(copied.get(topic) or MSGTYPE_NAVSATFIX, data, graph.typestore, reader.path)
+                if topic == gnss_topic:
+                    graph.summary.fixes += 1
+                    graph.emit(graph.fusion.on_fix(fix_from_msg(msg)))
+                elif topic == vel_topic:
+                    graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
+                else:
+                    graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
+            elif topic in copied:
+                graph.copy(topic, data, stamp_ns)
+            if progress is not None and n % 2000 == 0:
+                progress(n / total)
+    finally:
+        graph.flush()
+
+
+class _BlockGraph:
+    """The estimation nodes of the live graph for corrections without latency or loss, in blocks.
+
+    The INS node would compute exactly the states of the INS the fusion hosts
+    (the same samples, the same corrections at the same samples), so there is
+    one mechanisation: the fusion's (``share_ins``), whose states are
+    ``/ins/odom``. IMU samples are decoded a block at a time (the samples
+    between two GNSS messages), go through the components one by one, and the
+    IMU-rate outputs of the block are encoded and written at once
+    (:mod:`insgps_ros.graph.blocks`). The inputs are copied as blocks too.
+    """
+
+    #: Samples decoded and written per block at most.
+    BLOCK = 500
+
+    def __init__(self, values: dict, ins_values: dict, summary: ReplaySummary) -> None:
+        from insgps_ros.bag import typestore
+
+        self.fusion = FusionComponent(values, share_ins=values["ins.mode"] != "internal")
+        self.publish_ins = self.fusion.share_ins
+        self.ins_free = InsComponent.from_params(ins_values, free=True)
+        self.summary = summary
+        self.writer: BagWriter | None = None
+        self.typestore = typestore()
+        self.log: list[tuple[int, str]] = []
+        self.block: list[tuple[bytes, int]] = []
+        self._copies: dict[str, list[tuple[bytes, int]]] = {}
+        self._templates: dict[tuple, OdomTemplate | FixTemplate] = {}
+
+    def add_imu(self, data: bytes, stamp_ns: int) -> None:
+        """One ``/imu/data`` record of the input (log time ``stamp_ns``)."""
+        self.block.append((data, stamp_ns))
+
+    def copy(self, topic: str, data: bytes, stamp_ns: int) -> None:
+        """An input record copied into the output."""
+        self._copies.setdefault(topic, []).append((data, stamp_ns))
+
+    def _write_copies(self) -> None:
+        w = self.writer
+        assert w is not None
+        for topic, items in self._copies.items():
+            if not items:
+                continue
+            size = len(items[0][0])
+            if len(items) > 1 and all(len(d) == size for d, _ in items):
+                rows = np.frombuffer(b"".join(d for d, _ in items), np.uint8).reshape(len(items), size)
+                w.write_block(topic, np.array([ns for _, ns in items], np.int64), rows)
+            else:
+                for d, ns in items:
+                    w.write_cdr(topic, d, ns)
+            items.clear()
+
+    def _samples(self, records: list[bytes]) -> list[ImuSample]:
+        decoded = imu_block_from_cdr(records)
+        if decoded is None:
+            return [imu_from_cdr(r) for r in records]
+        ns, f, w, frame_id = decoded
+        remember = STAMPS.remember
+        return [
+            ImuSample(remember(k), fk, wk, None, frame_id)
+            for k, fk, wk in zip(ns.tolist(), f, w, strict=True)
+        ]
+
+    def flush(self) -> None:
+        """Process the block of IMU samples and write everything it produced."""
+        records = [d for d, _ in self.block]
+        self.block = []
+        fused: list = []
+        ins: list = []
+        free_navs: list = []
+        free_w: list = []
+        fusion, free = self.fusion, self.ins_free
+        for s in self._samples(records) if records else ():
+            self.summary.imu_samples += 1
+            nav = free.step(s)
+            if nav is not None:
+                free_navs.append(nav)
+                free_w.append(free.w_ib_b)
+            out = fusion.on_imu(s)
+            if out.fused:
+                fused.extend(out.fused)
+            if out.ins:
+                ins.extend(out.ins)
+            if out.reset or out.diagnostics or out.log or out.datum or out.gps_odom or out.tf:
+                self.emit(out, block=True)
+        self._write_copies()
+        self._write_states(fused, ins, free_navs, free_w)
+
+    def _template(self, key: tuple) -> OdomTemplate | FixTemplate:
+        t = self._templates.get(key)
+        if t is None:
+            t = OdomTemplate(*key[1:]) if key[0] == "odom" else FixTemplate(*key[1:])
+            self._templates[key] = t
+        return t
+
+    def _write_states(self, fused: list, ins: list, free_navs: list, free_w: list) -> None:
+        w = self.writer
+        assert w is not None
+        if ins and self.publish_ins:
+            navs = [n for n, _ in ins]
+            rows = nav_arrays(navs, np.array([r for _, r in ins]))
+            tpl = self._template(("odom", EARTH_FRAME, BODY_FRAME))
+            ns = np.array([t_to_ns(n.t) for n in navs], np.int64)
+            w.write_block("/ins/odom", ns, tpl.encode(ns, rows))
+        if free_navs:
+            rows = nav_arrays(free_navs, np.array(free_w))
+            tpl = self._template(("odom", EARTH_FRAME, BODY_FRAME))
+            ns = np.array([t_to_ns(n.t) for n in free_navs], np.int64)
+            w.write_block("/ins_free/odom", ns, tpl.encode(ns, rows))
+        start = 0
+        while start < len(fused):  # runs of one map frame, service and frame ids
+            f0 = fused[start]
+            end = start + 1
+            while end < len(fused) and (
+                fused[end].map is f0.map
+                and fused[end].service == f0.service
+                and fused[end].base_frame == f0.base_frame
+                and fused[end].map_frame == f0.map_frame
+            ):
+                end += 1
+            run = fused[start:end]
+            odom, fix = fused_arrays(run)
+            ns = np.array([t_to_ns(f.nav.t) for f in run], np.int64)
+            tpl = self._template(("odom", f0.map_frame, f0.base_frame))
+            w.write_block("/odometry/filtered", ns, tpl.encode(ns, odom))
+            ftpl = self._template(("fix", f0.base_frame, STATUS_FIX, f0.service))
+            w.write_block("/gps/filtered", ns, ftpl.encode(ns, fix))
+            start = end
+
+    def emit(self, out: FusionOutput, block: bool = False) -> None:
+        """Write a fusion output's messages but the IMU-rate ones of a block; route its corrections."""
+        w = self.writer
+        assert w is not None
+        types = w.types
+        if not block and out.fused:
+            self._write_states(out.fused, out.ins, [], [])
+        for t, statuses in out.diagnostics:
+            w.write("/diagnostics", diagnostics_to_msg(types, t, statuses), t_to_ns(t))
+        for o in out.gps_odom:
+            w.write_cdr("/odometry/gps", odom_to_cdr(o), t_to_ns(o.t))
+        for d in out.datum:
+            w.write_cdr("/datum", fix_to_cdr(d), t_to_ns(d.t))
+        if out.tf:
+            w.write(TF_TOPIC[0], tf_to_msg(types, out.tf), t_to_ns(out.tf[0].t))
+        for reset, bias in zip(out.reset, out.bias, strict=True):
+            w.write_cdr("/ins/reset", odom_to_cdr(reset), t_to_ns(reset.t))
+            w.write_cdr("/ins/imu_bias", imu_to_cdr(bias), t_to_ns(bias.t))
+            self.summary.corrections_sent += 1
+            if self.summary.aligned_at is None:
+                self.summary.aligned_at = reset.t
+            self.ins_free.on_reset(reset)  # (the hosted INS has applied it)
+        self.log.extend(out.log)
 
 
 class _Graph:

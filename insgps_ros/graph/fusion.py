@@ -83,12 +83,63 @@ JUMP_THRESHOLD = 1e-6
 OUTAGE_AFTER = 2.0
 
 
-@dataclass
+@dataclass(slots=True)
+class FusedState:
+    """One IMU-rate output of the fusion (``/odometry/filtered`` and ``/gps/filtered``), unencoded.
+
+    The messages are made only when a host asks (:meth:`odom`, :meth:`fix`), so
+    a host that encodes many at once (:mod:`insgps_ros.graph.blocks`) or drops
+    some (``output.rate``) pays nothing per sample for them.
+
+    Attributes
+    ----------
+    nav : NavState
+        Corrected INS state.
+    w_ib_b : ndarray, shape (3,)
+        Bias-corrected angular rate, rad/s.
+    P : ndarray, shape (9, 9)
+        Covariance of ``[dr_e, dv_e, psi_e]`` (m, m/s, rad), a copy.
+    gyro_sigma : float
+        Gyro white-noise sigma per sample, rad/s.
+    map : MapFrame
+        The map frame in force.
+    service : int
+        ``NavSatStatus.SERVICE_*`` bits of the fixes fused.
+    base_frame, map_frame : str
+        Frame ids.
+    """
+
+    nav: NavState
+    w_ib_b: NDArray
+    P: NDArray
+    gyro_sigma: float
+    map: MapFrame
+    service: int
+    base_frame: str
+    map_frame: str
+
+    @property
+    def t(self) -> float:
+        """Stamp, s."""
+        return self.nav.t
+
+    def odom(self) -> Odom:
+        """``/odometry/filtered``: pose in ``map``, twist in the body frame, full covariance."""
+        return self.map.odom(self.nav, self.w_ib_b, self.P, self.gyro_sigma, self.base_frame, self.map_frame)
+
+    def fix(self) -> GnssFix:
+        """``/gps/filtered``: the fused IMU-origin position with its ENU covariance."""
+        return nav_to_fix(self.nav, self.P[DR, DR], self.base_frame, self.service)
+
+
+_OUTPUT_LISTS = ("fused", "reset", "bias", "diagnostics", "log", "gps_odom", "datum", "tf", "ins")
+
+
+@dataclass(slots=True)
 class FusionOutput:
     """Messages to publish, as plain data, per topic."""
 
-    odom: list[Odom] = field(default_factory=list)  # /odometry/filtered
-    fix: list[GnssFix] = field(default_factory=list)  # /gps/filtered
+    fused: list[FusedState] = field(default_factory=list)  # /odometry/filtered and /gps/filtered
     reset: list[Odom] = field(default_factory=list)  # /ins/reset
     bias: list[ImuSample] = field(default_factory=list)  # /ins/imu_bias
     diagnostics: list[tuple[float, list[DiagStatus]]] = field(default_factory=list)  # /diagnostics
@@ -96,11 +147,25 @@ class FusionOutput:
     gps_odom: list[Odom] = field(default_factory=list)  # /odometry/gps
     datum: list[GnssFix] = field(default_factory=list)  # /datum (latched)
     tf: list[Transform] = field(default_factory=list)  # /tf (publish_tf)
+    #: States of the hosted INS (``share_ins``: the host publishes them as ``/ins/odom``) and its rates.
+    ins: list[tuple[NavState, NDArray]] = field(default_factory=list)
+
+    @property
+    def odom(self) -> list[Odom]:
+        """``/odometry/filtered`` messages (made from :attr:`fused` on each access)."""
+        return [f.odom() for f in self.fused]
+
+    @property
+    def fix(self) -> list[GnssFix]:
+        """``/gps/filtered`` messages (made from :attr:`fused` on each access)."""
+        return [f.fix() for f in self.fused]
 
     def extend(self, other: FusionOutput) -> None:
         """Append another output's messages."""
-        for name in ("odom", "fix", "reset", "bias", "diagnostics", "log", "gps_odom", "datum", "tf"):
-            getattr(self, name).extend(getattr(other, name))
+        for name in _OUTPUT_LISTS:
+            items = getattr(other, name)
+            if items:
+                getattr(self, name).extend(items)
 
 
 @dataclass
@@ -192,12 +257,18 @@ class FusionComponent:
     ----------
     values : dict
         Validated parameters (:func:`insgps_ros.graph.params.load_params`).
+    share_ins : bool
+        The host takes ``/ins/odom`` from the INS this component hosts (offline
+        with zero latency, where an external INS would compute the very same
+        states): the INS logic of ``ins.mode: internal``, its states in
+        :attr:`FusionOutput.ins`; ``ins.mode`` is still what diagnostics report.
     """
 
-    def __init__(self, values: dict[str, Value]) -> None:
+    def __init__(self, values: dict[str, Value], share_ins: bool = False) -> None:
         self.values = values
         self.loops = 0
-        self.internal = values["ins.mode"] == "internal"
+        self.share_ins = share_ins
+        self.internal = values["ins.mode"] == "internal" or share_ins
         # In-process INS: it gets samples already in the body frame and screened.
         self.ins = InsComponent(float(values["ins.buffer_length"])) if self.internal else None
         self.counters = FusionCounters()
@@ -274,9 +345,11 @@ class FusionComponent:
             self._imu.popleft()
         if self.internal:
             assert self.ins is not None
-            odom = self.ins.on_imu(s)
-            if odom is not None:
-                out.extend(self._on_ins_state(odom_to_nav(odom), s))
+            nav = self.ins.step(s)
+            if nav is not None:
+                if self.share_ins:
+                    out.ins.append((nav, self.ins.w_ib_b))
+                out.extend(self._on_ins_state(nav, s))
         else:
             while self._early_ins and self._early_ins[0].t <= s.t + STAMP_TOLERANCE:
                 out.extend(self.on_ins_odom(self._early_ins.popleft()))
@@ -411,7 +484,7 @@ class FusionComponent:
     def _restart(self, s: ImuSample) -> FusionOutput:
         """Time jumped back (a looped bag, a restarted driver): start over from this sample."""
         recorder, loops, counters = self.recorder, self.loops + 1, self.counters
-        self.__init__(self.values)  # type: ignore[misc]
+        self.__init__(self.values, self.share_ins)  # type: ignore[misc]
         self.recorder, self.loops, self.counters = recorder, loops, counters
         out = self.on_imu(s)
         out.log.append((DIAG_WARN, f"time jumped back to t={s.t:.3f} s (bag loop?): filter restarted"))
@@ -935,19 +1008,20 @@ class FusionComponent:
         sample = self._sample_at(nav.t)
         w = (np.asarray(sample.w_ib_b, float) if sample is not None else np.zeros(3)) - self.b_g
         gyro_sigma = self.config.noise.gyroscope_noise_density / math.sqrt(self._dt)
-        odom = self.map.odom(
+        v = self.values
+        fused = FusedState(
             nav,
             w,
-            self.ekf.P[:9, :9],
+            self.ekf.P[:9, :9].copy(),
             gyro_sigma,
-            str(self.values["base_frame"]),
-            str(self.values["map_frame"]),
+            self.map,
+            self._service_out(),
+            str(v["base_frame"]),
+            str(v["map_frame"]),
         )
-        out.odom.append(odom)
+        out.fused.append(fused)
         if self.odom_frame is not None:
-            out.tf.extend(self.odom_frame.update(odom))
-        base = str(self.values["base_frame"])
-        out.fix.append(nav_to_fix(nav, self.ekf.P[DR, DR], base, self._service_out()))
+            out.tf.extend(self.odom_frame.update(fused.odom()))
         return out
 
     def check_inputs(

@@ -95,6 +95,11 @@ class InsComponent:
         time jumping back (a looped bag) clears the INS, which then waits for the
         fusion's next initialising reset.
         """
+        state = self.step(s)
+        return None if state is None else nav_to_odom(state, self.w_ib_b)
+
+    def step(self, s: ImuSample) -> NavState | None:
+        """:meth:`on_imu` without the message: the new state (None before initialisation or if dropped)."""
         verdict = self.gate.check(s)
         if verdict == LOOP:
             self.nav = None
@@ -115,7 +120,7 @@ class InsComponent:
         while self._samples and self._samples[0][0] < s.t - self.buffer_length:
             self._samples.popleft()
             self._states.popleft()
-        return None if state is None else nav_to_odom(state, self.w_ib_b)
+        return state
 
     def _to_body(self, s: ImuSample) -> ImuSample:
         """``self.mounting.apply(s)``, skipped for the identity (checked once per mounting: ~25 us)."""

@@ -1,0 +1,254 @@
+"""Many messages at once: IMU records decoded and IMU-rate outputs encoded with numpy.
+
+The offline host (:mod:`insgps_ros.replay`) reads the IMU samples between two
+GNSS epochs as one block and writes the IMU-rate outputs of a block in one go.
+The per-message codecs of :mod:`insgps_ros.graph.msgs` stay the reference:
+the functions here give the same bytes (``test/test_blocks.py``), they only
+do the work of a whole block per numpy call.
+
+* :func:`imu_block_from_cdr`: ``sensor_msgs/Imu`` CDR records of one layout
+  (one ``frame_id``, no orientation) to arrays of stamps, specific force and
+  rate;
+* :class:`OdomTemplate`, :class:`FixTemplate`: ``nav_msgs/Odometry`` and
+  ``sensor_msgs/NavSatFix`` records of fixed frame ids, filled from arrays into
+  a template (rows of one ``uint8`` array, one message per row);
+* :func:`fused_arrays` and :func:`nav_arrays`: what
+  :meth:`~insgps_ros.graph.frames.MapFrame.odom`,
+  :func:`~insgps_ros.graph.frames.nav_to_fix` and
+  :func:`~insgps_ros.graph.frames.nav_to_odom` compute, for many states.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from insgps_ros.graph.msgs import (
+    COVARIANCE_TYPE_KNOWN,
+    STATUS_FIX,
+    GnssFix,
+    Odom,
+    fix_to_cdr,
+    odom_to_cdr,
+)
+from insgps_ros.nav.earth import OMEGA_IE, C_e_n, ecef_to_geodetic
+from insgps_ros.nav.rotation import dcm_to_quat
+from insgps_ros.nav.strapdown import NavState
+
+if TYPE_CHECKING:
+    from insgps_ros.graph.fusion import FusedState
+
+_NS_PER_S = 1_000_000_000
+_RAD2DEG = 180.0 / np.pi
+
+
+# --------------------------------------------------------------------------------------- decoding
+
+
+def imu_block_from_cdr(records: Sequence[bytes | memoryview]) -> tuple[NDArray, NDArray, NDArray, str] | None:
+    """Decode ``sensor_msgs/Imu`` CDR records of one layout in one numpy call.
+
+    Parameters
+    ----------
+    records : sequence of bytes
+        CDR records (with the encapsulation header), as read from a bag.
+
+    Returns
+    -------
+    (ns, f_ib_b, w_ib_b, frame_id) or None
+        Stamps (int64 ns), specific force (N, 3) m/s^2 and angular rate (N, 3)
+        rad/s in the IMU frame, and the common ``frame_id``; None if the records
+        are not all little-endian CDR of one length and frame id, or one of them
+        carries an orientation (the per-message decoder handles those).
+    """
+    if not records:
+        return None
+    first = bytes(records[0][:16])
+    size = len(records[0])
+    if len(first) < 16 or first[0] != 0 or first[1] != 1:
+        return None
+    n_str = int.from_bytes(first[12:16], "little")
+    pos = 12 + n_str
+    body = 4 + pos + (-pos % 8)
+    if body + 37 * 8 != size or any(len(r) != size for r in records):
+        return None
+    raw = np.frombuffer(b"".join(records), np.uint8).reshape(len(records), size)
+    head = raw[:, 12 : 16 + n_str]
+    if np.any(head != head[0]):
+        return None  # frame ids differ
+    vals = raw[:, body:].copy().view("<f8")  # (N, 37)
+    if np.any(vals[:, 4] != -1.0):
+        return None  # an orientation is given: per message
+    sec = raw[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
+    nsec = raw[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
+    ns = sec * _NS_PER_S + nsec
+    frame_id = bytes(raw[0, 16 : 15 + n_str]).decode()
+    return ns, np.ascontiguousarray(vals[:, 25:28]), np.ascontiguousarray(vals[:, 13:16]), frame_id
+
+
+# --------------------------------------------------------------------------------------- encoding
+
+
+class _Template:
+    """A CDR message of fixed layout: its bytes, where the stamp and the float64 body go."""
+
+    def __init__(self, template: bytes, n_doubles: int) -> None:
+        self.bytes = np.frombuffer(template, np.uint8)
+        self.size = len(template)
+        self.body = self.size - 8 * n_doubles - self._tail()
+        self.n_doubles = n_doubles
+
+    def _tail(self) -> int:
+        return 0
+
+    def _rows(self, ns: NDArray) -> NDArray:
+        n = len(ns)
+        rows = np.empty((n, self.size), np.uint8)
+        rows[:] = self.bytes
+        ns = np.asarray(ns, np.int64)
+        sec, nsec = np.divmod(ns, _NS_PER_S)
+        rows[:, 4:8] = sec.astype("<i4").view(np.uint8).reshape(n, 4)
+        rows[:, 8:12] = nsec.astype("<u4").view(np.uint8).reshape(n, 4)
+        return rows
+
+    def _put(self, rows: NDArray, values: NDArray) -> None:
+        n = len(rows)
+        rows[:, self.body : self.body + 8 * self.n_doubles] = (
+            np.ascontiguousarray(values, "<f8").view(np.uint8).reshape(n, 8 * self.n_doubles)
+        )
+
+
+class OdomTemplate(_Template):
+    """``nav_msgs/Odometry`` records with fixed frame ids, from arrays (see :func:`fused_arrays`).
+
+    Parameters
+    ----------
+    frame_id, child_frame_id : str
+        Header frame and child frame.
+    """
+
+    def __init__(self, frame_id: str, child_frame_id: str) -> None:
+        z3, z6 = np.zeros(3), np.zeros((6, 6))
+        o = Odom(0.0, frame_id, child_frame_id, z3, np.array((0.0, 0.0, 0.0, 1.0)), z3, z3, z6, z6)
+        super().__init__(odom_to_cdr(o), 85)
+
+    def encode(self, ns: NDArray, values: NDArray) -> NDArray:
+        """Records (N, size) uint8 from stamps (ns) and the 85 doubles of each message.
+
+        ``values`` rows: position (3, m), orientation xyzw (4), pose covariance (36),
+        linear (3, m/s), angular (3, rad/s), twist covariance (36).
+        """
+        rows = self._rows(ns)
+        self._put(rows, values)
+        return rows
+
+
+class FixTemplate(_Template):
+    """``sensor_msgs/NavSatFix`` records with a fixed frame id, status and service, from arrays.
+
+    Parameters
+    ----------
+    frame_id : str
+        Header frame.
+    status, service, cov_type : int
+        ``status.status``, ``status.service`` and ``position_covariance_type``.
+    """
+
+    def __init__(
+        self, frame_id: str, status: int = STATUS_FIX, service: int = 1, cov_type: int = COVARIANCE_TYPE_KNOWN
+    ) -> None:
+        f = GnssFix(0.0, 0.0, 0.0, 0.0, np.zeros((3, 3)), cov_type, status, service, frame_id)
+        super().__init__(fix_to_cdr(f), 12)
+
+    def _tail(self) -> int:
+        return 1  # position_covariance_type after the doubles
+
+    def encode(self, ns: NDArray, values: NDArray) -> NDArray:
+        """Records (N, size) uint8 from stamps (ns) and ``[lat_deg, lon_deg, alt_m, cov(9)]`` rows."""
+        rows = self._rows(ns)
+        self._put(rows, values)
+        return rows
+
+
+# ------------------------------------------------------------------------------ states -> arrays
+
+
+def _stack(navs: Sequence[NavState]) -> tuple[NDArray, NDArray, NDArray]:
+    r = np.array([n.r_e for n in navs], float).reshape(-1, 3)
+    v = np.array([n.v_e for n in navs], float).reshape(-1, 3)
+    C = np.array([n.C_b_e for n in navs], float).reshape(-1, 3, 3)
+    return r, v, C
+
+
+def nav_arrays(navs: Sequence[NavState], w_ib_b: NDArray) -> NDArray:
+    """The 85 doubles of ``/ins/odom`` (:func:`~insgps_ros.graph.frames.nav_to_odom`) per state.
+
+    Parameters
+    ----------
+    navs : sequence of NavState
+        States (ECEF).
+    w_ib_b : ndarray, shape (N, 3)
+        Bias-corrected angular rates, rad/s.
+    """
+    r, v, C = _stack(navs)
+    return _odom_values(r, dcm_to_quat(C), v, C, np.asarray(w_ib_b, float), None, None)
+
+
+def nav_arrays_from(r: NDArray, v: NDArray, C: NDArray, w_ib_b: NDArray) -> NDArray:
+    """:func:`nav_arrays` of states given as arrays (N, 3), (N, 3), (N, 3, 3)."""
+    return _odom_values(r, dcm_to_quat(C), v, C, np.asarray(w_ib_b, float), None, None)
+
+
+def _odom_values(
+    position: NDArray,
+    quat: NDArray,
+    v_e: NDArray,
+    C_b_e: NDArray,
+    w_ib_b: NDArray,
+    pose_cov: NDArray | None,
+    twist_cov: NDArray | None,
+) -> NDArray:
+    n = len(position)
+    out = np.zeros((n, 85))
+    out[:, 0:3] = position
+    out[:, 3:7] = quat
+    if pose_cov is not None:
+        out[:, 7:43] = pose_cov.reshape(n, 36)
+    out[:, 43:46] = np.einsum("nji,nj->ni", C_b_e, v_e)  # C_e_b v_e
+    out[:, 46:49] = w_ib_b - OMEGA_IE * C_b_e[:, 2, :]
+    if twist_cov is not None:
+        out[:, 49:85] = twist_cov.reshape(n, 36)
+    return out
+
+
+def fused_arrays(states: Sequence[FusedState]) -> tuple[NDArray, NDArray]:
+    """``/odometry/filtered`` (85 doubles) and ``/gps/filtered`` (12 doubles) rows of fused states.
+
+    The same as :meth:`FusedState.odom` and :meth:`FusedState.fix`, for many
+    states of one map frame in a few numpy calls.
+    """
+    frame = states[0].map
+    r, v, C = _stack([s.nav for s in states])
+    P = np.array([s.P for s in states], float).reshape(-1, 9, 9)
+    w = np.array([s.w_ib_b for s in states], float).reshape(-1, 3)
+    g2 = np.array([s.gyro_sigma for s in states], float) ** 2
+    C_map = frame.C_e_map
+    R = frame._R_pose
+    n = len(states)
+    pose_cov = R @ P @ R.T
+    pose_cov = 0.5 * (pose_cov + np.swapaxes(pose_cov, 1, 2))
+    twist_cov = np.zeros((n, 6, 6))
+    twist_cov[:, 0:3, 0:3] = np.swapaxes(C, 1, 2) @ P[:, 3:6, 3:6] @ C
+    twist_cov[:, 3, 3] = twist_cov[:, 4, 4] = twist_cov[:, 5, 5] = g2
+    odom = _odom_values((r - frame.r0_e) @ C_map.T, dcm_to_quat(C_map @ C), v, C, w, pose_cov, twist_cov)
+    lat, lon, alt = ecef_to_geodetic(r)
+    Cn = C_e_n(lat, lon)
+    fix = np.empty((n, 12))
+    fix[:, 0] = lat * _RAD2DEG
+    fix[:, 1] = lon * _RAD2DEG
+    fix[:, 2] = alt
+    fix[:, 3:12] = (Cn @ P[:, 0:3, 0:3] @ np.swapaxes(Cn, 1, 2)).reshape(n, 9)
+    return odom, fix
