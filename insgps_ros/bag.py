@@ -28,9 +28,11 @@ import shutil
 import signal
 import struct
 import threading
+from collections import defaultdict
 from collections.abc import Iterable, Iterator
 from contextlib import suppress
-from functools import cache
+from functools import cache, partial
+from io import BytesIO
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -48,6 +50,7 @@ from rosbags.interfaces import (
     QosTime,
 )
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
+from rosbags.rosbag2 import storage_mcap as _mcap
 from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
@@ -190,7 +193,67 @@ def _direct_mcap(writer: Writer) -> McapWriter | None:
         and callable(getattr(storage, "close_chunk", None))
         and all(hasattr(chunk, a) for a in ("bio", "msgs", "message_start_time", "message_end_time"))
     )
-    return storage if needed else None
+    if not needed:
+        return None
+    fast_close = all(hasattr(_mcap, f) for f in ("write_string", "write_record", "PendingChunk")) and all(
+        hasattr(storage, a) for a in ("compressor", "compression", "bio", "chunks")
+    )
+    if fast_close and _mcap_version()[:2] in ((0, 10), (0, 11)):
+        storage.close_chunk = partial(_close_chunk, storage)  # type: ignore[method-assign]
+    return storage
+
+
+def _mcap_version() -> tuple[int, ...]:
+    """rosbags' version as integers (the layout :func:`_close_chunk` follows is 0.10-0.11's)."""
+    from importlib.metadata import version
+
+    try:
+        return tuple(int(p) for p in version("rosbags").split(".")[:2])
+    except Exception:
+        return ()
+
+
+def _close_chunk(storage: McapWriter) -> None:
+    """``McapWriter.close_chunk`` of rosbags 0.10-0.11 with the message indexes packed by numpy.
+
+    The same bytes (``test_direct_mcap_append_writes_what_rosbags_writes``); rosbags
+    writes every index entry with two calls, a third of the output's writing time.
+    """
+    chunk = storage.chunk
+    rec = BytesIO()
+    rec.write(struct.pack("<QQQI", chunk.message_start_time, chunk.message_end_time, chunk.bio.tell(), 0))
+    compressed = storage.compressor(chunk.bio.getvalue())
+    _mcap.write_string(rec, storage.compression)
+    rec.write(struct.pack("<Q", len(compressed)))
+    rec.write(compressed)
+    out = storage.bio
+    chunk_start = out.tell()
+    _mcap.write_record(out, 0x06, rec)
+    chunk_end = out.tell()
+    offsets: list[tuple[int, int]] = []
+    for cid, msgs in chunk.msgs.items():
+        offsets.append((cid, out.tell()))
+        index = np.array(msgs, "<u8").tobytes()
+        out.write(struct.pack("<BQHI", 0x07, 6 + len(index), cid, len(index)))
+        out.write(index)
+    rec = BytesIO()
+    rec.write(
+        struct.pack(
+            "<QQQQI",
+            chunk.message_start_time,
+            chunk.message_end_time,
+            chunk_start,
+            chunk_end - chunk_start,
+            len(offsets) * 10,
+        )
+    )
+    for cid, offset in offsets:
+        rec.write(struct.pack("<HQ", cid, offset))
+    rec.write(struct.pack("<Q", out.tell() - chunk_end))
+    _mcap.write_string(rec, storage.compression)
+    rec.write(struct.pack("<QQ", len(compressed), chunk.bio.tell()))
+    storage.chunks.append(rec)
+    storage.chunk = _mcap.PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
 
 
 def _append_mcap(writer: Writer, storage: McapWriter, cid: int, ns: int, data: bytes | memoryview) -> None:

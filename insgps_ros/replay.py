@@ -449,24 +449,14 @@ class _BlockGraph:
         """Process the block of IMU samples and write everything it produced."""
         records = [d for d, _ in self.block]
         self.block = []
-        fused: list = []
-        ins: list = []
-        free_navs: list = []
-        free_w: list = []
-        fusion, free = self.fusion, self.ins_free
-        for s in self._samples(records) if records else ():
-            self.summary.imu_samples += 1
-            nav = free.step(s)
-            if nav is not None:
-                free_navs.append(nav)
-                free_w.append(free.w_ib_b)
-            out = fusion.on_imu(s)
-            if out.fused:
-                fused.extend(out.fused)
-            if out.ins:
-                ins.extend(out.ins)
-            if out.reset or out.diagnostics or out.log or out.datum or out.gps_odom or out.tf:
-                self.emit(out, block=True)
+        samples = self._samples(records) if records else []
+        self.summary.imu_samples += len(samples)
+        out = self.fusion.on_imu_block(samples)
+        fused, ins = out.fused, out.ins
+        self.emit(out, block=True)
+        # After the fusion: an initialising correction in this block reaches the free INS first.
+        free = self.ins_free.step_block(samples)
+        free_navs, free_w = free.states, free.w_ib_b
         self._write_copies()
         self._write_states(fused, ins, free_navs, free_w)
 

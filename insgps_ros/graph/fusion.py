@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import re
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -326,9 +326,79 @@ class FusionComponent:
 
     def on_imu(self, s: ImuSample) -> FusionOutput:
         """An ``/imu/data`` sample (IMU frame; rotated into the body frame here)."""
-        out = FusionOutput()
         gaps = self.gate.gaps
-        verdict = self.gate.check(s)
+        return self._after_gate(s, self.gate.check(s), gaps)
+
+    def on_imu_block(self, samples: Sequence[ImuSample]) -> FusionOutput:
+        """Many ``/imu/data`` samples in arrival order: what :meth:`on_imu` of each gives, in one output.
+
+        With the INS hosted (``ins.mode: internal`` or ``share_ins``), the
+        filter aligned, the mounting the identity and no fix waiting for its
+        state, the samples the gate passes plainly are integrated by the INS in
+        one call (:meth:`InsComponent.step_block`; no correction can come
+        between them) and then go through the filter one by one as in
+        :meth:`on_imu`; any other sample is :meth:`on_imu`'s.
+        """
+        out = FusionOutput()
+        n, i = len(samples), 0
+        gate = self.gate
+        while i < n:
+            ins = self.ins
+            if not (
+                self.internal
+                and ins is not None
+                and ins.initialised
+                and self.aligned
+                and not self._early
+                and not self._fixes
+                and self.mounting.identity
+            ):
+                out.extend(self.on_imu(samples[i]))
+                i += 1
+                continue
+            run: list[ImuSample] = []
+            checked: tuple[ImuSample, str, int] | None = None
+            while i < n:
+                s = samples[i]
+                i += 1
+                gaps = gate.gaps
+                verdict = gate.check(s)
+                if verdict != OK or gate.gaps > gaps:
+                    checked = (s, verdict, gaps)
+                    break
+                run.append(s)
+            if run:
+                self._imu_run(run, ins, out)
+            if checked is not None:
+                out.extend(self._after_gate(*checked))
+        return out
+
+    def _imu_run(self, run: list[ImuSample], ins: InsComponent, out: FusionOutput) -> None:
+        """Samples the gate passed, body frame, the filter aligned and no fix waiting: see on_imu_block."""
+        block = ins.step_block(run)
+        window = self._imu_window()
+        imu = self._imu
+        k, m = 0, len(block)
+        for j, s in enumerate(run):
+            imu.append(s)
+            while imu[0].t < s.t - window:
+                imu.popleft()
+            if k < m and block.index[k] == j:
+                nav = block.states[k]
+                if self.share_ins:
+                    out.ins.append((nav, block.w_ib_b[k]))
+                k += 1
+                out.extend(self._on_ins_state(nav, s))
+
+    def _imu_window(self) -> float:
+        """Length of the IMU history kept (levelling, course window and INS buffer), s."""
+        v = self.values
+        levelling = max(float(v["init.levelling_time"]), float(v["init.course_window"]))
+        return levelling + float(v["ins.buffer_length"])
+
+    def _after_gate(self, s: ImuSample, verdict: str, gaps: int) -> FusionOutput:
+        """The rest of :meth:`on_imu` once the gate has judged ``s`` (``gaps``: its gap count before)."""
+        out = FusionOutput()
         if verdict == LOOP:
             return self._restart(s)
         if verdict != OK:
@@ -337,10 +407,7 @@ class FusionComponent:
             out.log.append((DIAG_WARN, f"IMU gap of {self.gate.last_gap:.2f} s at t={s.t:.3f} s: bridged"))
         s = self.mounting.apply(s)
         self._imu.append(s)
-        v = self.values
-        window = max(float(v["init.levelling_time"]), float(v["init.course_window"])) + float(
-            v["ins.buffer_length"]
-        )
+        window = self._imu_window()
         while self._imu and self._imu[0].t < s.t - window:
             self._imu.popleft()
         if self.internal:

@@ -15,7 +15,7 @@ as its initial state and ignores every later correction.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,10 +25,38 @@ from insgps_ros.graph.frames import nav_to_odom, odom_to_nav
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
 from insgps_ros.graph.msgs import ImuSample, Odom
 from insgps_ros.graph.params import Value
-from insgps_ros.nav.strapdown import NavState, mechanise
+from insgps_ros.nav.strapdown import NavState, mechanise, mechanise_many
 
 #: Stamps closer than this are the same instant, s (float stamps near Unix time resolve ~0.24 us).
 STAMP_TOLERANCE = 1e-6
+
+
+@dataclass
+class StateBlock:
+    """States an INS made for a block of samples (:meth:`InsComponent.step_block`).
+
+    Attributes
+    ----------
+    index : list of int
+        Index of the sample each state is at.
+    states : list of NavState
+        The states.
+    w_ib_b : list of ndarray
+        Bias-corrected angular rate of each step, rad/s.
+    """
+
+    index: list[int]
+    states: list[NavState]
+    w_ib_b: list[NDArray]
+
+    def add(self, i: int, state: NavState, w_ib_b: NDArray) -> None:
+        """Append the state at sample ``i``."""
+        self.index.append(i)
+        self.states.append(state)
+        self.w_ib_b.append(w_ib_b)
+
+    def __len__(self) -> int:
+        return len(self.states)
 
 
 @dataclass
@@ -100,7 +128,10 @@ class InsComponent:
 
     def step(self, s: ImuSample) -> NavState | None:
         """:meth:`on_imu` without the message: the new state (None before initialisation or if dropped)."""
-        verdict = self.gate.check(s)
+        return self._accept(s, self.gate.check(s))
+
+    def _accept(self, s: ImuSample, verdict: str) -> NavState | None:
+        """The rest of :meth:`step` once the gate has judged ``s``."""
         if verdict == LOOP:
             self.nav = None
             self._samples.clear()
@@ -121,6 +152,70 @@ class InsComponent:
             self._samples.popleft()
             self._states.popleft()
         return state
+
+    def step_block(self, samples: Sequence[ImuSample]) -> StateBlock:
+        """:meth:`step` of many samples, integrated in one call (:func:`mechanise_many`).
+
+        The same screening, buffer and states as :meth:`step` one sample at a
+        time; a free INS keeps no buffer once initialised (it ignores every
+        later correction, so nothing would re-integrate it). Before
+        initialisation, with a mounting rotation, or from a loop on, the
+        samples go through :meth:`step` one by one.
+
+        Returns
+        -------
+        StateBlock
+            The states made (one per sample that produced one).
+        """
+        block = StateBlock([], [], [])
+        n, i = len(samples), 0
+        while i < n:
+            if self.nav is None or self.mounting is not self._checked_mounting or self._rotate:
+                state = self.step(samples[i])
+                if state is not None:
+                    block.add(i, state, self.w_ib_b)
+                i += 1
+                continue
+            gate, t_last = self.gate, self.nav.t
+            run: list[int] = []
+            verdict = OK
+            while i < n:
+                sample = samples[i]
+                verdict = gate.check(sample)
+                if verdict != OK or not sample.t > t_last:
+                    break
+                run.append(i)
+                t_last = sample.t
+                i += 1
+            if run:
+                self._integrate_run(samples, run, block)
+            if i < n:  # a sample the gate did not pass plainly (or not newer): as step() does
+                state = self._accept(samples[i], verdict)
+                if state is not None:
+                    block.add(i, state, self.w_ib_b)
+                i += 1
+        return block
+
+    def _integrate_run(self, samples: Sequence[ImuSample], run: list[int], block: StateBlock) -> None:
+        assert self.nav is not None
+        ts = [samples[k].t for k in run]
+        f = np.array([samples[k].f_ib_b for k in run], float).reshape(-1, 3)
+        w = np.array([samples[k].w_ib_b for k in run], float).reshape(-1, 3)
+        w_hat = w - self.b_g
+        r, v, C = mechanise_many(self.nav, ts, f - self.b_a, w_hat)
+        keep = not self.free
+        for j, k in enumerate(run):
+            state = NavState(ts[j], r[j], v[j], C[j])
+            block.add(k, state, w_hat[j])
+            if keep:
+                self._samples.append((ts[j], f[j], w[j]))
+                self._states.append(state)
+        self.nav = state
+        self.w_ib_b = w_hat[-1]
+        t_last = ts[-1]
+        while self._samples and self._samples[0][0] < t_last - self.buffer_length:
+            self._samples.popleft()
+            self._states.popleft()
 
     def _to_body(self, s: ImuSample) -> ImuSample:
         """``self.mounting.apply(s)``, skipped for the identity (checked once per mounting: ~25 us)."""
@@ -167,12 +262,18 @@ class InsComponent:
             return False
         self.counters.corrections += 1
         nav = start
-        for i, (ts, f, w) in enumerate(self._samples):
-            if ts <= start.t + STAMP_TOLERANCE:
-                if abs(ts - start.t) <= STAMP_TOLERANCE:
-                    self._states[i] = start
-                continue
+        samples, states = self._samples, self._states
+        # The buffer is in stamp order: from the newest back to the state replaced (not all of it).
+        i = len(samples)
+        while i > 0 and samples[i - 1][0] > start.t + STAMP_TOLERANCE:
+            i -= 1
+        first = i
+        while i > 0 and samples[i - 1][0] >= start.t - STAMP_TOLERANCE:
+            i -= 1
+            states[i] = start
+        for i in range(first, len(samples)):
+            ts, f, w = samples[i]
             nav = self._step(nav, f, w, ts)
-            self._states[i] = nav
+            states[i] = nav
         self.nav = nav
         return True

@@ -129,17 +129,16 @@ def _quats(C: NDArray) -> NDArray:
     s = 2.0 * np.sqrt(np.maximum(cand[np.arange(len(k)), k], 1e-300))
     d21, d02, d10 = C[:, 2, 1] - C[:, 1, 2], C[:, 0, 2] - C[:, 2, 0], C[:, 1, 0] - C[:, 0, 1]
     s01, s02, s12 = C[:, 0, 1] + C[:, 1, 0], C[:, 0, 2] + C[:, 2, 0], C[:, 1, 2] + C[:, 2, 1]
-    q = np.empty((len(k), 4))
-    for i, (x, y, z, w) in enumerate(
+    # The four candidates (rows: branch, x, y, z, w), the branch of each matrix picked at once.
+    cand_q = np.array(
         (
             (d21 / s, d02 / s, d10 / s, 0.25 * s),
             (0.25 * s, s01 / s, s02 / s, d21 / s),
             (s01 / s, 0.25 * s, s12 / s, d02 / s),
             (s02 / s, s12 / s, 0.25 * s, d10 / s),
         )
-    ):
-        sel = k == i
-        q[sel] = np.stack([x[sel], y[sel], z[sel], w[sel]], axis=-1)
+    )  # (4, 4, N)
+    q = cand_q[k, :, np.arange(len(k))]  # (N, 4)
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     q *= np.where(q[:, 3:] < 0.0, -1.0, 1.0)
     return q
