@@ -22,3 +22,4 @@
     initial_heading: .nan                  # deg clockwise from North; set it for your vessel
     ins.mode: external                     # external: with ins_node; internal: fusion_node alone
     publish_tf: false                      # true: map -> odom -> base_link on /tf
+    output.rate: 0.0                       # Hz of /odometry/filtered, /gps/filtered, /tf; 0: every IMU sample

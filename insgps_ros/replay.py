@@ -261,7 +261,7 @@ def replay_bag(
         if vel_topic is not None and vel_topic not in topics:
             summary.warnings.append(f"no {vel_topic} (gnss_velocity_topic) in {bag}: positions only")
         # Corrections delivered at once and none lost: one mechanisation serves the INS and the fusion.
-        fast = loop.latency <= 0.0 and not loop.drop_every
+        fast = _blocks(loop)
         graph: _Graph | _BlockGraph = (
             _BlockGraph(values, ins_values, summary) if fast else _Graph(values, ins_values, loop, summary)
         )
@@ -311,6 +311,11 @@ def replay_bag(
         for level, line in graph.log:
             log(level, line)
     return summary
+
+
+def _blocks(loop: Loop) -> bool:
+    """True if the replay runs in blocks (:class:`_BlockGraph`): corrections without latency or loss."""
+    return loop.latency <= 0.0 and not loop.drop_every
 
 
 _Inputs = tuple[str, str, "str | None", "str | None"]  # IMU, GNSS, GNSS velocity, set_pose topics

@@ -316,6 +316,7 @@ class FusionComponent:
         self._frozen_run = 0  # frozen fixes in a row
         #: The last fix position and the stamp when it first came.
         self._repeat: tuple[tuple[float, float, float], float] | None = None
+        self._output_interval = -math.inf  # output.rate: index of the last 1/rate interval published
 
     # ------------------------------------------------------------------ inputs
 
@@ -1072,6 +1073,12 @@ class FusionComponent:
     def _publish(self, nav: NavState) -> FusionOutput:
         assert self.ekf is not None and self.map is not None and self.config is not None
         out = FusionOutput()
+        rate = float(self.values["output.rate"])
+        if rate > 0.0:  # output.rate: the first state of each 1/rate interval
+            interval = math.floor(nav.t * rate + 1e-6)
+            if interval <= self._output_interval:
+                return out
+            self._output_interval = interval
         sample = self._sample_at(nav.t)
         w = (np.asarray(sample.w_ib_b, float) if sample is not None else np.zeros(3)) - self.b_g
         gyro_sigma = self.config.noise.gyroscope_noise_density / math.sqrt(self._dt)

@@ -208,6 +208,13 @@ PARAMETERS: tuple[Param, ...] = (
         "map -> odom -> base_link on /tf (tf2_msgs/TFMessage; also in the replay's output bag)",
         (FUSION,),
     ),
+    Param(
+        "output.rate",
+        0.0,
+        "Hz, rate of /odometry/filtered, /gps/filtered and /tf (the first IMU sample of each 1/rate s "
+        "interval); 0: every IMU sample",
+        (FUSION,),
+    ),
     Param("map_frame", "map", "frame of the /odometry/filtered pose (ENU at the datum)", (FUSION,)),
     Param(
         "odom_frame",
@@ -294,6 +301,8 @@ def check_value(name: str, value: Any) -> Value:
         raise ParameterError(f"parameter {name!r} must be one of {', '.join(p.choices)}, got {value!r}")
     if name in ("gnss.lever_arm", "imu.mounting_rpy") and len(value) != 3:
         raise ParameterError(f"parameter {name!r} must have 3 elements [x, y, z], got {value!r}")
+    if name == "output.rate" and not value >= 0.0:
+        raise ParameterError(f"parameter {name!r} must be >= 0 (0: every IMU sample), got {value!r}")
     if name == "sim.rate" and not value >= 0.0:
         raise ParameterError(f"parameter {name!r} must be >= 0 (0: follow the node clock), got {value!r}")
     if name == "datum" and (

@@ -1,0 +1,218 @@
+"""The block paths of the offline host (issue 12) against the per-message ones, and ``output.rate``.
+
+The replay decodes IMU records in blocks, integrates the samples between GNSS
+messages in one call, shares one mechanisation between the INS and the fusion
+and writes its IMU-rate outputs from CDR templates: each piece gives what the
+per-sample code gives (bit-identical where the arithmetic is the same), and the
+whole replay what the message-at-a-time graph gives.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from insgps_ros import replay as replay_mod
+from insgps_ros.bag import BagReader, BagWriter
+from insgps_ros.graph import msgs as m
+from insgps_ros.graph.blocks import FixTemplate, OdomTemplate, fused_arrays, imu_block_from_cdr, nav_arrays
+from insgps_ros.graph.frames import MapFrame, nav_to_odom
+from insgps_ros.graph.fusion import FusedState
+from insgps_ros.graph.ins import InsComponent
+from insgps_ros.nav.earth import geodetic_to_ecef
+from insgps_ros.nav.rotation import euler_to_dcm
+from insgps_ros.nav.strapdown import NavState, mechanise, mechanise_many
+from insgps_ros.replay import SIM_PARAMS_FILE, Loop, replay_bag
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+import bench  # noqa: E402
+
+RNG = np.random.default_rng(12)
+
+
+def _state(t: float = 0.0) -> NavState:
+    r = np.array(geodetic_to_ecef(1.04, 0.18, 12.0))
+    return NavState(t, r, np.array([3.0, -1.0, 0.2]), euler_to_dcm(0.1, -0.2, 2.5))
+
+
+def _samples(n: int, t0: float = 0.0, dt: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = t0 + dt * np.arange(1, n + 1)
+    f = RNG.normal(0.0, 0.5, (n, 3)) + np.array([0.0, 0.0, 9.81])
+    w = RNG.normal(0.0, 0.05, (n, 3))
+    return t, f, w
+
+
+def test_mechanise_many_is_mechanise_step_by_step():
+    s0 = _state()
+    t, f, w = _samples(300)
+    r, v, C = mechanise_many(s0, t, f, w)
+    s = s0
+    for k in range(len(t)):
+        s = mechanise(s, f[k], w[k], t[k])
+        assert np.array_equal(r[k], s.r_e) and np.array_equal(v[k], s.v_e) and np.array_equal(C[k], s.C_b_e)
+
+
+def test_ins_step_block_equals_step():
+    t, f, w = _samples(400)
+    samples = [m.ImuSample(float(tk), fk, wk) for tk, fk, wk in zip(t, f, w, strict=True)]
+    samples.insert(150, samples[149])  # a duplicate stamp: dropped by both
+    for free in (False, True):
+        one, block = InsComponent(2.0, free=free), InsComponent(2.0, free=free)
+        reset = nav_to_odom(_state(samples[0].t))
+        for ins in (one, block):
+            ins.on_imu(samples[0])
+            ins.on_reset(reset)
+        navs = [ins_s for s in samples[1:] if (ins_s := one.step(s)) is not None]
+        got = block.step_block(samples[1:])
+        assert len(got) == len(navs) == 399
+        for a, b in zip(navs, got.states, strict=True):
+            assert a.t == b.t and np.array_equal(a.r_e, b.r_e) and np.array_equal(a.C_b_e, b.C_b_e)
+        assert one.counters.dropped_samples == block.counters.dropped_samples == 1
+        if not free:  # the same buffer: a correction re-integrates the same way
+            for ins in (one, block):
+                ins.on_reset(nav_to_odom(_state(samples[300].t)))
+            assert np.array_equal(one.nav.r_e, block.nav.r_e)
+
+
+def test_imu_block_decoder_equals_the_message_decoder():
+    t, f, w = _samples(50, t0=1.7e9)
+    records = [
+        m.imu_to_cdr(m.ImuSample(float(tk), fk, wk, None, "imu_link"))
+        for tk, fk, wk in zip(t, f, w, strict=True)
+    ]
+    ns, fb, wb, frame = imu_block_from_cdr(records)
+    for k, rec in enumerate(records):
+        s = m.imu_from_cdr(rec)
+        assert m.t_to_ns(s.t) == ns[k] and frame == s.frame_id == "imu_link"
+        assert np.array_equal(fb[k], s.f_ib_b) and np.array_equal(wb[k], s.w_ib_b)
+    other = m.imu_to_cdr(m.ImuSample(1.0, f[0], w[0], None, "imu_lonk"))
+    assert imu_block_from_cdr([records[0], other]) is None  # two frame ids: per message
+    oriented = m.imu_to_cdr(m.ImuSample(1.0, f[0], w[0], np.array([0.0, 0.0, 0.0, 1.0]), "imu_link"))
+    assert imu_block_from_cdr([records[0], oriented]) is None
+
+
+def test_templates_and_arrays_equal_the_message_encoders():
+    frame = MapFrame.at(1.04, 0.18, 5.0)
+    states = []
+    for k in range(20):
+        nav = _state(1.7e9 + 0.01 * k + 0.000000123)
+        A = RNG.standard_normal((9, 9))
+        states.append(FusedState(nav, RNG.standard_normal(3), A @ A.T, 1e-3, frame, 5, "base_link", "map"))
+    odom, fix = fused_arrays(states)
+    ns = np.array([m.t_to_ns(s.t) for s in states])
+    odom_rows = OdomTemplate("map", "base_link").encode(ns, odom)
+    fix_rows = FixTemplate("base_link", m.STATUS_FIX, 5).encode(ns, fix)
+    for k, s in enumerate(states):
+        ref_o, ref_f = s.odom(), s.fix()
+        got_o, got_f = m.odom_from_cdr(odom_rows[k].tobytes()), m.fix_from_cdr(fix_rows[k].tobytes())
+        assert len(odom_rows[k]) == len(m.odom_to_cdr(ref_o)) and len(fix_rows[k]) == len(m.fix_to_cdr(ref_f))
+        assert m.t_to_ns(got_o.t) == m.t_to_ns(ref_o.t) and got_o.frame_id == "map"
+        for name in ("position", "orientation_xyzw", "linear", "angular", "pose_cov", "twist_cov"):
+            np.testing.assert_allclose(getattr(got_o, name), getattr(ref_o, name), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose([got_f.lat_rad, got_f.lon_rad], [ref_f.lat_rad, ref_f.lon_rad], atol=1e-15)
+        assert abs(got_f.alt_m - ref_f.alt_m) < 1e-6 and got_f.service == 5 and got_f.status == m.STATUS_FIX
+        np.testing.assert_allclose(got_f.cov_enu, ref_f.cov_enu, rtol=1e-12, atol=1e-12)
+    ins = nav_arrays([s.nav for s in states], np.array([s.w_ib_b for s in states]))
+    rows = OdomTemplate("earth", "base_link").encode(ns, ins)
+    for k, s in enumerate(states):
+        a, b = m.odom_from_cdr(rows[k].tobytes()), nav_to_odom(s.nav, s.w_ib_b)
+        np.testing.assert_allclose(a.position, b.position, rtol=0, atol=0)
+        np.testing.assert_allclose(a.linear, b.linear, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(a.orientation_xyzw, b.orientation_xyzw, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("n", [2000, 5000])
+def test_write_block_writes_what_write_cdr_writes(tmp_path, n):
+    t, f, w = _samples(n, t0=100.0)
+    records = [m.imu_to_cdr(m.ImuSample(float(tk), fk, wk)) for tk, fk, wk in zip(t, f, w, strict=True)]
+    ns = [m.t_to_ns(float(tk)) for tk in t]
+    for name, block in (("one", False), ("block", True)):
+        with BagWriter(tmp_path / name / "bag") as bw:
+            bw.add_topic("/imu/data", m.MSGTYPE_IMU, "sensor")
+            if block:
+                rows = np.frombuffer(b"".join(records), np.uint8).reshape(len(records), -1)
+                for a in range(0, len(rows), 700):
+                    bw.write_block("/imu/data", np.array(ns[a : a + 700]), rows[a : a + 700])
+            else:
+                for rec, k in zip(records, ns, strict=True):
+                    bw.write_cdr("/imu/data", rec, k)
+    a, b = (next((tmp_path / name / "bag").glob("*.mcap")).read_bytes() for name in ("one", "block"))
+    if n == 2000:  # one chunk (< 1 MiB): the very same file
+        assert a == b
+    else:  # chunks close at the end of a block that passes 1 MiB: other boundaries, the same messages
+        assert len(b) > 1 << 20
+    with BagReader(tmp_path / "block" / "bag") as r:
+        got = [(k, bytes(d)) for _, k, d in r.raw_messages()]
+    assert got == list(zip(ns, records, strict=True))
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory) -> Path:
+    """20 s of harbour patrol at 100 Hz (aligned after ~6 s), as the benchmark makes its bags."""
+    return bench.simulated_bag(tmp_path_factory.mktemp("blocks"), 20.0)
+
+
+def _topics(out: Path) -> dict[str, list[tuple[int, np.ndarray | bytes]]]:
+    got: dict[str, list] = {}
+    with BagReader(out) as r:
+        types = r.topics()
+        for topic, ns, msg in r.messages():
+            if types[topic] == m.MSGTYPE_ODOMETRY:
+                o = m.odom_from_msg(msg)
+                value = np.r_[o.position, o.linear, o.orientation_xyzw, o.pose_cov.ravel()]
+            elif types[topic] == m.MSGTYPE_NAVSATFIX:
+                f = m.fix_from_msg(msg)
+                value = np.r_[geodetic_to_ecef(f.lat_rad, f.lon_rad, f.alt_m), np.ravel(f.cov_enu)]
+            elif types[topic] == m.MSGTYPE_IMU:
+                i = m.imu_from_msg(msg)
+                value = np.r_[i.f_ib_b, i.w_ib_b] * 1e6  # (biases: compared as positions, scaled)
+            else:
+                value = bytes(msg.__cdr__)
+            got.setdefault(topic, []).append((ns, value))
+    return got
+
+
+def test_block_replay_equals_the_message_graph(bag, tmp_path, monkeypatch):
+    replay_bag(bag, tmp_path / "blocks", bag / SIM_PARAMS_FILE)
+    monkeypatch.setattr(replay_mod, "_blocks", lambda loop: False)  # the graph of a loop with latency/loss
+    replay_bag(bag, tmp_path / "messages", bag / SIM_PARAMS_FILE, loop=Loop())
+    a, b = _topics(tmp_path / "blocks"), _topics(tmp_path / "messages")
+    assert set(a) == set(b) and len(a["/odometry/filtered"]) > 1000
+    for topic in a:
+        assert [n for n, _ in a[topic]] == [n for n, _ in b[topic]], topic  # same messages, same stamps
+        for (_, x), (_, y) in zip(a[topic], b[topic], strict=True):
+            if isinstance(x, bytes):
+                assert topic == "/diagnostics" or x == y, topic
+            else:
+                same = np.isnan(x[:3]) & np.isnan(y[:3])  # (NO_FIX input fixes)
+                assert np.all(same | (np.abs(x[:3] - y[:3]) < 1e-6)), topic  # positions: rounding only
+                np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6, err_msg=topic)
+
+
+def test_output_rate_decimates_the_fused_outputs(bag, tmp_path):
+    params = tmp_path / "p.yaml"
+    text = (bag / SIM_PARAMS_FILE).read_text()
+    params.write_text(text.replace("ros__parameters:", "ros__parameters:\n    output.rate: 10.0", 1))
+    replay_bag(bag, tmp_path / "full", bag / SIM_PARAMS_FILE)
+    s = replay_bag(bag, tmp_path / "dec", params)
+    full, dec = _topics(tmp_path / "full"), _topics(tmp_path / "dec")
+    for topic in ("/odometry/filtered", "/gps/filtered"):
+        stamps = np.array([n for n, _ in dec[topic]]) / 1e9
+        assert np.allclose(np.diff(stamps), 0.1, atol=1e-6), topic  # 10 Hz of the 100 Hz samples
+        ref = dict(full[topic])
+        for n, value in dec[topic]:
+            np.testing.assert_array_equal(value, ref[n])  # the full-rate output at those stamps
+    assert (
+        s.written["/odometry/filtered"]
+        == len(dec["/odometry/filtered"])
+        < len(full["/odometry/filtered"]) / 9
+    )
+    assert len(dec["/ins/odom"]) == len(full["/ins/odom"])  # the INS's own outputs are not decimated
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(params.read_text().replace("output.rate: 10.0", "output.rate: -1.0"))
+    with pytest.raises(ValueError, match=r"output\.rate"):
+        replay_bag(bag, tmp_path / "bad", bad)
