@@ -59,13 +59,17 @@ REFERENCE_DURATIONS = (1200.0, 120.0)
 SCENARIO = "harbour_patrol"
 SEED = 0
 
-#: Targets of issue 5.
+#: Targets of issues 5 and 12.
 TARGETS = {
-    "realtime_factor": 100.0,  # replay at least this many times faster than real time
-    "median_ms": 0.2,  # ins + fusion per IMU message
+    "realtime_factor": 200.0,  # replay at least this many times faster than real time (issue 12)
+    "median_ms": 0.2,  # ins + fusion per IMU message (issue 5)
     "p99_ms": 1.0,
-    "rss_mb": 500.0,  # peak RSS of the replay of a 60-minute bag
+    "rss_mb": 200.0,  # peak RSS of the replay, whatever the length (issue 12)
+    "live_cpu_100hz_percent": 5.0,  # fusion_node internal at 100 Hz, % of a core (issue 12)
 }
+#: Live runs (``live_bench.run_live``): IMU rate (Hz), ins.mode; loss must be zero in each.
+LIVE_RUNS = ((100.0, "internal"), (400.0, "internal"), (400.0, "external"), (1000.0, "internal"))
+LIVE_DURATION = 60.0
 #: Samples before this time are not compared with the truth (alignment and convergence), s.
 SETTLE_TIME = 30.0
 
@@ -79,11 +83,13 @@ class Config:
     long_duration: float = 3600.0  # (c): 60 minutes
     timing: dict[float, float] = field(default_factory=lambda: {100.0: 1200.0, 400.0: 400.0})  # rate -> s
     compare_reference: bool = True
+    live: tuple[tuple[float, str], ...] = LIVE_RUNS
+    live_duration: float = LIVE_DURATION
 
     @classmethod
     def quick(cls, work: Path) -> Config:
         """A few seconds of everything (smoke test)."""
-        return cls(work, 40.0, 60.0, {100.0: 30.0, 400.0: 15.0}, False)
+        return cls(work, 40.0, 60.0, {100.0: 30.0, 400.0: 15.0}, False, ((100.0, "internal"),), 15.0)
 
 
 # --------------------------------------------------------------------------- bags
@@ -470,6 +476,7 @@ def machine() -> dict[str, Any]:
         "scipy": scipy.__version__,
         "rosbags": _version("rosbags"),
         "load_average_at_start": [round(x, 2) for x in load],
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
 
 
@@ -518,8 +525,25 @@ def run(config: Config, log: Any = print) -> dict[str, Any]:
         f"{config.long_duration:g}": long["peak_rss_mb"],
     }
     results["replay_long"] = long
+    results["live"] = []
+    for rate, mode in config.live:
+        log(f"(d) live over DDS: {rate:g} Hz, ins.mode {mode} ({config.live_duration:g} s)")
+        results["live"].append(live_run(work, rate, mode, config.live_duration))
     results["bench_wall_s"] = time.perf_counter() - t_start
     return results
+
+
+def live_run(work: Path, rate: float, mode: str, duration: float) -> dict[str, Any]:
+    """One :func:`live_bench.run_live` on the scenario at ``rate``; loss against the replay of the bag."""
+    sys.path.insert(0, str(BENCH_DIR))
+    from live_bench import run_live  # type: ignore[import-not-found]
+
+    bag = simulated_bag(work, duration, rate)
+    expected = replay_in_subprocess(bag, work / "live_replay_out")["written"]["/odometry/filtered"]
+    res = run_live(bag, mode, work / f"live_{rate:g}hz_{mode}")
+    res["expected_outputs"] = expected
+    res["lost"] = expected - res["outputs"]
+    return res
 
 
 def _span(seconds: float) -> str:
@@ -536,7 +560,7 @@ def format_table(res: dict[str, Any]) -> str:
     lines = [
         f"insgps_ros benchmark: {res['scenario']} (seed {res['seed']})",
         f"machine: {m['cpu']}, {m['cpus']} CPUs, {m['system']}; Python {m['python']}, numpy {m['numpy']}, "
-        f"rosbags {m['rosbags']}; load average at start {m['load_average_at_start'][0]}",
+        f"rosbags {m['rosbags']}; load average at start {m['load_average_at_start'][0]}; {m.get('date', '')}",
         "",
         f"(a) offline replay, {_span(a['bag_duration_s'])} bag at 100 Hz, "
         "whole graph incl. bag reading and writing",
@@ -567,10 +591,34 @@ def format_table(res: dict[str, Any]) -> str:
         )
     lines += ["", "(c) peak RSS of the replay process"]
     for dur, mb in res["memory"].items():
-        tag = ""
-        if float(dur) >= 3600.0:
-            tag = f"   (target < {T['rss_mb']:g} MB: {_verdict(mb < T['rss_mb'])})"
+        tag = f"   (target <= {T['rss_mb']:g} MB: {_verdict(mb <= T['rss_mb'])})"
         lines.append(f"    {_span(float(dur)):>7} bag            {mb:8.0f} MB{tag}")
+    live = res.get("live") or []
+    if live:
+        goal = T.get("live_cpu_100hz_percent", 5.0)
+        lines += [
+            "",
+            "(d) live: player -> node(s) -> subscriber over Fast DDS (raw CDR), CPU % of one core,",
+            "    fused outputs lost against the replay, latency IMU publish -> /odometry/filtered received",
+            "    rate  ins.mode   CPU per node                   lost / outputs"
+            "   latency median   p99    max ms",
+        ]
+        for r in live:
+            cpu = ", ".join(f"{n} {v:.1f}" for n, v in r["cpu_percent"].items())
+            lat = r["latency_ms"]
+            lines.append(
+                f"    {r['imu_rate_hz']:4.0f}  {r['mode']:9s}  {cpu:30s} "
+                f"{r['lost']:5d} / {r['expected_outputs']:<6d}"
+                f"    {lat['median']:8.2f}  {lat['p99']:7.2f} {lat['max']:6.1f}"
+            )
+        first = next((r for r in live if r["imu_rate_hz"] < 150 and r["mode"] == "internal"), None)
+        if first is not None:
+            cpu100 = first["cpu_percent"]["fusion_node"]
+            lines.append(
+                f"    fusion_node at 100 Hz: {cpu100:.1f} % "
+                f"(target <= {goal:g} %: {_verdict(cpu100 <= goal)}); "
+                f"zero loss: {_verdict(all(r['lost'] <= 0 for r in live))}"
+            )
     acc = res["accuracy"]
     lines += ["", f"accuracy: {acc['status']}"]
     if "max_dp_m" in acc:

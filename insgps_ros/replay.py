@@ -22,7 +22,7 @@ import numpy as np
 import yaml
 
 from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter
-from insgps_ros.graph.blocks import FixTemplate, OdomTemplate, fused_arrays, imu_block_from_cdr, nav_arrays
+from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import EpochRecord, FusionComponent, FusionOutput
 from insgps_ros.graph.gps_sim import GpsSimComponent
@@ -36,7 +36,6 @@ from insgps_ros.graph.msgs import (
     MSGTYPE_POSE_COV_STAMPED,
     MSGTYPE_TF,
     STAMPS,
-    STATUS_FIX,
     ImuSample,
     Odom,
     diagnostics_to_msg,
@@ -81,6 +80,8 @@ SIM_TOPICS: dict[str, tuple[str, str]] = {
 SIM_PARAMS_FILE = "insgps_params.yaml"
 #: ``/tf`` in the output when ``publish_tf`` is set.
 TF_TOPIC = ("/tf", MSGTYPE_TF, "tf")
+#: Frame and child frame of ``/ins/odom`` and ``/ins_free/odom``.
+INS_FRAMES = (EARTH_FRAME, BODY_FRAME)
 #: A ``set_pose`` topic in the input bag (geometry_msgs/PoseWithCovarianceStamped) is applied.
 SET_POSE_TOPIC = "/set_pose"
 
@@ -414,7 +415,7 @@ class _BlockGraph:
         self.log: list[tuple[int, str]] = []
         self.block: list[tuple[bytes, int]] = []
         self._copies: dict[str, list[tuple[bytes, int]]] = {}
-        self._templates: dict[tuple, OdomTemplate | FixTemplate] = {}
+        self.encoder = Encoder()
 
     def add_imu(self, data: bytes, stamp_ns: int) -> None:
         """One ``/imu/data`` record of the input (log time ``stamp_ns``)."""
@@ -465,46 +466,18 @@ class _BlockGraph:
         self._write_copies()
         self._write_states(fused, ins, free_navs, free_w)
 
-    def _template(self, key: tuple) -> OdomTemplate | FixTemplate:
-        t = self._templates.get(key)
-        if t is None:
-            t = OdomTemplate(*key[1:]) if key[0] == "odom" else FixTemplate(*key[1:])
-            self._templates[key] = t
-        return t
-
     def _write_states(self, fused: list, ins: list, free_navs: list, free_w: list) -> None:
         w = self.writer
         assert w is not None
+        enc = self.encoder
         if ins and self.publish_ins:
-            navs = [n for n, _ in ins]
-            rows = nav_arrays(navs, np.array([r for _, r in ins]))
-            tpl = self._template(("odom", EARTH_FRAME, BODY_FRAME))
-            ns = np.array([t_to_ns(n.t) for n in navs], np.int64)
-            w.write_block("/ins/odom", ns, tpl.encode(ns, rows))
+            rates = np.array([r for _, r in ins])
+            w.write_block("/ins/odom", *enc.ins([n for n, _ in ins], rates, *INS_FRAMES))
         if free_navs:
-            rows = nav_arrays(free_navs, np.array(free_w))
-            tpl = self._template(("odom", EARTH_FRAME, BODY_FRAME))
-            ns = np.array([t_to_ns(n.t) for n in free_navs], np.int64)
-            w.write_block("/ins_free/odom", ns, tpl.encode(ns, rows))
-        start = 0
-        while start < len(fused):  # runs of one map frame, service and frame ids
-            f0 = fused[start]
-            end = start + 1
-            while end < len(fused) and (
-                fused[end].map is f0.map
-                and fused[end].service == f0.service
-                and fused[end].base_frame == f0.base_frame
-                and fused[end].map_frame == f0.map_frame
-            ):
-                end += 1
-            run = fused[start:end]
-            odom, fix = fused_arrays(run)
-            ns = np.array([t_to_ns(f.nav.t) for f in run], np.int64)
-            tpl = self._template(("odom", f0.map_frame, f0.base_frame))
-            w.write_block("/odometry/filtered", ns, tpl.encode(ns, odom))
-            ftpl = self._template(("fix", f0.base_frame, STATUS_FIX, f0.service))
-            w.write_block("/gps/filtered", ns, ftpl.encode(ns, fix))
-            start = end
+            w.write_block("/ins_free/odom", *enc.ins(free_navs, np.array(free_w), *INS_FRAMES))
+        for ns, odom, fix in enc.fused(fused):
+            w.write_block("/odometry/filtered", ns, odom)
+            w.write_block("/gps/filtered", ns, fix)
 
     def emit(self, out: FusionOutput, block: bool = False) -> None:
         """Write a fusion output's messages but the IMU-rate ones of a block; route its corrections."""

@@ -252,3 +252,67 @@ def fused_arrays(states: Sequence[FusedState]) -> tuple[NDArray, NDArray]:
     fix[:, 2] = alt
     fix[:, 3:12] = (Cn @ P[:, 0:3, 0:3] @ np.swapaxes(Cn, 1, 2)).reshape(n, 9)
     return odom, fix
+
+
+class Encoder:
+    """CDR records of the IMU-rate outputs from templates, kept per frame ids (hosts hold one).
+
+    :meth:`fused` and :meth:`ins` give ``(stamps_ns, rows)`` blocks: one
+    message per row of a uint8 array, for :meth:`insgps_ros.bag.BagWriter.write_block`
+    or a publisher (``rows[k].tobytes()``).
+    """
+
+    def __init__(self) -> None:
+        self._templates: dict[tuple, OdomTemplate | FixTemplate] = {}
+
+    def _odom(self, frame_id: str, child_frame_id: str) -> OdomTemplate:
+        key = ("odom", frame_id, child_frame_id)
+        t = self._templates.get(key)
+        if t is None:
+            t = self._templates[key] = OdomTemplate(frame_id, child_frame_id)
+        return t  # type: ignore[return-value]
+
+    def _fix(self, frame_id: str, service: int) -> FixTemplate:
+        key = ("fix", frame_id, service)
+        t = self._templates.get(key)
+        if t is None:
+            t = self._templates[key] = FixTemplate(frame_id, STATUS_FIX, service)
+        return t  # type: ignore[return-value]
+
+    def fused(self, states: Sequence[FusedState]) -> list[tuple[NDArray, NDArray, NDArray]]:
+        """``(stamps_ns, odometry_rows, fix_rows)`` per run of states of one map frame, service, frames."""
+        from insgps_ros.graph.msgs import t_to_ns
+
+        out = []
+        start = 0
+        while start < len(states):
+            f0 = states[start]
+            end = start + 1
+            while end < len(states) and (
+                states[end].map is f0.map
+                and states[end].service == f0.service
+                and states[end].base_frame == f0.base_frame
+                and states[end].map_frame == f0.map_frame
+            ):
+                end += 1
+            run = states[start:end]
+            odom, fix = fused_arrays(run)
+            ns = np.array([t_to_ns(s.nav.t) for s in run], np.int64)
+            out.append(
+                (
+                    ns,
+                    self._odom(f0.map_frame, f0.base_frame).encode(ns, odom),
+                    self._fix(f0.base_frame, f0.service).encode(ns, fix),
+                )
+            )
+            start = end
+        return out
+
+    def ins(
+        self, navs: Sequence[NavState], w_ib_b: NDArray, frame_id: str, child_frame_id: str
+    ) -> tuple[NDArray, NDArray]:
+        """``(stamps_ns, odometry_rows)`` of INS states (``/ins/odom``), rates (N, 3) rad/s."""
+        from insgps_ros.graph.msgs import t_to_ns
+
+        ns = np.array([t_to_ns(n.t) for n in navs], np.int64)
+        return ns, self._odom(frame_id, child_frame_id).encode(ns, nav_arrays(navs, w_ib_b))

@@ -17,6 +17,7 @@ come from the ``imu_topic`` / ``gnss_topic`` parameters (absolute by default).
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 from collections.abc import Callable
@@ -358,6 +359,26 @@ def init_ros(prog: str, logger_name: str, argv0: str, ros_args: list[str]) -> in
     return None
 
 
+#: Environment variable: a file the node writes a cProfile of its spinning to, at exit (make bench).
+PROFILE_ENV = "INSGPS_PROFILE"
+
+
+def _spin(executor: LeanExecutor) -> None:
+    """``executor.spin()``, under cProfile when :data:`PROFILE_ENV` names an output file."""
+    path = os.environ.get(PROFILE_ENV)
+    if not path:
+        executor.spin()
+        return
+    import cProfile
+    import time
+
+    profile = cProfile.Profile(time.process_time)  # CPU time: the wait for messages is not the cost
+    try:
+        profile.runcall(executor.spin)
+    finally:
+        profile.dump_stats(path)
+
+
 def spin_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     """``main`` of a node module: arguments, init, create, spin, clean shutdown; the exit status.
 
@@ -395,7 +416,7 @@ def spin_node(factory: Callable[[], Node], args: list[str] | None = None) -> int
             node.announce()
         executor = LeanExecutor()
         executor.add_node(node)
-        executor.spin()
+        _spin(executor)
     except ParameterError:
         status = EXIT_BAD_PARAMETERS
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -14,7 +14,9 @@ reach the components in the bag's order, whichever topic's queue DDS filled
 first), services, clients and QoS-event waitables. Callbacks run in the
 spinning thread, one at a time, as with the single-threaded executor (every
 callback group is served that way); coroutine callbacks and tasks are not
-supported (the package's nodes use neither).
+supported (the package's nodes use neither). A node with an ``end_of_batch()``
+method has it called after the subscription callbacks of each wake-up: the
+nodes keep the IMU samples of one wake-up and process them as a block.
 
     executor = LeanExecutor(context=context)
     executor.add_node(node)
@@ -67,6 +69,7 @@ class LeanExecutor(Executor):
         self._clients: list[Any] = []
         self._waitables: list[Any] = []
         self._guards: list[Any] = []
+        self._batch_ends: list[Any] = []
 
     def _collect(self) -> None:
         """The nodes' entities (again every cycle: a node may add or destroy one in a callback)."""
@@ -77,6 +80,7 @@ class LeanExecutor(Executor):
         self._clients = [c for n in nodes for c in n.clients]
         self._waitables = [w for n in nodes for w in n.waitables]
         self._guards = [g for n in nodes for g in n.guards] + [self._guard, self._sigint_gc]
+        self._batch_ends = [f for n in nodes if callable(f := getattr(n, "end_of_batch", None))]
 
     def spin_once(self, timeout_sec: float | TimeoutObject | None = None) -> None:
         """Wait up to ``timeout_sec`` (None: forever) and run every callback that is ready."""
@@ -146,6 +150,8 @@ class LeanExecutor(Executor):
         taken.sort(key=lambda item: (item[0], item[1]))  # publication order (stable per topic)
         for _, _, callback, args in taken:
             callback(*args)
+        for end in self._batch_ends:  # a node may keep the messages of one wake-up and act on them here
+            end()
         ready = wait_set.get_ready_entities("service")
         for srv in self._services:
             if srv.handle.pointer in ready:

@@ -39,9 +39,11 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import Imu, NavSatFix
 
+    from insgps_ros.graph.blocks import Encoder
     from insgps_ros.graph.fusion import FusionComponent, FusionOutput
     from insgps_ros.graph.inputs import StampSkew
     from insgps_ros.graph.msgs import (
+        ImuSample,
         diagnostics_to_msg,
         fix_from_cdr,
         fix_to_cdr,
@@ -67,6 +69,9 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
         msg_types,
         spin_node,
     )
+
+#: From this many fused states in one output on, they are encoded from templates (numpy, per block).
+BLOCK_ENCODE = 4
 
 #: Why ``publish_tf`` cannot be honoured without the tf2_msgs message package.
 NO_TF2_MSGS = (
@@ -124,6 +129,8 @@ class FusionNode(ComponentNode):
             self.internal_input(Odometry, "ins/odom", self._on_ins_odom, INS_ODOM_IN_QOS)
         # Node-clock arrival times (ns) of the IMU and /ins/odom: staleness is measured on arrival.
         self._imu_arrival: int | None = None
+        self._imu_batch: list[ImuSample] = []  # the IMU samples of this wake-up (end_of_batch)
+        self.encoder = Encoder()
         self._ins_arrival: int | None = None
         self._skew = StampSkew()
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -164,18 +171,30 @@ class FusionNode(ComponentNode):
             line = self._skew.check(self.str_param("imu_topic"), sample.t, ns_to_t(now))
             if line is not None:
                 self.get_logger().warning(line)
-        self._emit(self.fusion.on_imu(sample))
+        self._imu_batch.append(sample)
+
+    def end_of_batch(self) -> None:
+        """The IMU samples of one wake-up (LeanExecutor), through the fusion as one block."""
+        batch, self._imu_batch = self._imu_batch, []
+        if len(batch) == 1:
+            self._emit(self.fusion.on_imu(batch[0]))
+        elif batch:
+            self._emit(self.fusion.on_imu_block(batch))
 
     def _on_fix(self, data: bytes) -> None:
+        self.end_of_batch()  # the samples before it first (publication order)
         self._emit(self.fusion.on_fix(fix_from_cdr(data)))
 
     def _on_velocity(self, msg: Any) -> None:
+        self.end_of_batch()
         self._emit(self.fusion.on_velocity(velocity_from_msg(msg)))
 
     def _on_set_pose(self, msg: Any) -> None:
+        self.end_of_batch()
         self._emit(self.fusion.on_set_pose(pose_from_msg(msg)))
 
     def _on_ins_odom(self, data: bytes) -> None:
+        self.end_of_batch()
         self._ins_arrival = self.get_clock().now().nanoseconds
         self._emit(self.fusion.on_ins_odom(odom_from_cdr(data)))
 
@@ -198,12 +217,17 @@ class FusionNode(ComponentNode):
             self.pub_reset.publish(odom_to_cdr(reset))
         for bias in out.bias:
             self.pub_bias.publish(imu_to_cdr(bias))
-        for odom in out.odom:
-            self.pub_odom.publish(odom_to_cdr(odom))
+        if len(out.fused) >= BLOCK_ENCODE:  # many (a block): from templates, numpy
+            for _, odom_rows, fix_rows in self.encoder.fused(out.fused):
+                for odom, fix in zip(odom_rows, fix_rows, strict=True):
+                    self.pub_odom.publish(odom.tobytes())
+                    self.pub_fix.publish(fix.tobytes())
+        else:
+            for fused in out.fused:
+                self.pub_odom.publish(odom_to_cdr(fused.odom()))
+                self.pub_fix.publish(fix_to_cdr(fused.fix()))
         if out.tf and self.pub_tf is not None:
             self.pub_tf.publish(tf_to_msg(types, out.tf))
-        for fix in out.fix:
-            self.pub_fix.publish(fix_to_cdr(fix))
         for gps in out.gps_odom:
             self.pub_gps_odom.publish(odom_to_cdr(gps))
         for datum in out.datum:

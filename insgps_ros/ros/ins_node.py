@@ -24,14 +24,19 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     import sys
     from typing import Any
 
+    import numpy as np
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import Imu
 
+    from insgps_ros.graph.blocks import Encoder
+    from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, nav_to_odom
     from insgps_ros.graph.ins import InsComponent
-    from insgps_ros.graph.msgs import imu_from_cdr, odom_from_cdr, odom_to_cdr
+    from insgps_ros.graph.msgs import ImuSample, imu_from_cdr, odom_from_cdr, odom_to_cdr
     from insgps_ros.graph.params import INS
     from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
 
+#: From this many states of one wake-up on, ``/ins/odom`` is encoded from a template (numpy).
+BLOCK_ENCODE = 4
 #: The fusion's correction topic that a free INS takes its initial state from (not namespaced).
 FREE_RESET_TOPIC = "/ins/reset"
 #: What a free INS publishes (relative: ``/ins_free/odom`` in the namespace ``/ins_free``, as the
@@ -64,6 +69,9 @@ class InsNode(ComponentNode):
         if not self.free:
             self.internal_input(Imu, "ins/imu_bias", self._on_bias, CORRECTION_QOS)
         self._stale_logged = 0
+        self._imu_batch: list[ImuSample] = []  # the IMU samples of this wake-up (end_of_batch)
+        self.encoder = Encoder()
+        self.base_frame = BODY_FRAME
         self._missing_logged = 0
         self.startup_info(
             ("free INS: " if self.free else "")
@@ -71,9 +79,26 @@ class InsNode(ComponentNode):
         )
 
     def _on_imu(self, data: bytes) -> None:
-        odom = self.ins.on_imu(imu_from_cdr(data))
-        if odom is not None:
-            self.pub_odom.publish(odom_to_cdr(odom))
+        self._imu_batch.append(imu_from_cdr(data))
+
+    def end_of_batch(self) -> None:
+        """The IMU samples of one wake-up (LeanExecutor), integrated as one block."""
+        batch, self._imu_batch = self._imu_batch, []
+        if not batch:
+            return
+        if len(batch) == 1:
+            odom = self.ins.on_imu(batch[0])
+            if odom is not None:
+                self.pub_odom.publish(odom_to_cdr(odom))
+        else:
+            block = self.ins.step_block(batch)
+            if len(block) >= BLOCK_ENCODE:
+                _, rows = self.encoder.ins(block.states, np.array(block.w_ib_b), EARTH_FRAME, self.base_frame)
+                for row in rows:
+                    self.pub_odom.publish(row.tobytes())
+            else:
+                for state, w in zip(block.states, block.w_ib_b, strict=True):
+                    self.pub_odom.publish(odom_to_cdr(nav_to_odom(state, w, self.base_frame)))
         missing = self.ins.gate.missing
         if missing > self._missing_logged:
             self._missing_logged = missing
@@ -83,6 +108,7 @@ class InsNode(ComponentNode):
             )
 
     def _on_reset(self, data: bytes) -> None:
+        self.end_of_batch()  # the samples before it first (publication order)
         was_initialised = self.ins.initialised
         applied = self.ins.on_reset(odom_from_cdr(data))
         if applied and not was_initialised:
@@ -91,6 +117,7 @@ class InsNode(ComponentNode):
         self._report_stale()
 
     def _on_bias(self, data: bytes) -> None:
+        self.end_of_batch()
         self.ins.on_bias(imu_from_cdr(data))
         self._report_stale()
 
