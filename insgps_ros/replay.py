@@ -27,7 +27,7 @@ from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import EpochRecord, FusionComponent, FusionOutput
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
-from insgps_ros.graph.ins import InsComponent
+from insgps_ros.graph.ins import InsComponent, StateBlock
 from insgps_ros.graph.msgs import (
     MSGTYPE_DIAGNOSTIC_ARRAY,
     MSGTYPE_IMU,
@@ -462,19 +462,19 @@ class _BlockGraph:
         self.emit(out, block=True)
         # After the fusion: an initialising correction in this block reaches the free INS first.
         free = self.ins_free.step_block(samples)
-        free_navs, free_w = free.states, free.w_ib_b
         self._write_copies()
-        self._write_states(fused, ins, free_navs, free_w)
+        self._write_states(fused, ins, free)
 
-    def _write_states(self, fused: list, ins: list, free_navs: list, free_w: list) -> None:
+    def _write_states(self, fused: list, ins: list, free: StateBlock | None = None) -> None:
         w = self.writer
         assert w is not None
         enc = self.encoder
         if ins and self.publish_ins:
             rates = np.array([r for _, r in ins])
             w.write_block("/ins/odom", *enc.ins([n for n, _ in ins], rates, *INS_FRAMES))
-        if free_navs:
-            w.write_block("/ins_free/odom", *enc.ins(free_navs, np.array(free_w), *INS_FRAMES))
+        if free is not None and len(free):
+            t, *arrays = free.arrays()
+            w.write_block("/ins_free/odom", *enc.ins_arrays(t, tuple(arrays), *INS_FRAMES))  # type: ignore[arg-type]
         for ns, odom, fix in enc.fused(fused):
             w.write_block("/odometry/filtered", ns, odom)
             w.write_block("/gps/filtered", ns, fix)
@@ -485,7 +485,7 @@ class _BlockGraph:
         assert w is not None
         types = w.types
         if not block and out.fused:
-            self._write_states(out.fused, out.ins, [], [])
+            self._write_states(out.fused, out.ins)
         for t, statuses in out.diagnostics:
             w.write("/diagnostics", diagnostics_to_msg(types, t, statuses), t_to_ns(t))
         for o in out.gps_odom:

@@ -69,8 +69,10 @@ def test_ins_step_block_equals_step():
         navs = [ins_s for s in samples[1:] if (ins_s := one.step(s)) is not None]
         got = block.step_block(samples[1:])
         assert len(got) == len(navs) == 399
-        for a, b in zip(navs, got.states, strict=True):
-            assert a.t == b.t and np.array_equal(a.r_e, b.r_e) and np.array_equal(a.C_b_e, b.C_b_e)
+        t, r, v, C, _ = got.arrays()
+        assert t == [n.t for n in navs] and len(got.states) == (0 if free else 399)  # free: arrays only
+        assert np.array_equal(r, [n.r_e for n in navs]) and np.array_equal(C, [n.C_b_e for n in navs])
+        assert np.array_equal(v, [n.v_e for n in navs])
         assert one.counters.dropped_samples == block.counters.dropped_samples == 1
         if not free:  # the same buffer: a correction re-integrates the same way
             for ins in (one, block):

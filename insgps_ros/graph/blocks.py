@@ -316,3 +316,16 @@ class Encoder:
 
         ns = np.array([t_to_ns(n.t) for n in navs], np.int64)
         return ns, self._odom(frame_id, child_frame_id).encode(ns, nav_arrays(navs, w_ib_b))
+
+    def ins_arrays(
+        self,
+        t: Sequence[float],
+        arrays: tuple[NDArray, NDArray, NDArray, NDArray],
+        frame_id: str,
+        child_frame_id: str,
+    ) -> tuple[NDArray, NDArray]:
+        """:meth:`ins` of states given as arrays ``(r_e, v_e, C_b_e, w_ib_b)`` at times ``t`` (s)."""
+        from insgps_ros.graph.msgs import t_to_ns
+
+        ns = np.array([t_to_ns(x) for x in t], np.int64)
+        return ns, self._odom(frame_id, child_frame_id).encode(ns, nav_arrays_from(*arrays))

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,11 +43,17 @@ class StateBlock:
         The states.
     w_ib_b : list of ndarray
         Bias-corrected angular rate of each step, rad/s.
+    runs : list
+        States kept as arrays only (a free INS keeps no state objects):
+        ``(index, t, r_e, v_e, C_b_e, w_ib_b)``, see :meth:`arrays`.
     """
 
     index: list[int]
     states: list[NavState]
     w_ib_b: list[NDArray]
+    runs: list[tuple[list[int], list[float], NDArray, NDArray, NDArray, NDArray]] = field(
+        default_factory=list
+    )
 
     def add(self, i: int, state: NavState, w_ib_b: NDArray) -> None:
         """Append the state at sample ``i``."""
@@ -56,7 +62,17 @@ class StateBlock:
         self.w_ib_b.append(w_ib_b)
 
     def __len__(self) -> int:
-        return len(self.states)
+        return len(self.states) + sum(len(r[0]) for r in self.runs)
+
+    def arrays(self) -> tuple[list[float], NDArray, NDArray, NDArray, NDArray]:
+        """Every state in sample order: times (s), r_e (N, 3), v_e (N, 3), C_b_e (N, 3, 3), w_ib_b (N, 3)."""
+        pieces = [([i], [n.t], n.r_e[None], n.v_e[None], n.C_b_e[None], w[None])
+                  for i, n, w in zip(self.index, self.states, self.w_ib_b, strict=True)]  # fmt: skip
+        pieces = sorted([*pieces, *self.runs], key=lambda p: p[0][0])
+        if not pieces:
+            return [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
+        t = [x for p in pieces for x in p[1]]
+        return t, *(np.concatenate([p[k] for p in pieces]) for k in range(2, 6))  # type: ignore[return-value]
 
 
 @dataclass
@@ -203,11 +219,13 @@ class InsComponent:
         w = np.array([samples[k].w_ib_b for k in run], float).reshape(-1, 3)
         w_hat = w - self.b_g
         r, v, C = mechanise_many(self.nav, ts, f - self.b_a, w_hat)
-        keep = not self.free
-        for j, k in enumerate(run):
-            state = NavState(ts[j], r[j], v[j], C[j])
-            block.add(k, state, w_hat[j])
-            if keep:
+        if self.free:  # no corrections to re-integrate for: arrays only
+            block.runs.append((run, ts, r, v, C, w_hat))
+            state = NavState(ts[-1], r[-1], v[-1], C[-1])
+        else:
+            for j, k in enumerate(run):
+                state = NavState(ts[j], r[j], v[j], C[j])
+                block.add(k, state, w_hat[j])
                 self._samples.append((ts[j], f[j], w[j]))
                 self._states.append(state)
         self.nav = state

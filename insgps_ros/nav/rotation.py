@@ -57,6 +57,11 @@ def rotvec_to_dcm(rv: ArrayLike) -> NDArray:
 def dcm_to_rotvec(C: ArrayLike) -> NDArray:
     """Direction cosine matrix to rotation vector, rad, angle in [0, pi] (inverse of ``rotvec_to_dcm``)."""
     C = np.asarray(C, dtype=float)
+    if C.shape == (3, 3):  # one matrix (the filter's per-propagation motion history): plain floats
+        x, y, z, w1 = dcm_to_quat_rows(C.tolist())
+        s1 = math.sqrt(x * x + y * y + z * z)
+        k = 2.0 / w1 if s1 < 1e-8 else 2.0 * math.atan2(s1, w1) / s1
+        return np.array((x * k, y * k, z * k))
     q = _quats(C.reshape(-1, 3, 3))  # w >= 0
     v, w = q[:, :3], q[:, 3]
     s = np.linalg.norm(v, axis=-1)

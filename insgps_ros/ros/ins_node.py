@@ -24,7 +24,6 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     import sys
     from typing import Any
 
-    import numpy as np
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import Imu
 
@@ -33,6 +32,7 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from insgps_ros.graph.ins import InsComponent
     from insgps_ros.graph.msgs import ImuSample, imu_from_cdr, odom_from_cdr, odom_to_cdr
     from insgps_ros.graph.params import INS
+    from insgps_ros.nav.strapdown import NavState
     from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
 
 #: From this many states of one wake-up on, ``/ins/odom`` is encoded from a template (numpy).
@@ -93,12 +93,15 @@ class InsNode(ComponentNode):
         else:
             block = self.ins.step_block(batch)
             if len(block) >= BLOCK_ENCODE:
-                _, rows = self.encoder.ins(block.states, np.array(block.w_ib_b), EARTH_FRAME, self.base_frame)
+                t, *arrays = block.arrays()
+                _, rows = self.encoder.ins_arrays(t, tuple(arrays), EARTH_FRAME, self.base_frame)  # type: ignore[arg-type]
                 for row in rows:
                     self.pub_odom.publish(row.tobytes())
             else:
-                for state, w in zip(block.states, block.w_ib_b, strict=True):
-                    self.pub_odom.publish(odom_to_cdr(nav_to_odom(state, w, self.base_frame)))
+                t, r, v, C, w = block.arrays()
+                for k, tk in enumerate(t):
+                    state = NavState(tk, r[k], v[k], C[k])
+                    self.pub_odom.publish(odom_to_cdr(nav_to_odom(state, w[k], self.base_frame)))
         missing = self.ins.gate.missing
         if missing > self._missing_logged:
             self._missing_logged = missing
