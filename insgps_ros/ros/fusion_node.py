@@ -69,6 +69,7 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
         msg_types,
         spin_node,
     )
+    from insgps_ros.ros.executor import LeanExecutor
 
 #: From this many fused states in one output on, they are encoded from templates (numpy, per block).
 BLOCK_ENCODE = 4
@@ -171,7 +172,10 @@ class FusionNode(ComponentNode):
             line = self._skew.check(self.str_param("imu_topic"), sample.t, ns_to_t(now))
             if line is not None:
                 self.get_logger().warning(line)
-        self._imu_batch.append(sample)
+        if isinstance(self.executor, LeanExecutor):  # it calls end_of_batch after this wake-up's messages
+            self._imu_batch.append(sample)
+        else:
+            self._emit(self.fusion.on_imu(sample))
 
     def end_of_batch(self) -> None:
         """The IMU samples of one wake-up (LeanExecutor), through the fusion as one block."""

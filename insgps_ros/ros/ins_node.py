@@ -34,6 +34,7 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from insgps_ros.graph.params import INS
     from insgps_ros.nav.strapdown import NavState
     from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
+    from insgps_ros.ros.executor import LeanExecutor
 
 #: From this many states of one wake-up on, ``/ins/odom`` is encoded from a template (numpy).
 BLOCK_ENCODE = 4
@@ -80,6 +81,8 @@ class InsNode(ComponentNode):
 
     def _on_imu(self, data: bytes) -> None:
         self._imu_batch.append(imu_from_cdr(data))
+        if not isinstance(self.executor, LeanExecutor):  # only it calls end_of_batch
+            self.end_of_batch()
 
     def end_of_batch(self) -> None:
         """The IMU samples of one wake-up (LeanExecutor), integrated as one block."""
