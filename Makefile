@@ -41,8 +41,9 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/insgps demo --out results
 
-# `make bench`: speed and memory benchmark (not part of `make test`). Simulates 20- and 60-minute
-# bags into bench/out/ once (~2 GB with the outputs), prints the table, writes bench/results.json.
+# `make bench`: speed and memory benchmark, offline and live over DDS (not part of `make test`). Simulates 20- and 60-minute
+# bags (and 60 s at 100, 400, 1000 Hz for the live part) into bench/out/ once (~2 GB with the outputs),
+# prints the table, writes bench/results.json.
 bench: $(STAMP)
 	$(BIN)/python bench/bench.py
 
