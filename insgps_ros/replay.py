@@ -492,8 +492,13 @@ class _BlockGraph:
             w.write_cdr("/odometry/gps", odom_to_cdr(o), t_to_ns(o.t))
         for d in out.datum:
             w.write_cdr("/datum", fix_to_cdr(d), t_to_ns(d.t))
-        if out.tf:
-            w.write(TF_TOPIC[0], tf_to_msg(types, out.tf), t_to_ns(out.tf[0].t))
+        k = 0
+        while k < len(out.tf):  # one /tf message per output (a block holds many): the transforms of a stamp
+            end = k + 1
+            while end < len(out.tf) and out.tf[end].t == out.tf[k].t:
+                end += 1
+            w.write(TF_TOPIC[0], tf_to_msg(types, out.tf[k:end]), t_to_ns(out.tf[k].t))
+            k = end
         for reset, bias in zip(out.reset, out.bias, strict=True):
             w.write_cdr("/ins/reset", odom_to_cdr(reset), t_to_ns(reset.t))
             w.write_cdr("/ins/imu_bias", imu_to_cdr(bias), t_to_ns(bias.t))

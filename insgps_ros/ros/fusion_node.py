@@ -231,7 +231,13 @@ class FusionNode(ComponentNode):
                 self.pub_odom.publish(odom_to_cdr(fused.odom()))
                 self.pub_fix.publish(fix_to_cdr(fused.fix()))
         if out.tf and self.pub_tf is not None:
-            self.pub_tf.publish(tf_to_msg(types, out.tf))
+            k = 0
+            while k < len(out.tf):  # one /tf message per output (a block holds several)
+                end = k + 1
+                while end < len(out.tf) and out.tf[end].t == out.tf[k].t:
+                    end += 1
+                self.pub_tf.publish(tf_to_msg(types, out.tf[k:end]))
+                k = end
         for gps in out.gps_odom:
             self.pub_gps_odom.publish(odom_to_cdr(gps))
         for datum in out.datum:
