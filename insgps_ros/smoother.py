@@ -791,7 +791,7 @@ def smooth_into_bag(
     from insgps_ros.bag import BagReader
     from insgps_ros.graph.frames import nav_to_fix
     from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
-    from insgps_ros.graph.msgs import fix_to_msg, imu_from_msg, odom_to_msg, t_to_ns
+    from insgps_ros.graph.msgs import fix_to_cdr, imu_from_msg, odom_to_cdr, t_to_ns
 
     if len(store) == 0:
         return 0
@@ -804,7 +804,6 @@ def smooth_into_bag(
     rotate = None if mounting.identity else mounting.apply  # (checked once, not per sample)
     t_first = float(records[0]["t"])
     recent: deque[float] = deque(maxlen=20)  # the forward filter's IMU interval: at its alignment
-    types = writer.types
     density = config.noise.gyroscope_noise_density
     written = 0
     with BagReader(bag) as reader:
@@ -830,7 +829,7 @@ def smooth_into_bag(
                 gyro_sigma = density / math.sqrt(_median_interval(recent))
             odom = map_frame.odom(st.nav, st.w_ib_b, st.P, gyro_sigma, base, frame)
             ns = t_to_ns(st.t)
-            writer.write("/odometry/smoothed", odom_to_msg(types, odom), ns)
-            writer.write("/gps/smoothed", fix_to_msg(types, nav_to_fix(st.nav, st.P[DR, DR], base)), ns)
+            writer.write_cdr("/odometry/smoothed", odom_to_cdr(odom), ns)  # (the bytes of odom_to_msg's)
+            writer.write_cdr("/gps/smoothed", fix_to_cdr(nav_to_fix(st.nav, st.P[DR, DR], base)), ns)
             written += 1
     return written
