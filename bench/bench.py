@@ -59,13 +59,17 @@ REFERENCE_DURATIONS = (1200.0, 120.0)
 SCENARIO = "harbour_patrol"
 SEED = 0
 
-#: Targets of issue 5.
+#: Targets of issues 5 and 12.
 TARGETS = {
-    "realtime_factor": 100.0,  # replay at least this many times faster than real time
-    "median_ms": 0.2,  # ins + fusion per IMU message
+    "realtime_factor": 200.0,  # replay at least this many times faster than real time (issue 12)
+    "median_ms": 0.2,  # ins + fusion per IMU message (issue 5)
     "p99_ms": 1.0,
-    "rss_mb": 500.0,  # peak RSS of the replay of a 60-minute bag
+    "rss_mb": 200.0,  # peak RSS of the replay, whatever the length (issue 12)
+    "live_cpu_100hz_percent": 5.0,  # fusion_node internal at 100 Hz, % of a core (issue 12)
 }
+#: Live runs (``live_bench.run_live``): IMU rate (Hz), ins.mode; loss must be zero in each.
+LIVE_RUNS = ((100.0, "internal"), (400.0, "internal"), (400.0, "external"), (1000.0, "internal"))
+LIVE_DURATION = 60.0
 #: Samples before this time are not compared with the truth (alignment and convergence), s.
 SETTLE_TIME = 30.0
 
@@ -79,11 +83,13 @@ class Config:
     long_duration: float = 3600.0  # (c): 60 minutes
     timing: dict[float, float] = field(default_factory=lambda: {100.0: 1200.0, 400.0: 400.0})  # rate -> s
     compare_reference: bool = True
+    live: tuple[tuple[float, str], ...] = LIVE_RUNS
+    live_duration: float = LIVE_DURATION
 
     @classmethod
     def quick(cls, work: Path) -> Config:
         """A few seconds of everything (smoke test)."""
-        return cls(work, 40.0, 60.0, {100.0: 30.0, 400.0: 15.0}, False)
+        return cls(work, 40.0, 60.0, {100.0: 30.0, 400.0: 15.0}, False, ((100.0, "internal"),), 15.0)
 
 
 # --------------------------------------------------------------------------- bags
@@ -301,18 +307,41 @@ def time_components(events: list[tuple[bool, Any]], params: Path) -> dict[str, A
 # --------------------------------------------------------------------------- accuracy
 
 
-def path_rows(out_bag: Path) -> list[list[float]]:
-    """``[t, x, y, z, vx, vy, vz]`` of ``/odometry/filtered`` at whole seconds (map frame, body velocity)."""
+#: IMU-rate topics whose whole-second rows the reference also holds (positions compared to 1 mm).
+REFERENCE_TOPICS = ("/ins/odom", "/ins_free/odom", "/gps/filtered")
+
+
+def path_rows(out_bag: Path, topic: str = "/odometry/filtered") -> list[list[float]]:
+    """``[t, x, y, z, vx, vy, vz]`` of an Odometry topic at whole seconds (its frames), or of a NavSatFix
+    topic ``[t, x, y, z]`` (ECEF of its latitude, longitude, altitude, m)."""
     from insgps_ros.bag import BagReader
-    from insgps_ros.graph.msgs import odom_from_msg
+    from insgps_ros.graph.msgs import fix_from_msg, odom_from_msg
+    from insgps_ros.nav.earth import geodetic_to_ecef
 
     rows = []
     with BagReader(out_bag) as r:
-        for _, _, msg in r.messages(["/odometry/filtered"]):
+        if topic not in r.topics():
+            return rows
+        fix = r.topics()[topic] == "sensor_msgs/msg/NavSatFix"
+        for _, _, msg in r.messages([topic]):
+            if fix:
+                f = fix_from_msg(msg)
+                if abs(f.t - round(f.t)) < 1e-6:
+                    rows.append([round(f.t, 6), *geodetic_to_ecef(f.lat_rad, f.lon_rad, f.alt_m).tolist()])
+                continue
             o = odom_from_msg(msg)
             if abs(o.t - round(o.t)) < 1e-6:
                 rows.append([round(o.t, 6), *o.position.tolist(), *o.linear.tolist()])
     return rows
+
+
+def _max_deviation(rows: list[list[float]], ref_rows: list[list[float]]) -> tuple[int, float, float]:
+    """Epochs in common, max position and (Odometry) velocity deviation of ``rows`` from ``ref_rows``."""
+    mine = {r[0]: np.array(r[1:]) for r in rows}
+    common = [r for r in ref_rows if r[0] in mine]
+    dp = [float(np.linalg.norm(mine[r[0]][:3] - np.array(r[1:4]))) for r in common]
+    dv = [float(np.linalg.norm(mine[r[0]][3:] - np.array(r[4:]))) for r in common if len(r) > 4]
+    return len(common), max(dp, default=math.nan), max(dv, default=0.0)
 
 
 def truth_rms(out_bag: Path, rows: list[list[float]]) -> float:
@@ -372,6 +401,12 @@ def compare_reference(out_bag: Path, digest: str, reference: Path) -> dict[str, 
     result["max_dp_m"] = max(dp, default=math.nan)
     result["max_dv_m_s"] = max(dv, default=math.nan)
     same = len(common) == len(ref["rows"]) == len(rows) and result["max_dp_m"] < 1e-3
+    result["topics"] = {}
+    for topic, ref_rows in ref.get("topics", {}).items():
+        rows_t = path_rows(out_bag, topic)
+        n, dp_t, dv_t = _max_deviation(rows_t, ref_rows)
+        result["topics"][topic] = {"epochs": n, "max_dp_m": dp_t, "max_dv_m_s": dv_t}
+        same = same and n == len(ref_rows) == len(rows_t) and dp_t < 1e-3
     result["status"] = "same path as the reference (< 1 mm)" if same else "PATH DIFFERS from the reference"
     return result
 
@@ -381,10 +416,12 @@ def write_reference(out_bag: Path, digest: str, reference: Path) -> None:
     rows = path_rows(out_bag)
     doc = {
         "what": f"/odometry/filtered of replay_bag on {SCENARIO} seed {SEED}, at whole seconds: "
-        "[t, x, y, z (map, m), vx, vy, vz (base_link, m/s)]",
+        "[t, x, y, z (map, m), vx, vy, vz (base_link, m/s)]; topics: the same of /ins/odom and "
+        "/ins_free/odom (earth, base_link), /gps/filtered [t, x, y, z (ECEF of lat, lon, alt, m)]",
         "input_sha256": digest,
         "rms_h_m": truth_rms(out_bag, rows),
         "rows": [[round(x, 9) for x in r] for r in rows],
+        "topics": {t: [[round(x, 9) for x in r] for r in path_rows(out_bag, t)] for t in REFERENCE_TOPICS},
     }
     reference.parent.mkdir(parents=True, exist_ok=True)
     reference.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
@@ -439,6 +476,7 @@ def machine() -> dict[str, Any]:
         "scipy": scipy.__version__,
         "rosbags": _version("rosbags"),
         "load_average_at_start": [round(x, 2) for x in load],
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
 
 
@@ -487,8 +525,25 @@ def run(config: Config, log: Any = print) -> dict[str, Any]:
         f"{config.long_duration:g}": long["peak_rss_mb"],
     }
     results["replay_long"] = long
+    results["live"] = []
+    for rate, mode in config.live:
+        log(f"(d) live over DDS: {rate:g} Hz, ins.mode {mode} ({config.live_duration:g} s)")
+        results["live"].append(live_run(work, rate, mode, config.live_duration))
     results["bench_wall_s"] = time.perf_counter() - t_start
     return results
+
+
+def live_run(work: Path, rate: float, mode: str, duration: float) -> dict[str, Any]:
+    """One :func:`live_bench.run_live` on the scenario at ``rate``; loss against the replay of the bag."""
+    sys.path.insert(0, str(BENCH_DIR))
+    from live_bench import run_live  # type: ignore[import-not-found]
+
+    bag = simulated_bag(work, duration, rate)
+    expected = replay_in_subprocess(bag, work / "live_replay_out")["written"]["/odometry/filtered"]
+    res = run_live(bag, mode, work / f"live_{rate:g}hz_{mode}")
+    res["expected_outputs"] = expected
+    res["lost"] = expected - res["outputs"]
+    return res
 
 
 def _span(seconds: float) -> str:
@@ -505,7 +560,7 @@ def format_table(res: dict[str, Any]) -> str:
     lines = [
         f"insgps_ros benchmark: {res['scenario']} (seed {res['seed']})",
         f"machine: {m['cpu']}, {m['cpus']} CPUs, {m['system']}; Python {m['python']}, numpy {m['numpy']}, "
-        f"rosbags {m['rosbags']}; load average at start {m['load_average_at_start'][0]}",
+        f"rosbags {m['rosbags']}; load average at start {m['load_average_at_start'][0]}; {m.get('date', '')}",
         "",
         f"(a) offline replay, {_span(a['bag_duration_s'])} bag at 100 Hz, "
         "whole graph incl. bag reading and writing",
@@ -536,10 +591,34 @@ def format_table(res: dict[str, Any]) -> str:
         )
     lines += ["", "(c) peak RSS of the replay process"]
     for dur, mb in res["memory"].items():
-        tag = ""
-        if float(dur) >= 3600.0:
-            tag = f"   (target < {T['rss_mb']:g} MB: {_verdict(mb < T['rss_mb'])})"
+        tag = f"   (target <= {T['rss_mb']:g} MB: {_verdict(mb <= T['rss_mb'])})"
         lines.append(f"    {_span(float(dur)):>7} bag            {mb:8.0f} MB{tag}")
+    live = res.get("live") or []
+    if live:
+        goal = T.get("live_cpu_100hz_percent", 5.0)
+        lines += [
+            "",
+            "(d) live: player -> node(s) -> subscriber over Fast DDS (raw CDR), CPU % of one core,",
+            "    fused outputs lost against the replay, latency IMU publish -> /odometry/filtered received",
+            "    rate  ins.mode   CPU per node                   lost / outputs"
+            "   latency median   p99    max ms",
+        ]
+        for r in live:
+            cpu = ", ".join(f"{n} {v:.1f}" for n, v in r["cpu_percent"].items())
+            lat = r["latency_ms"]
+            lines.append(
+                f"    {r['imu_rate_hz']:4.0f}  {r['mode']:9s}  {cpu:30s} "
+                f"{r['lost']:5d} / {r['expected_outputs']:<6d}"
+                f"    {lat['median']:8.2f}  {lat['p99']:7.2f} {lat['max']:6.1f}"
+            )
+        first = next((r for r in live if r["imu_rate_hz"] < 150 and r["mode"] == "internal"), None)
+        if first is not None:
+            cpu100 = first["cpu_percent"]["fusion_node"]
+            lines.append(
+                f"    fusion_node at 100 Hz: {cpu100:.1f} % "
+                f"(target <= {goal:g} %: {_verdict(cpu100 <= goal)}); "
+                f"zero loss: {_verdict(all(r['lost'] <= 0 for r in live))}"
+            )
     acc = res["accuracy"]
     lines += ["", f"accuracy: {acc['status']}"]
     if "max_dp_m" in acc:
