@@ -20,7 +20,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-jazzy-$(ROS)
 
-.PHONY: venv test demo bench faults lint clean
+.PHONY: venv test demo bench faults eval lint clean
 
 $(STAMP): requirements.txt requirements-dev.txt requirements-ros.txt setup.py
 	@test -n "$(PYTHON)" || { echo "make: no Python 3.12 found (ROS 2 Jazzy's Python): install it" \
@@ -51,6 +51,13 @@ bench: $(STAMP)
 faults: $(STAMP)
 	$(BIN)/python bench/faults.py
 	$(BIN)/python bench/alignment.py
+
+# `make eval`: the accuracy Monte Carlo (issue 11; not part of `make test`): harbour_patrol with a
+# 60 s GNSS outage in a turn, tactical/industrial/consumer, 15 vs 21 states, forward and smoothed,
+# and the error budget at the end of the outage. SEEDS=20 by default (about 40 min on 2 cores).
+SEEDS ?= 20
+eval: $(STAMP)
+	nice -n 5 $(BIN)/python bench/eval.py --seeds $(SEEDS) --budget --json bench/eval_results.json
 
 # `make lint`: ruff over everything, and mypy over the rclpy layer (insgps_ros/ros) against the
 # real Jazzy rclpy in .venv.
