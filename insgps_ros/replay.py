@@ -50,7 +50,7 @@ from insgps_ros.graph.msgs import (
     tf_to_msg,
     velocity_from_msg,
 )
-from insgps_ros.graph.params import FUSION, INS, load_params
+from insgps_ros.graph.params import FUSION, INS, imu_error_states, load_params
 from insgps_ros.nav.loosely_coupled import FilterConfig
 from insgps_ros.sim.scenario import load_scenario, matching_parameters, simulate
 
@@ -77,6 +77,8 @@ SIM_TOPICS: dict[str, tuple[str, str]] = {
 SIM_PARAMS_FILE = "insgps_params.yaml"
 #: ``/tf`` in the output when ``publish_tf`` is set.
 TF_TOPIC = ("/tf", MSGTYPE_TF, "tf")
+#: ``/ins/imu_scale`` (scale-factor estimates, sensor_msgs/Imu) when the fusion has scale-factor states.
+SCALE_TOPIC = ("/ins/imu_scale", MSGTYPE_IMU, "reliable")
 #: A ``set_pose`` topic in the input bag (geometry_msgs/PoseWithCovarianceStamped) is applied.
 SET_POSE_TOPIC = "/set_pose"
 
@@ -263,7 +265,8 @@ def replay_bag(
             progress = smoothing.forward_progress
         total = max(reader.message_count(), 1)
         # The inputs are copied, but for what this replay writes itself (a replay of an output bag).
-        produced = {*OUTPUT_TOPICS, TF_TOPIC[0]}
+        produced = {*OUTPUT_TOPICS, TF_TOPIC[0], SCALE_TOPIC[0]}
+        scale_states = imu_error_states(values).n_scale_states > 0
         copied = {name: msgtype for name, msgtype in topics.items() if name not in produced}
         with BagWriter(out, compress=compress) as w:
             for name, msgtype in copied.items():
@@ -272,6 +275,8 @@ def replay_bag(
                 w.add_topic(name, msgtype, qos)
             if values["publish_tf"]:
                 w.add_topic(*TF_TOPIC)
+            if scale_states:
+                w.add_topic(*SCALE_TOPIC)
             set_pose = SET_POSE_TOPIC if topics.get(SET_POSE_TOPIC) == MSGTYPE_POSE_COV_STAMPED else None
             if smoothing is not None:
                 smoothing.add_topics(w)
@@ -298,6 +303,8 @@ def replay_bag(
             summary.written = {name: w.message_count(name) for name in OUTPUT_TOPICS}
             if values["publish_tf"]:
                 summary.written[TF_TOPIC[0]] = w.message_count(TF_TOPIC[0])
+            if scale_states:
+                summary.written[SCALE_TOPIC[0]] = w.message_count(SCALE_TOPIC[0])
             if smoothing is not None:
                 summary.written |= {name: w.message_count(name) for name in smoothing.topics}
         write_params(Path(out) / SIM_PARAMS_FILE, values, f"the parameters insgps replay of {bag} ran with")
@@ -326,15 +333,15 @@ class _Graph:
         self.summary = summary
         self.writer: BagWriter | None = None
         self.log: list[tuple[int, str]] = []
-        self._queue: list[tuple[float, Odom, ImuSample]] = []
+        self._queue: list[tuple[float, Odom, ImuSample, ImuSample | None]] = []
         self._n_corrections = 0
 
     def imu(self, s: ImuSample) -> None:
         """One /imu/data sample: deliver due corrections, then INS, free INS, fusion."""
         self.summary.imu_samples += 1
         while self._queue and self._queue[0][0] <= s.t + 1e-9:
-            _, reset, bias = self._queue.pop(0)
-            self._deliver(reset, bias)
+            _, reset, bias, scale = self._queue.pop(0)
+            self._deliver(reset, bias, scale)
         if self.ins is not None:
             odom = self.ins.on_imu(s)
             if odom is not None:
@@ -346,8 +353,10 @@ class _Graph:
         if self.ins is not None and odom is not None:
             self.emit(self.fusion.on_ins_odom(odom))
 
-    def _deliver(self, reset: Odom, bias: ImuSample) -> None:
+    def _deliver(self, reset: Odom, bias: ImuSample, scale: ImuSample | None = None) -> None:
         if self.ins is not None:
+            if scale is not None:
+                self.ins.on_scale(scale, reintegrate=False)
             self.ins.on_bias(bias)
             self.ins.on_reset(reset)
         self.ins_free.on_reset(reset)
@@ -369,9 +378,12 @@ class _Graph:
             w.write_cdr("/datum", fix_to_cdr(d), t_to_ns(d.t))
         if out.tf:
             w.write(TF_TOPIC[0], tf_to_msg(types, out.tf), t_to_ns(out.tf[0].t))
-        for reset, bias in zip(out.reset, out.bias, strict=True):
+        scales: list[ImuSample | None] = list(out.scale) if out.scale else [None] * len(out.reset)
+        for reset, bias, scale in zip(out.reset, out.bias, scales, strict=True):
             w.write_cdr("/ins/reset", odom_to_cdr(reset), t_to_ns(reset.t))
             w.write_cdr("/ins/imu_bias", imu_to_cdr(bias), t_to_ns(bias.t))
+            if scale is not None:
+                w.write_cdr(SCALE_TOPIC[0], imu_to_cdr(scale), t_to_ns(scale.t))
             self.summary.corrections_sent += 1
             first = self._n_corrections == 0
             self._n_corrections += 1
@@ -382,9 +394,9 @@ class _Graph:
                 self.summary.corrections_dropped += 1
                 continue
             if self.loop.latency > 0.0:
-                self._queue.append((reset.t + self.loop.latency, reset, bias))
+                self._queue.append((reset.t + self.loop.latency, reset, bias, scale))
             else:
-                self._deliver(reset, bias)
+                self._deliver(reset, bias, scale)
         self.log.extend(out.log)
 
     def _write(self, topic: str, o: Odom) -> None:

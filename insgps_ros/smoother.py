@@ -126,6 +126,7 @@ from insgps_ros.graph.fusion import EpochRecord
 from insgps_ros.graph.ins import STAMP_TOLERANCE
 from insgps_ros.graph.msgs import MSGTYPE_NAVSATFIX, MSGTYPE_ODOMETRY, ImuSample
 from insgps_ros.nav.ekf import BA, BG, DR, N_INS_STATES, ErrorStateEKF, correct_nav
+from insgps_ros.nav.imu_model import compensate
 from insgps_ros.nav.loosely_coupled import FilterConfig
 from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm
 from insgps_ros.nav.strapdown import NavState, mechanise
@@ -164,11 +165,22 @@ def _n_tri(n: int) -> int:
     return n * (n + 1) // 2
 
 
+def has_scale_states(n: int) -> bool:
+    """True for the state counts with scale-factor states (15 + 6, or 15 + 3 GNSS + 6)."""
+    return n in (N_INS_STATES + 6, N_INS_STATES + 9)
+
+
 def record_dtype(n: int) -> np.dtype:
-    """One forward epoch, packed (``n`` error states; covariances as upper triangles)."""
+    """One forward epoch, packed (``n`` error states; covariances as upper triangles).
+
+    With scale-factor states (:func:`has_scale_states`) also the scale-factor
+    estimates the INS used (``s_a``, ``s_g``, fractions).
+    """
     m = _n_tri(n)
+    scale = [("s_a", "f8", 3), ("s_g", "f8", 3)] if has_scale_states(n) else []
     return np.dtype(
         [
+            *scale,
             ("t", "f8"),
             ("segment", "i8"),
             ("r", "f8", 3),
@@ -289,6 +301,9 @@ class EpochStore:
         row["segment"] = self._segment
         row["r"], row["v"], row["C"] = rec.nav.r_e, rec.nav.v_e, rec.nav.C_b_e
         row["b_a"], row["b_g"] = rec.b_a, rec.b_g
+        if has_scale_states(n):
+            row["s_a"] = np.zeros(3) if rec.s_a is None else rec.s_a
+            row["s_g"] = np.zeros(3) if rec.s_g is None else rec.s_g
         row["x_minus"], row["x_plus"] = rec.x_minus, rec.x_plus
         row["P_minus"], row["P_plus"] = self._tri.pack(rec.P_minus), self._tri.pack(rec.P_plus)
         row["Phi"] = rec.Phi
@@ -383,9 +398,14 @@ def _smoothed_cov(P: NDArray, Phi: NDArray, C: NDArray, P_pred: NDArray, P_s_nex
 
 
 def _x_tilde(x_plus: NDArray) -> NDArray:
-    """The error estimate of the corrected nominal: ``x^+`` with the fed-back INS part zeroed."""
+    """The error estimate of the corrected nominal: ``x^+`` with the fed-back INS part zeroed.
+
+    The scale-factor states (the last six, if any) are fed back too.
+    """
     x = np.array(x_plus, dtype=float)
     x[:N_INS_STATES] = 0.0
+    if has_scale_states(len(x)):
+        x[-6:] = 0.0
     return x
 
 
@@ -524,6 +544,7 @@ class _Pass:
             config.gnss_process,
             np.array(records[0]["r"]),
             config.propagation_interval,
+            config.error_states,
         )
         if self.ekf.n != self.n:
             raise ValueError(f"epochs have {self.n} error states, the filter configuration {self.ekf.n}")
@@ -534,6 +555,9 @@ class _Pass:
         self.nav: NavState | None = None  # latest re-integrated state
         self.b_a = np.zeros(3)
         self.b_g = np.zeros(3)
+        self.scale = has_scale_states(self.n)
+        self.s_a: NDArray | None = None  # smoothed scale-factor estimates of the interval (fractions)
+        self.s_g: NDArray | None = None
         # Smoothed correction and covariance at the propagation nodes of the current interval.
         self._nodes: list[tuple[float, NDArray, NDArray]] = []  # (t, s(t) - A s~_k, P^s(t)[:9, :9])
         self._phi_ref: NDArray | None = None
@@ -559,9 +583,19 @@ class _Pass:
         b_a, b_g = np.array(rec["b_a"]) - x[BA], np.array(rec["b_g"]) - x[BG]
         return correct_nav(nav_plus, s), b_a - s[BA], b_g - s[BG], self.tri.unpack(sm["P"])
 
+    def epoch_scale(self, k: int) -> tuple[NDArray | None, NDArray | None]:
+        """Smoothed scale-factor estimates at epoch ``k`` (fractions), None without the states."""
+        if not self.scale:
+            return None, None
+        rec, sm = self.R[k], self.S[k]
+        x, s = np.array(rec["x_plus"]), np.array(sm["s"])
+        SA, SG = self.ekf.SA, self.ekf.SG
+        return np.array(rec["s_a"]) - x[SA] - s[SA], np.array(rec["s_g"]) - x[SG] - s[SG]
+
     def start(self, k: int, w_raw: NDArray) -> SmoothedState:
         """Begin the interval after epoch ``k``; returns the epoch's own output."""
         self.k = k
+        self.s_a, self.s_g = self.epoch_scale(k)
         nav, b_a, b_g, P = self.epoch_state(k)
         self.nav, self.b_a, self.b_g = nav, b_a, b_g
         ekf = self.ekf
@@ -591,10 +625,10 @@ class _Pass:
     def step(self, s: ImuSample) -> SmoothedState | None:
         """Integrate one sample; returns its output in the tail, else buffers it."""
         assert self.nav is not None
-        f = np.asarray(s.f_ib_b, float) - self.b_a
+        f = compensate(np.asarray(s.f_ib_b, float), self.b_a, self.s_a)
         w_raw = np.asarray(s.w_ib_b, float)
-        w = w_raw - self.b_g
-        self.ekf.predict(self.nav, f, s.t - self.nav.t)
+        w = compensate(w_raw, self.b_g, self.s_g)
+        self.ekf.predict(self.nav, f, s.t - self.nav.t, w)
         self.nav = mechanise(self.nav, f, w, s.t)
         if self.tail:
             P = self.ekf.P[:_N_NAV, :_N_NAV].copy()

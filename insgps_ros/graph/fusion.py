@@ -56,7 +56,7 @@ from insgps_ros.graph.msgs import (
     PoseStamped,
     Transform,
 )
-from insgps_ros.graph.params import Value, imu_noise
+from insgps_ros.graph.params import Value, imu_error_states, imu_noise
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
 from insgps_ros.nav.ekf import (
     BA,
@@ -69,6 +69,7 @@ from insgps_ros.nav.ekf import (
     chi2_threshold,
     velocity_measurement,
 )
+from insgps_ros.nav.imu_model import compensate
 from insgps_ros.nav.loosely_coupled import FilterConfig, fuse_position, white_gnss_covariance_e
 from insgps_ros.nav.rotation import dcm_to_euler, dcm_to_rotvec, euler_to_dcm, quat_to_dcm
 from insgps_ros.nav.strapdown import NavState, mechanise
@@ -91,6 +92,8 @@ class FusionOutput:
     fix: list[GnssFix] = field(default_factory=list)  # /gps/filtered
     reset: list[Odom] = field(default_factory=list)  # /ins/reset
     bias: list[ImuSample] = field(default_factory=list)  # /ins/imu_bias
+    #: /ins/imu_scale: scale-factor estimates (only with the scale-factor states), one per correction.
+    scale: list[ImuSample] = field(default_factory=list)
     diagnostics: list[tuple[float, list[DiagStatus]]] = field(default_factory=list)  # /diagnostics
     log: list[tuple[int, str]] = field(default_factory=list)  # (level, line) for the host's logger
     gps_odom: list[Odom] = field(default_factory=list)  # /odometry/gps
@@ -99,7 +102,8 @@ class FusionOutput:
 
     def extend(self, other: FusionOutput) -> None:
         """Append another output's messages."""
-        for name in ("odom", "fix", "reset", "bias", "diagnostics", "log", "gps_odom", "datum", "tf"):
+        names = ("odom", "fix", "reset", "bias", "scale", "diagnostics", "log", "gps_odom", "datum", "tf")
+        for name in names:
             getattr(self, name).extend(getattr(other, name))
 
 
@@ -112,6 +116,8 @@ class _Correction:
     d_b_g: NDArray
     shadow: NavState  # the state the INS will have once it applies the correction
     sent: float = -math.inf  # stamp of the newest state when it was sent, s
+    d_s_a: NDArray | float = 0.0  # scale-factor-estimate changes it made, fractions
+    d_s_g: NDArray | float = 0.0
 
 
 @dataclass(frozen=True)
@@ -135,6 +141,8 @@ class EpochRecord:
         After the update; ``x_plus[:15]`` is then fed back into ``nav`` and the biases.
     Phi : ndarray
         Error-state transition from the previous record's epoch (after its feedback) to ``t``.
+    s_a, s_g : ndarray, shape (3,), or None
+        Scale-factor estimates the INS used up to ``t`` (fractions); None without the states.
     """
 
     t: float
@@ -146,6 +154,8 @@ class EpochRecord:
     x_plus: NDArray
     P_plus: NDArray
     Phi: NDArray
+    s_a: NDArray | None = None
+    s_g: NDArray | None = None
 
 
 @dataclass
@@ -182,6 +192,7 @@ def filter_config(values: dict[str, Value], position_sigma: float) -> FilterConf
         init_heading_sigma=math.radians(float(values["init.heading_sigma"])),
         init_tilt_sigma=math.radians(float(values["init.tilt_sigma"])),
         propagation_interval=float(values["filter.propagation_interval"]),
+        error_states=imu_error_states(values),
     )
 
 
@@ -207,6 +218,9 @@ class FusionComponent:
         self.nav: NavState | None = None  # last corrected INS state
         self.b_a = np.zeros(3)
         self.b_g = np.zeros(3)
+        #: Scale-factor estimates (fractions), None without the states (set at alignment).
+        self.s_a: NDArray | None = None
+        self.s_g: NDArray | None = None
         self._prev_ins: NavState | None = None  # last /ins/odom state as received (jump test)
         self._imu: deque[ImuSample] = deque()  # recent samples: levelling window and F
         self._early: deque[GnssFix] = deque()  # valid fixes stamped after the newest IMU sample
@@ -386,7 +400,7 @@ class FusionComponent:
             return out
         lat, lon, _ = ecef_to_geodetic(at.r_e)
         C = C_n_e(float(lat), float(lon))
-        w = np.asarray(sample.w_ib_b, float) - self.b_g
+        w = compensate(np.asarray(sample.w_ib_b, float), self.b_g, self.s_g)
         z, H = velocity_measurement(at, w, self.config.lever_arm, C @ vel.v_enu)
         sigma = float(self.values["gnss.velocity_sigma"])
         R_enu = vel.cov_enu if vel.cov_enu is not None else sigma**2 * np.eye(3)
@@ -460,7 +474,10 @@ class FusionComponent:
     def _integrate(self, nav: NavState, s: ImuSample) -> NavState:
         """What the INS computes from ``nav`` with sample ``s`` and the current bias estimates."""
         return mechanise(
-            nav, np.asarray(s.f_ib_b, float) - self.b_a, np.asarray(s.w_ib_b, float) - self.b_g, s.t
+            nav,
+            compensate(np.asarray(s.f_ib_b, float), self.b_a, self.s_a),
+            compensate(np.asarray(s.w_ib_b, float), self.b_g, self.s_g),
+            s.t,
         )
 
     # ------------------------------------------------------------------ alignment
@@ -482,7 +499,9 @@ class FusionComponent:
         )
         nav = a.nav
         P0 = c.initial_covariance(nav, a.C_level_e)
-        self.ekf = ErrorStateEKF(c.noise, P0, c.gnss_process, nav.r_e, c.propagation_interval)
+        self.ekf = ErrorStateEKF(c.noise, P0, c.gnss_process, nav.r_e, c.propagation_interval, c.error_states)
+        if self.ekf.n_scale:
+            self.s_a, self.s_g = np.zeros(3), np.zeros(3)
         if self.map is None:  # (the datum is set at the first valid fix: on_fix)
             out.extend(self._set_map(MapFrame.at(a.fix.lat_rad, a.fix.lon_rad, a.fix.alt_m), a.fix.t))
         self.nav = nav
@@ -503,7 +522,11 @@ class FusionComponent:
         )
         if self.recorder is not None:
             P0, x0 = self.ekf.P.copy(), self.ekf.x.copy()
-            self.recorder(EpochRecord(nav.t, nav, self.b_a, self.b_g, x0, P0, x0, P0, np.eye(self.ekf.n)))
+            self.recorder(
+                EpochRecord(
+                    nav.t, nav, self.b_a, self.b_g, x0, P0, x0, P0, np.eye(self.ekf.n), self.s_a, self.s_g
+                )
+            )
         out.extend(self._send_correction(nav, first=True))
         out.extend(self._publish(nav))
         # The solution is at the fix's epoch: samples that came after it are integrated now,
@@ -540,9 +563,12 @@ class FusionComponent:
         if nav.t <= prev.t + STAMP_TOLERANCE:
             return out
         self._last_ins_t = nav.t
-        f = np.asarray(sample.f_ib_b, float) - self.b_a
+        f = compensate(np.asarray(sample.f_ib_b, float), self.b_a, self.s_a)
         tau = nav.t - prev.t
-        self.ekf.predict(prev, f, tau)
+        if self.s_g is None:
+            self.ekf.predict(prev, f, tau)
+        else:
+            self.ekf.predict(prev, f, tau, compensate(np.asarray(sample.w_ib_b, float), self.b_g, self.s_g))
         interval = self.gate.interval
         if tau > 1.5 * interval:
             self._bridge_gap(tau - interval, interval)
@@ -689,8 +715,10 @@ class FusionComponent:
         later IMU samples gives the trajectory it would have given on time.
         """
         assert self.ekf is not None and self.nav is not None
-        b_a, b_g = self.b_a, self.b_g
+        b_a, b_g, s_a, s_g = self.b_a, self.b_g, self.s_a, self.s_g
         corrected, self.b_a, self.b_g = self.ekf.correct(at, b_a, b_g)
+        if s_a is not None and s_g is not None:
+            self.s_a, self.s_g = self.ekf.correct_scale(s_a, s_g)
         self._navs.clear()  # older states predate the correction
         self._navs.append(corrected)
         nav = corrected
@@ -704,6 +732,9 @@ class FusionComponent:
             prev = self._pending if self._pending is not None and self._pending.sent >= nav.t else None
             d_a, d_g = (prev.d_b_a, prev.d_b_g) if prev is not None else (0.0, 0.0)
             self._pending = _Correction(corrected.t, self.b_a - b_a + d_a, self.b_g - b_g + d_g, nav, nav.t)
+            if s_a is not None and s_g is not None and self.s_a is not None and self.s_g is not None:
+                e_a, e_g = (prev.d_s_a, prev.d_s_g) if prev is not None else (0.0, 0.0)
+                self._pending.d_s_a, self._pending.d_s_g = self.s_a - s_a + e_a, self.s_g - s_g + e_g
         return self._send_correction(corrected)
 
     def _samples_after(self, t0: float, t1: float) -> list[ImuSample]:
@@ -733,6 +764,8 @@ class FusionComponent:
                 self.ekf.x.copy(),
                 self.ekf.P.copy(),
                 Phi,
+                self.s_a,
+                self.s_g,
             )
         )
 
@@ -815,18 +848,31 @@ class FusionComponent:
         self.ekf.x[BG] -= c.d_b_g
         self.b_a = self.b_a - c.d_b_a
         self.b_g = self.b_g - c.d_b_g
+        if self.s_a is not None and self.s_g is not None:
+            self.ekf.x[self.ekf.SA] -= c.d_s_a
+            self.ekf.x[self.ekf.SG] -= c.d_s_g
+            self.s_a = self.s_a - c.d_s_a
+            self.s_g = self.s_g - c.d_s_g
         self.nav = ins
 
     def _send_correction(self, nav: NavState, first: bool = False) -> FusionOutput:
         out = FusionOutput()
         reset = nav_to_odom(nav, child_frame_id=str(self.values["base_frame"]))
         bias = bias_to_imu(nav.t, self.b_a, self.b_g, str(self.values["base_frame"]))
+        scale = None
+        if self.s_a is not None and self.s_g is not None:
+            # /ins/imu_scale: the same layout as /ins/imu_bias, fractions instead of m/s^2 and rad/s.
+            scale = bias_to_imu(nav.t, self.s_a, self.s_g, str(self.values["base_frame"]))
         if self.internal:
             assert self.ins is not None
+            if scale is not None:
+                self.ins.on_scale(scale, reintegrate=False)
             self.ins.on_bias(bias)
             self.ins.on_reset(reset)
         out.reset.append(reset)
         out.bias.append(bias)
+        if scale is not None:
+            out.scale.append(scale)
         return out
 
     # ------------------------------------------------------------------ frames, datum, set_pose
@@ -933,7 +979,8 @@ class FusionComponent:
         assert self.ekf is not None and self.map is not None and self.config is not None
         out = FusionOutput()
         sample = self._sample_at(nav.t)
-        w = (np.asarray(sample.w_ib_b, float) if sample is not None else np.zeros(3)) - self.b_g
+        w_raw = np.asarray(sample.w_ib_b, float) if sample is not None else np.zeros(3)
+        w = compensate(w_raw, self.b_g, self.s_g)
         gyro_sigma = self.config.noise.gyroscope_noise_density / math.sqrt(self._dt)
         odom = self.map.odom(
             nav,
@@ -1068,6 +1115,10 @@ class FusionComponent:
         for axis, a, g in zip("xyz", self.b_a, self.b_g, strict=True):
             values[f"accel_bias_{axis}_m_s2"] = f"{a:.3e}"
             values[f"gyro_bias_{axis}_rad_s"] = f"{g:.3e}"
+        if self.s_a is not None and self.s_g is not None:
+            for axis, a, g in zip("xyz", self.s_a, self.s_g, strict=True):
+                values[f"accel_scale_{axis}_ppm"] = f"{a * 1e6:.1f}"
+                values[f"gyro_scale_{axis}_ppm"] = f"{g * 1e6:.1f}"
         out.diagnostics.append((t, [DiagStatus("insgps_ros: fusion", level_, message, "insgps_ros", values)]))
         key = re.sub(r"[0-9.]+", "#", message.split(" for ")[0].split(":")[0])  # the kind, not the numbers
         # While nothing is fused the line is repeated now and then (a live node says why it is silent).

@@ -67,6 +67,9 @@ class InsComponent:
         self.nav: NavState | None = None
         self.b_a = np.zeros(3)
         self.b_g = np.zeros(3)
+        #: Scale-factor estimates (fractions) from /ins/imu_scale; None until one comes (15-state fusion).
+        self.s_a: NDArray | None = None
+        self.s_g: NDArray | None = None
         self.w_ib_b = np.zeros(3)
         self.counters = InsCounters()
         # (t, f_ib_b, w_ib_b) measured samples, and the state after each (None before initialisation).
@@ -101,6 +104,7 @@ class InsComponent:
             self._samples.clear()
             self._states.clear()
             self.b_a, self.b_g = np.zeros(3), np.zeros(3)
+            self.s_a = self.s_g = None
         elif verdict != OK:
             self.counters.dropped_samples += 1
             return None
@@ -125,9 +129,14 @@ class InsComponent:
         return m.apply(s) if self._rotate else s
 
     def _step(self, nav: NavState, f: NDArray, w: NDArray, t: float) -> NavState:
-        w_hat = w - self.b_g
+        if self.s_a is None or self.s_g is None:
+            w_hat = w - self.b_g
+            self.w_ib_b = w_hat
+            return mechanise(nav, f - self.b_a, w_hat, t)
+        # With scale-factor estimates: (x_meas - b) / (1 + s) per axis (Groves eq. 4.16 inverted).
+        w_hat = (w - self.b_g) / (1.0 + self.s_g)
         self.w_ib_b = w_hat
-        return mechanise(nav, f - self.b_a, w_hat, t)
+        return mechanise(nav, (f - self.b_a) / (1.0 + self.s_a), w_hat, t)
 
     def on_reset(self, reset: Odom) -> bool:
         """Apply a corrected state stamped ``t_k``; returns False if it was ignored."""
@@ -144,6 +153,22 @@ class InsComponent:
         if self.nav is None:
             return True
         start = self._state_at(bias.t)
+        return True if start is None else self._reintegrate(start)
+
+    def on_scale(self, scale: ImuSample, reintegrate: bool = True) -> bool:
+        """Apply scale-factor estimates (``/ins/imu_scale``: accelerometer in ``f_ib_b``, gyro in
+        ``w_ib_b``, fractions) valid from their stamp; returns False if ignored.
+
+        ``reintegrate=False`` only stores them (the bias and reset of the same
+        correction, applied next, re-integrate).
+        """
+        if self.free:
+            return False
+        self.s_a = np.asarray(scale.f_ib_b, float).copy()
+        self.s_g = np.asarray(scale.w_ib_b, float).copy()
+        if self.nav is None or not reintegrate:
+            return True
+        start = self._state_at(scale.t)
         return True if start is None else self._reintegrate(start)
 
     def _state_at(self, t: float) -> NavState | None:

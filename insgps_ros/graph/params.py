@@ -28,7 +28,7 @@ from typing import Any
 
 import yaml
 
-from insgps_ros.nav.imu_model import GRADES, ImuErrorModel, ImuNoise
+from insgps_ros.nav.imu_model import GRADES, PPM, ImuErrorModel, ImuErrorStates, ImuNoise
 
 Value = bool | int | float | str | list
 
@@ -92,6 +92,17 @@ PARAMETERS: tuple[Param, ...] = (
             ("accelerometer_random_walk", "m/s^3/sqrt(Hz)"),
             ("gyroscope_bias_sigma", "rad/s, turn-on bias 1-sigma"),
             ("accelerometer_bias_sigma", "m/s^2, turn-on bias 1-sigma"),
+        )
+    ),
+    *(
+        Param(f"imu.{name}", math.nan, f"{unit}; NaN: from imu.grade; >= 0", (FUSION,))
+        for name, unit in (
+            ("gyroscope_scale_sigma", "ppm, gyro scale-factor error 1-sigma (prior of its state)"),
+            ("accelerometer_scale_sigma", "ppm, accelerometer scale-factor error 1-sigma"),
+            ("gyroscope_bias_instability", "rad/s, Gauss-Markov in-run gyro bias 1-sigma"),
+            ("accelerometer_bias_instability", "m/s^2, Gauss-Markov in-run accelerometer bias 1-sigma"),
+            ("gyroscope_bias_correlation_time", "s, its correlation time; 0 or inf: random walk only"),
+            ("accelerometer_bias_correlation_time", "s, its correlation time; 0 or inf: random walk only"),
         )
     ),
     Param(
@@ -191,6 +202,14 @@ PARAMETERS: tuple[Param, ...] = (
         "filter.propagation_interval", 0.1, "s between covariance propagations; 0: every sample", (FUSION,)
     ),
     Param(
+        "filter.scale_factors",
+        True,
+        "estimate gyro and accelerometer scale factors (21 INS states) where the imu.grade preset says the "
+        "sensor needs them (consumer) or imu.*_scale_sigma is given > 0; false: 15 states; scale estimates "
+        "go to the INS on /ins/imu_scale",
+        (FUSION,),
+    ),
+    Param(
         "ins.mode",
         "external",
         "external: use ins_node via /ins/odom; internal: in-process",
@@ -245,6 +264,12 @@ PARAMETERS: tuple[Param, ...] = (
     ),
 )
 _BY_NAME = {p.name: p for p in PARAMETERS}
+#: Figures that may be 0 (or inf), not negative.
+_NON_NEGATIVE = tuple(
+    f"imu.{s}_{k}"
+    for s in ("gyroscope", "accelerometer")
+    for k in ("scale_sigma", "bias_instability", "bias_correlation_time")
+)
 #: Accepted in files but owned by ROS itself.
 ROS_BUILTIN = ("use_sim_time",)
 
@@ -292,6 +317,8 @@ def check_value(name: str, value: Any) -> Value:
         raise ParameterError(f"parameter {name!r} must be > 0, got {value!r}")
     if p.choices and value not in p.choices:
         raise ParameterError(f"parameter {name!r} must be one of {', '.join(p.choices)}, got {value!r}")
+    if name in _NON_NEGATIVE and isinstance(value, float) and not (math.isnan(value) or value >= 0.0):
+        raise ParameterError(f"parameter {name!r} must be >= 0 (NaN: from imu.grade), got {value!r}")
     if name in ("gnss.lever_arm", "imu.mounting_rpy") and len(value) != 3:
         raise ParameterError(f"parameter {name!r} must have 3 elements [x, y, z], got {value!r}")
     if name == "sim.rate" and not value >= 0.0:
@@ -473,6 +500,37 @@ def imu_noise(values: Mapping[str, Value]) -> ImuNoise:
         v = values.get(f"imu.{name}", math.nan)
         figures[name] = getattr(preset, name) if isinstance(v, float) and math.isnan(v) else float(v)
     return ImuNoise(**figures)
+
+
+def imu_error_states(values: Mapping[str, Value]) -> ImuErrorStates:
+    """Scale-factor states and bias instability: the ``imu.grade`` preset, overridden by ``imu.*`` values.
+
+    Scale factors are estimated when ``filter.scale_factors`` is true and either
+    the preset says so or an ``imu.*_scale_sigma`` is given (> 0).
+    """
+    preset = ImuErrorStates.preset(str(values["imu.grade"]))
+
+    def pick(name: str, default: float, factor: float = 1.0) -> tuple[float, bool]:
+        v = values.get(f"imu.{name}", math.nan)
+        return (default, False) if isinstance(v, float) and math.isnan(v) else (float(v) * factor, True)
+
+    sa, sa_given = pick("accelerometer_scale_sigma", preset.accelerometer_scale_sigma, PPM)
+    sg, sg_given = pick("gyroscope_scale_sigma", preset.gyroscope_scale_sigma, PPM)
+    ba, _ = pick("accelerometer_bias_instability", preset.accelerometer_bias_instability)
+    bg, _ = pick("gyroscope_bias_instability", preset.gyroscope_bias_instability)
+    ta, _ = pick("accelerometer_bias_correlation_time", preset.accelerometer_bias_correlation_time)
+    tg, _ = pick("gyroscope_bias_correlation_time", preset.gyroscope_bias_correlation_time)
+    wanted = bool(values.get("filter.scale_factors", True))
+    given = (sa_given and sa > 0.0) or (sg_given and sg > 0.0)
+    return ImuErrorStates(
+        scale_factors=wanted and (preset.scale_factors or given),
+        accelerometer_scale_sigma=sa,
+        gyroscope_scale_sigma=sg,
+        accelerometer_bias_instability=ba,
+        gyroscope_bias_instability=bg,
+        accelerometer_bias_correlation_time=ta if ta > 0.0 else math.inf,
+        gyroscope_bias_correlation_time=tg if tg > 0.0 else math.inf,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

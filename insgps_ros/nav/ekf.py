@@ -2,7 +2,7 @@
 
 Error state (paper eq. 7; Groves section 14.2 with the paper's ordering)::
 
-    x = [dr_e, dv_e, psi_e, db_a, db_g, (eps_e)]        15 (+3) states
+    x = [dr_e, dv_e, psi_e, db_a, db_g, (eps_e), (ds_a, ds_g)]   15 (+3) (+6) states
 
 Every error is *estimate minus truth*: ``dr = r_hat - r``, ``dv = v_hat - v``,
 ``db = b_hat - b``, and the attitude error ``psi`` (rad, resolved in ECEF) is
@@ -10,7 +10,12 @@ defined by ``C_hat_b_e = exp([psi x]) C_b_e``. The optional states ``eps_e``
 are the time-correlated part of the GNSS position error (first-order
 Gauss-Markov, Groves section 14.2.7 "state augmentation"); receivers' errors
 are correlated over tens of seconds, and treating them as white makes the
-filter overconfident.
+filter overconfident. The optional states ``ds_a, ds_g`` (``ImuErrorStates.scale_factors``)
+are the accelerometer and gyro scale-factor errors, estimate minus truth, as
+fractions: the IMU is compensated as ``f = (f_meas - b_a) / (1 + s_a)`` per axis,
+so ``df = -db_a - diag(f) ds_a`` (Groves 2nd ed. section 14.2.6, sensor model
+eq. 4.16-4.17). They come last, so the GNSS states stay at ``EPS``; with them
+the INS part has 21 states.
 
 The filter is closed-loop (paper fig. 3): after every measurement update the
 INS-error states are fed back into the navigation solution and the IMU bias
@@ -29,12 +34,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from insgps_ros.nav.earth import OMEGA_IE_E, C_n_e, ecef_to_geodetic, gravity_gradient_ecef
-from insgps_ros.nav.imu_model import ImuNoise
+from insgps_ros.nav.imu_model import ImuErrorStates, ImuNoise
 from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm, skew
 from insgps_ros.nav.strapdown import NavState
 
 DR, DV, PSI, BA, BG, EPS = (slice(3 * i, 3 * i + 3) for i in range(6))
 N_INS_STATES = 15
+#: Scale-factor states (accelerometer, gyro), after the INS and GNSS states when enabled.
+N_SCALE_STATES = 6
 _OMEGA_IE_SKEW = skew(OMEGA_IE_E)
 _I3 = np.eye(3)
 
@@ -177,6 +184,28 @@ def system_matrix_e(C_b_e: NDArray, f_ib_e: NDArray, r_e: NDArray) -> NDArray:
     F[PSI, PSI] = -_OMEGA_IE_SKEW
     F[PSI, BG] = -C_b_e
     return F
+
+
+def scale_factor_coupling(C_f_b: NDArray, C_w_b: NDArray) -> tuple[NDArray, NDArray]:
+    """Columns of ``F`` for the scale-factor states (Groves 2nd ed. section 14.2.6; eq. 14.48 extended).
+
+    With ``f = (f_meas - b_a) / (1 + s_a)``, a scale-factor error ``ds_a`` enters
+    the velocity-error equation as ``dv_dot = ... - C_b_e diag(f_ib_b) ds_a``, and
+    ``ds_g`` the attitude-error equation as ``psi_dot = ... - C_b_e diag(w_ib_b) ds_g``.
+
+    Parameters
+    ----------
+    C_f_b : ndarray, shape (3, 3)
+        ``C_b_e diag(f_ib_b)`` (mean over the propagation interval), m/s^2.
+    C_w_b : ndarray, shape (3, 3)
+        ``C_b_e diag(w_ib_b)``, rad/s.
+
+    Returns
+    -------
+    F_v_sa, F_psi_sg : ndarray, shape (3, 3)
+        ``d(dv_dot)/d(ds_a)`` and ``d(psi_dot)/d(ds_g)``.
+    """
+    return -C_f_b, -C_w_b
 
 
 def transition_matrix(F: NDArray, tau: float) -> NDArray:
@@ -442,6 +471,9 @@ def correct_nav(nav: NavState, dx: NDArray) -> NavState:
 class ErrorStateEKF:
     """Closed-loop error-state EKF for loosely coupled INS/GNSS (paper eq. 11-19).
 
+    Naming after Groves: ``F`` system matrix, ``Phi`` transition matrix, ``Q``
+    process noise, ``H`` measurement matrix, ``K`` gain, ``P`` covariance.
+
     Parameters
     ----------
     noise : ImuNoise
@@ -452,6 +484,11 @@ class ErrorStateEKF:
         Model of the correlated GNSS error; adds three states.
     r_e : array_like, shape (3,), optional
         Approximate ECEF position, m, used to orient the GNSS error in ENU.
+    propagation_interval : float
+        s between covariance propagations (0: every sample).
+    error_states : ImuErrorStates, optional
+        Scale-factor states (six more, after the others) and the Gauss-Markov
+        bias instability carried in the bias process noise.
 
     Attributes
     ----------
@@ -468,16 +505,27 @@ class ErrorStateEKF:
         gnss_process: GnssErrorProcess | None = None,
         r_e: ArrayLike | None = None,
         propagation_interval: float = 0.0,
+        error_states: ImuErrorStates | None = None,
     ) -> None:
         P0 = np.asarray(P0, dtype=float)
         P0 = np.diag(P0) if P0.ndim == 1 else P0
         self.gnss_process = gnss_process
-        self.n = N_INS_STATES + (3 if gnss_process else 0)
+        self.error_states = es = error_states or ImuErrorStates()
+        n_base = N_INS_STATES + (3 if gnss_process else 0)
+        self.n_scale = es.n_scale_states
+        self.n = n_base + self.n_scale
+        #: Slices of the accelerometer and gyro scale-factor states (empty without them).
+        self.SA = slice(n_base, n_base + 3 if self.n_scale else n_base)
+        self.SG = slice(n_base + 3 if self.n_scale else n_base, self.n)
         self.x = np.zeros(self.n)
         self.P = np.zeros((self.n, self.n))
-        self.P[:N_INS_STATES, :N_INS_STATES] = P0
+        m = min(len(P0), self.n)
+        self.P[:m, :m] = P0[:m, :m]
+        if self.n_scale and len(P0) < self.n:
+            self.P[self.SA, self.SA] = es.accelerometer_scale_sigma**2 * _I3
+            self.P[self.SG, self.SG] = es.gyroscope_scale_sigma**2 * _I3
         self._Q_c = np.zeros((self.n, self.n))
-        self._Q_c[:N_INS_STATES, :N_INS_STATES] = ins_noise_density(noise)
+        self._Q_c[:N_INS_STATES, :N_INS_STATES] = bias_instability_density(ins_noise_density(noise), es)
         self._gnss_var_e = np.zeros((3, 3))
         if gnss_process:
             lat, lon, _ = ecef_to_geodetic(np.zeros(3) if r_e is None else np.asarray(r_e, float))
@@ -491,6 +539,8 @@ class ErrorStateEKF:
         self._acc_C = np.zeros((3, 3))
         self._acc_f_e = np.zeros(3)
         self._acc_r_e = np.zeros(3)
+        self._acc_Cf = np.zeros((3, 3))  # sum of tau C diag(f_b), tau C diag(w_b): scale-factor columns
+        self._acc_Cw = np.zeros((3, 3))
         self._acc_C0: NDArray | None = None  # attitude at the start of the accumulated interval
         self._prev_C0: NDArray | None = None
         self._prev_tau = 0.0
@@ -500,7 +550,7 @@ class ErrorStateEKF:
         #: Recent motion, for the covariance of IMU gaps (:meth:`add_imu_gap`).
         self.motion = MotionHistory()
 
-    def predict(self, nav: NavState, f_ib_b: NDArray, tau: float) -> None:
+    def predict(self, nav: NavState, f_ib_b: NDArray, tau: float, w_ib_b: NDArray | None = None) -> None:
         """Time update over ``tau`` seconds (paper eq. 11-13; Groves eq. 3.14-3.15).
 
         With ``propagation_interval > 0`` the covariance is propagated once per
@@ -517,6 +567,8 @@ class ErrorStateEKF:
             Bias-corrected mean specific force over the interval, m/s^2.
         tau : float
             Interval, s.
+        w_ib_b : ndarray, shape (3,), optional
+            Compensated mean angular rate, rad/s (needed with scale-factor states only).
         """
         C = nav.C_b_e
         if self._acc_C0 is None:
@@ -525,6 +577,10 @@ class ErrorStateEKF:
         self._acc_C += tau * C
         self._acc_f_e += tau * (C @ f_ib_b)
         self._acc_r_e = nav.r_e
+        if self.n_scale:
+            self._acc_Cf += tau * (C * np.asarray(f_ib_b, float))
+            if w_ib_b is not None:
+                self._acc_Cw += tau * (C * np.asarray(w_ib_b, float))
         if self._acc_tau >= self.propagation_interval:
             self.flush()
 
@@ -548,7 +604,10 @@ class ErrorStateEKF:
         self._acc_C0 = None
         n = self.n
         Phi = np.eye(n)
-        Phi[:N_INS_STATES, :N_INS_STATES] = transition_matrix(F, tau)
+        if self.n_scale:
+            Phi = self._transition_with_scale(F, tau)
+        else:
+            Phi[:N_INS_STATES, :N_INS_STATES] = transition_matrix(F, tau)
         Q = process_noise(Phi, self._Q_c, tau)
         if self.gnss_process:
             # Exact discretisation of the Gauss-Markov states (Groves eq. 14.90).
@@ -559,6 +618,23 @@ class ErrorStateEKF:
         self.P = Phi @ self.P @ Phi.T + Q
         self.P = 0.5 * (self.P + self.P.T)
         self.Phi_since = Phi @ self.Phi_since
+
+    def _transition_with_scale(self, F15: NDArray, tau: float) -> NDArray:
+        """``Phi`` (Groves eq. 14.72) of the INS states with the scale-factor columns of ``F``.
+
+        The GNSS states' block is set by :meth:`flush` (exact Gauss-Markov).
+        """
+        F_v_sa, F_psi_sg = scale_factor_coupling(self._acc_Cf / tau, self._acc_Cw / tau)
+        self._acc_Cf = np.zeros((3, 3))
+        self._acc_Cw = np.zeros((3, 3))
+        ins = np.r_[0:N_INS_STATES, self.SA.start : self.SG.stop]  # INS and scale states
+        F = np.zeros((len(ins), len(ins)))
+        F[:N_INS_STATES, :N_INS_STATES] = F15
+        F[DV, 15:18] = F_v_sa
+        F[PSI, 18:21] = F_psi_sg
+        Phi = np.eye(self.n)
+        Phi[np.ix_(ins, ins)] = transition_matrix(F, tau)
+        return Phi
 
     def add_imu_gap(self, gap: float, noise: NDArray | None = None) -> None:
         """Grow the covariance for an IMU gap of ``gap`` s just propagated over.
@@ -598,7 +674,7 @@ class ErrorStateEKF:
         UpdateResult
         """
         self.flush()
-        H = H[:, : self.n]
+        H = self._columns(H)
         y = z - H @ self.x
         PHt = self.P @ H.T
         S = H @ PHt + R
@@ -633,3 +709,75 @@ class ErrorStateEKF:
         b_a, b_g = b_a - x[BA], b_g - x[BG]
         self.x[:N_INS_STATES] = 0.0
         return corrected, b_a, b_g
+
+    def correct_scale(self, s_a: NDArray, s_g: NDArray) -> tuple[NDArray, NDArray]:
+        """Feed the scale-factor estimate back and reset it (closed loop, as :meth:`correct` the biases).
+
+        Parameters
+        ----------
+        s_a, s_g : ndarray, shape (3,)
+            Current accelerometer and gyro scale-factor estimates, fractions.
+
+        Returns
+        -------
+        s_a, s_g : ndarray, shape (3,)
+            Corrected estimates (unchanged without scale-factor states).
+        """
+        if not self.n_scale:
+            return s_a, s_g
+        s_a, s_g = s_a - self.x[self.SA], s_g - self.x[self.SG]
+        self.x[self.SA] = 0.0
+        self.x[self.SG] = 0.0
+        return s_a, s_g
+
+    def _columns(self, H: NDArray) -> NDArray:
+        """``H`` laid out for this filter's states.
+
+        ``H`` with ``n`` columns is taken as it is; otherwise its columns are the
+        15 INS states and, if present, the 3 GNSS states (:func:`position_measurement`'s
+        layout): those the filter has are kept, the scale-factor columns are zero.
+        """
+        if H.shape[1] == self.n:
+            return H
+        out = np.zeros((H.shape[0], self.n))
+        out[:, :N_INS_STATES] = H[:, :N_INS_STATES]
+        if self.gnss_process is not None and H.shape[1] >= N_INS_STATES + 3:
+            out[:, EPS] = H[:, EPS]
+        return out
+
+    @property
+    def feedback_mask(self) -> NDArray:
+        """True for the states fed back and reset at each update (INS, scale factors)."""
+        m = np.zeros(self.n, bool)
+        m[:N_INS_STATES] = True
+        m[self.SA.start : self.SG.stop] = True
+        return m
+
+
+def bias_instability_density(Q_c: NDArray, error_states: ImuErrorStates) -> NDArray:
+    """``Q_c`` (15 x 15) with the Gauss-Markov bias instability added to the bias random walks.
+
+    The in-run bias is a random walk plus a first-order Gauss-Markov process of
+    steady-state sigma ``s`` and correlation time ``T`` (Groves section 14.2.7,
+    eq. 14.90). The filter holds the bias estimate constant between updates
+    (it is fed to the INS as a constant), so the Gauss-Markov part is carried
+    as extra driving noise of the bias error, PSD ``2 s^2 / T`` (the increment
+    variance ``2 s^2 (1 - exp(-tau / T))`` of the process to first order in
+    ``tau / T``). Over spans beyond ``T`` this over-bounds the Gauss-Markov
+    part (whose variance saturates at ``s^2``): honest, never overconfident.
+
+    Parameters
+    ----------
+    Q_c : ndarray, shape (15, 15)
+        :func:`ins_noise_density`, per second.
+    error_states : ImuErrorStates
+
+    Returns
+    -------
+    ndarray, shape (15, 15)
+    """
+    q_a, q_g = error_states.gauss_markov_density()
+    Q_c = Q_c.copy()
+    Q_c[BA, BA] += q_a * _I3
+    Q_c[BG, BG] += q_g * _I3
+    return Q_c

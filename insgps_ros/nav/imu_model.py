@@ -218,6 +218,63 @@ def from_kalibr(d: Mapping[str, Any], *, default: ImuNoise | None = None) -> Imu
     return ImuNoise(**values).validate()
 
 
+@dataclass(frozen=True)
+class ImuErrorStates:
+    """What the filter models of the IMU beyond :class:`ImuNoise`: scale factors, bias instability.
+
+    Attributes
+    ----------
+    scale_factors : bool
+        Estimate the accelerometer and gyro scale-factor errors (six more error
+        states, 21 INS states; Groves 2nd ed. section 14.2.6 with the sensor model
+        of eq. 4.16-4.17). Only with sigmas > 0.
+    accelerometer_scale_sigma, gyroscope_scale_sigma : float
+        Scale-factor error 1-sigma per axis, fraction (1e-6 per ppm).
+    accelerometer_bias_instability, gyroscope_bias_instability : float
+        Steady-state 1-sigma of the first-order Gauss-Markov in-run bias, m/s^2
+        and rad/s (added to the turn-on bias and the random walk); 0: none.
+    accelerometer_bias_correlation_time, gyroscope_bias_correlation_time : float
+        Its correlation time, s; ``inf`` or 0: no Gauss-Markov part (random walk only).
+    """
+
+    scale_factors: bool = False
+    accelerometer_scale_sigma: float = 0.0
+    gyroscope_scale_sigma: float = 0.0
+    accelerometer_bias_instability: float = 0.0
+    gyroscope_bias_instability: float = 0.0
+    accelerometer_bias_correlation_time: float = math.inf
+    gyroscope_bias_correlation_time: float = math.inf
+
+    @property
+    def n_scale_states(self) -> int:
+        """6 with scale-factor states, else 0."""
+        on = self.scale_factors and (self.accelerometer_scale_sigma > 0.0 or self.gyroscope_scale_sigma > 0.0)
+        return 6 if on else 0
+
+    def gauss_markov_density(self) -> tuple[float, float]:
+        """Driving PSD of the Gauss-Markov bias parts, ``2 sigma^2 / tau`` (Groves eq. 14.90 as tau -> 0).
+
+        Returns
+        -------
+        q_a, q_g : float
+            Accelerometer (m^2/s^5) and gyro (rad^2/s^3) PSD; 0 without a Gauss-Markov part.
+        """
+
+        def q(sigma: float, tau: float) -> float:
+            return 2.0 * sigma * sigma / tau if sigma > 0.0 and 0.0 < tau < math.inf else 0.0
+
+        return (
+            q(self.accelerometer_bias_instability, self.accelerometer_bias_correlation_time),
+            q(self.gyroscope_bias_instability, self.gyroscope_bias_correlation_time),
+        )
+
+    @classmethod
+    def preset(cls, grade: str) -> ImuErrorStates:
+        """The filter's view of a grade: scale-factor sigmas and bias instability (:data:`_ERROR_STATES`)."""
+        ImuErrorModel.preset(grade)  # (validates the name)
+        return _ERROR_STATES[grade]
+
+
 # --------------------------------------------------------------------------
 # Simulator-side model
 # --------------------------------------------------------------------------
@@ -248,6 +305,14 @@ class ImuErrorModel:
         process whose steady-state sigma is ``q * sqrt(tau / 2)``.
     bias_correlation_time : float
         Gauss-Markov correlation time ``tau``, s (ignored for ``random_walk``).
+    bias_instability : bool
+        Add the grade's first-order Gauss-Markov bias instability
+        (:meth:`ImuErrorStates.preset`: sigma and correlation time per sensor) on
+        top of the turn-on bias and the in-run process, drawn from a stream of
+        its own (``rng.bit_generator.jumped()``), so the other errors of a seed
+        stay as they are. Off in the presets (the scenarios' sensors as before);
+        ``imu: {grade: ..., bias_instability: true}`` in a scenario, and
+        ``bench/eval.py``, switch it on.
     """
 
     noise: ImuNoise
@@ -259,6 +324,7 @@ class ImuErrorModel:
     gyroscope_g_sensitivity_sigma: float = 0.0
     bias_model: str = "random_walk"
     bias_correlation_time: float = 3600.0
+    bias_instability: bool = False
 
     def validate(self) -> ImuErrorModel:
         """Check all sigmas are finite and >= 0 (zero switches an error off).
@@ -550,8 +616,82 @@ def corrupt(
 
     b_a = b_a0 + in_run(nz.accelerometer_random_walk, z_ba)
     b_g = b_g0 + in_run(nz.gyroscope_random_walk, z_bg)
+    if model.bias_instability:
+        grade = next((g for g in GRADES if _PRESETS[g].noise == nz), None)
+        es = _ERROR_STATES[grade] if grade is not None else ImuErrorStates()
+        gm_rng = np.random.Generator(rng.bit_generator.jumped())
+        for b, sigma, tau in (
+            (b_a, es.accelerometer_bias_instability, es.accelerometer_bias_correlation_time),
+            (b_g, es.gyroscope_bias_instability, es.gyroscope_bias_correlation_time),
+        ):
+            if sigma > 0.0 and 0.0 < tau < math.inf:
+                z = gm_rng.standard_normal((n, 3))
+                b += gauss_markov(t, sigma, tau, z, x0=sigma * z[0])
 
     eye = np.eye(3)
     f_meas = f @ (eye + M_a).T + b_a + n_a
     w_meas = w @ (eye + M_g).T + f @ S_g.T + b_g + n_g
     return ImuOutput(f_meas, w_meas, b_a, b_g, M_a, M_g, S_g)
+
+
+#: The filter's view of each grade (:meth:`ImuErrorStates.preset`). Scale-factor sigmas are those of
+#: the simulator's preset; ``scale_factors`` says whether the filter estimates them by default
+#: (measured with ``make eval``: where they pay). Bias instability: datasheet-typical figures
+#: (Groves table 4.1 ranges; MEMS ~ 10-30 deg/h, tactical ~ 0.1-1 deg/h), correlation times
+#: of the Allan-deviation minimum.
+_ERROR_STATES: dict[str, ImuErrorStates] = {
+    "consumer": ImuErrorStates(
+        scale_factors=True,
+        accelerometer_scale_sigma=10000.0 * PPM,
+        gyroscope_scale_sigma=10000.0 * PPM,
+        accelerometer_bias_instability=0.1 * MILLI_G,
+        gyroscope_bias_instability=20.0 * DEG_PER_H,
+        accelerometer_bias_correlation_time=100.0,
+        gyroscope_bias_correlation_time=100.0,
+    ),
+    "industrial": ImuErrorStates(
+        scale_factors=False,
+        accelerometer_scale_sigma=300.0 * PPM,
+        gyroscope_scale_sigma=300.0 * PPM,
+        accelerometer_bias_instability=0.03 * MILLI_G,
+        gyroscope_bias_instability=1.0 * DEG_PER_H,
+        accelerometer_bias_correlation_time=300.0,
+        gyroscope_bias_correlation_time=300.0,
+    ),
+    "tactical": ImuErrorStates(
+        scale_factors=False,
+        accelerometer_scale_sigma=100.0 * PPM,
+        gyroscope_scale_sigma=100.0 * PPM,
+        accelerometer_bias_instability=0.01 * MILLI_G,
+        gyroscope_bias_instability=0.1 * DEG_PER_H,
+        accelerometer_bias_correlation_time=600.0,
+        gyroscope_bias_correlation_time=600.0,
+    ),
+    "navigation": ImuErrorStates(
+        scale_factors=False,
+        accelerometer_scale_sigma=10.0 * PPM,
+        gyroscope_scale_sigma=5.0 * PPM,
+        accelerometer_bias_instability=1.0 * MICRO_G,
+        gyroscope_bias_instability=0.002 * DEG_PER_H,
+        accelerometer_bias_correlation_time=3600.0,
+        gyroscope_bias_correlation_time=3600.0,
+    ),
+}
+
+
+def compensate(x_meas: NDArray, bias: NDArray, scale: NDArray | None) -> NDArray:
+    """Remove the estimated bias and scale-factor error from a measured vector (Groves eq. 4.16 inverted).
+
+    ``x = (x_meas - b) / (1 + s)`` per axis (``s`` None or zero: ``x_meas - b``).
+
+    Parameters
+    ----------
+    x_meas : ndarray, shape (3,)
+        Measured specific force (m/s^2) or angular rate (rad/s), body frame.
+    bias : ndarray, shape (3,)
+        Bias estimate, same unit.
+    scale : ndarray, shape (3,) or None
+        Scale-factor error estimate, fraction.
+    """
+    x = x_meas - bias
+    return x if scale is None else x / (1.0 + scale)

@@ -26,7 +26,7 @@ from insgps_ros.nav.ekf import (
     UpdateResult,
     position_measurement,
 )
-from insgps_ros.nav.imu_model import ImuNoise
+from insgps_ros.nav.imu_model import ImuErrorStates, ImuNoise, compensate
 from insgps_ros.nav.strapdown import NavState, mechanise
 
 
@@ -55,6 +55,10 @@ class FilterConfig:
     levelled : bool
         The initial roll and pitch come from levelling the accelerometers at
         rest, so their error is correlated with the accelerometer bias.
+    propagation_interval : float
+        s between covariance propagations (0: every sample).
+    error_states : ImuErrorStates or None
+        Scale-factor states and Gauss-Markov bias instability (None: neither).
     """
 
     noise: ImuNoise
@@ -68,6 +72,7 @@ class FilterConfig:
     init_heading_sigma: float = np.deg2rad(0.5)
     levelled: bool = True
     propagation_interval: float = 0.1
+    error_states: ImuErrorStates | None = None
     lever_arm: NDArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -193,14 +198,18 @@ class LooselyCoupled:
             config.gnss_process,
             initial.r_e,
             config.propagation_interval,
+            config.error_states,
         )
         self.w_ib_b = np.zeros(3)
+        #: Scale-factor estimates (fractions), or None without the states.
+        self.s_a = np.zeros(3) if self.ekf.n_scale else None
+        self.s_g = np.zeros(3) if self.ekf.n_scale else None
 
     def add_imu(self, t: float, f_ib_b: ArrayLike, w_ib_b: ArrayLike) -> NavState:
         """Process one IMU sample stamped ``t`` (mean over ``(nav.t, t]``); returns the new solution."""
-        f = np.asarray(f_ib_b, dtype=float) - self.b_a
-        w = np.asarray(w_ib_b, dtype=float) - self.b_g
-        self.ekf.predict(self.nav, f, t - self.nav.t)
+        f = compensate(np.asarray(f_ib_b, dtype=float), self.b_a, self.s_a)
+        w = compensate(np.asarray(w_ib_b, dtype=float), self.b_g, self.s_g)
+        self.ekf.predict(self.nav, f, t - self.nav.t, w)
         self.nav = mechanise(self.nav, f, w, t)
         self.w_ib_b = w
         return self.nav
@@ -226,4 +235,6 @@ class LooselyCoupled:
         result = fuse_position(self.ekf, self.nav, self.config, t, lat, lon, alt, cov_enu)
         if result.accepted:
             self.nav, self.b_a, self.b_g = self.ekf.correct(self.nav, self.b_a, self.b_g)
+            if self.s_a is not None and self.s_g is not None:
+                self.s_a, self.s_g = self.ekf.correct_scale(self.s_a, self.s_g)
         return result

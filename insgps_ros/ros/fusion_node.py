@@ -9,7 +9,8 @@ Hosts :class:`insgps_ros.graph.fusion.FusionComponent`.
 * out (reliable, depth 10): ``odometry/filtered`` (nav_msgs/Odometry), ``gps/filtered``
   (sensor_msgs/NavSatFix), ``odometry/gps`` (the fixes in ``map``, nav_msgs/Odometry),
   ``datum`` (sensor_msgs/NavSatFix, latched: the map origin), ``ins/reset``
-  (nav_msgs/Odometry) and ``ins/imu_bias`` (sensor_msgs/Imu) for the INS,
+  (nav_msgs/Odometry) and ``ins/imu_bias`` (sensor_msgs/Imu) for the INS (and
+  ``ins/imu_scale``, sensor_msgs/Imu, the scale-factor estimates, with ``filter.scale_factors``),
   ``/diagnostics`` (diagnostic_msgs/DiagnosticArray); with ``publish_tf: true``
   also ``map -> odom -> base_link`` on ``/tf`` (tf2_msgs/TFMessage, published
   with rclpy alone: tf2_ros is not needed, the tf2_msgs message package is).
@@ -104,6 +105,9 @@ class FusionNode(ComponentNode):
         self.pub_datum = self.output(NavSatFix, "datum", DATUM_QOS)
         self.pub_reset = self.output(Odometry, "ins/reset", CORRECTION_QOS)
         self.pub_bias = self.output(Imu, "ins/imu_bias", CORRECTION_QOS)
+        # Scale-factor estimates (filter.scale_factors): accelerometer in linear_acceleration, gyro in
+        # angular_velocity, fractions; published with every correction, before /ins/imu_bias.
+        self.pub_scale = self.output(Imu, "ins/imu_scale", CORRECTION_QOS)
         self.pub_diag = self.output(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
         self.pub_tf: Any = None
         if self.bool_param("publish_tf"):
@@ -196,6 +200,8 @@ class FusionNode(ComponentNode):
         types = self.types
         for reset in out.reset:
             self.pub_reset.publish(odom_to_cdr(reset))
+        for scale in out.scale:
+            self.pub_scale.publish(imu_to_cdr(scale))
         for bias in out.bias:
             self.pub_bias.publish(imu_to_cdr(bias))
         for odom in out.odom:

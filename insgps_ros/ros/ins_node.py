@@ -3,7 +3,9 @@
 Hosts :class:`insgps_ros.graph.ins.InsComponent`.
 
 * in: the IMU topic (``imu_topic``, sensor-data QoS); ``ins/reset`` (nav_msgs/Odometry)
-  and ``ins/imu_bias`` (sensor_msgs/Imu), reliable;
+  and ``ins/imu_bias`` (sensor_msgs/Imu), reliable; ``ins/imu_scale`` (sensor_msgs/Imu,
+  scale-factor estimates: fractions, accelerometer in linear_acceleration, gyro in
+  angular_velocity) when the fusion estimates them;
 * out: ``ins/odom`` (nav_msgs/Odometry at the IMU rate, frame ``earth``), reliable.
 
 Names are relative: ``/ins/odom`` ... in the root namespace. With ``ins.free: true``
@@ -63,6 +65,7 @@ class InsNode(ComponentNode):
         self.internal_input(Odometry, reset_topic, self._on_reset, CORRECTION_QOS)
         if not self.free:
             self.internal_input(Imu, "ins/imu_bias", self._on_bias, CORRECTION_QOS)
+            self.internal_input(Imu, "ins/imu_scale", self._on_scale, CORRECTION_QOS)
         self._stale_logged = 0
         self._missing_logged = 0
         self.startup_info(
@@ -92,6 +95,10 @@ class InsNode(ComponentNode):
 
     def _on_bias(self, data: bytes) -> None:
         self.ins.on_bias(imu_from_cdr(data))
+        self._report_stale()
+
+    def _on_scale(self, data: bytes) -> None:
+        self.ins.on_scale(imu_from_cdr(data))
         self._report_stale()
 
     def _report_stale(self) -> None:

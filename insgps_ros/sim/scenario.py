@@ -14,7 +14,7 @@ A scenario file (angles in deg and deg/s, the rest SI)::
       - {period: 8.0, roll: 4.0, pitch: 1.5, heave: 0.5, phase: 0.0}
     lever_arm: [0.0, 0.0, 2.5]    # m, IMU origin -> antenna, body FLU
     imu_mounting_rpy: [0, 0, 0]   # deg, the IMU's roll, pitch, yaw in the body frame
-    imu: {grade: industrial}
+    imu: {grade: industrial}       # bias_instability: true adds the grade's Gauss-Markov bias
     gnss: {rate_hz: 1.0, sigma_h: 5.0, sigma_v: 8.0, correlated_sigma_h: 0.0,
            correlated_sigma_v: 0.0, correlation_time: 60.0, outages: [[20, 35]],
            no_fix_probability: 0.0}
@@ -24,7 +24,7 @@ A scenario file (angles in deg and deg/s, the rest SI)::
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -190,7 +190,10 @@ def scenario_from_dict(d: dict[str, Any]) -> Scenario:
         profile=profile,
         lever_arm_b=(lever[0], lever[1], lever[2]),
         imu_mounting_rpy=tuple(rad(float(x)) for x in d.get("imu_mounting_rpy", (0.0, 0.0, 0.0))),  # type: ignore[arg-type]
-        imu=ImuErrorModel.preset(d.get("imu", {}).get("grade", "industrial")),
+        imu=replace(
+            ImuErrorModel.preset(d.get("imu", {}).get("grade", "industrial")),
+            bias_instability=bool(d.get("imu", {}).get("bias_instability", False)),
+        ),
         gnss=GnssErrorModel(**gnss),
         initial_error=initial_error,
     )
@@ -279,7 +282,8 @@ def simulate(scenario: Scenario, seed: int = 0) -> SimulatedRun:
 
 def preset_grade(model: ImuErrorModel) -> str | None:
     """The ``imu.grade`` preset an error model is, or None for a custom model."""
-    return next((g for g in GRADES if ImuErrorModel.preset(g) == model), None)
+    plain = replace(model, bias_instability=False)  # (the simulator's extra; the filter's preset is the same)
+    return next((g for g in GRADES if ImuErrorModel.preset(g) == plain), None)
 
 
 def _first_fix_deg(run: SimulatedRun) -> list[float]:

@@ -1,0 +1,206 @@
+"""Issue 11: scale-factor states, Gauss-Markov bias instability, the error budget (fast checks).
+
+The Monte Carlo itself is ``make eval`` (``bench/eval.py``), not part of the tests.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from insgps_ros.graph.ins import InsComponent
+from insgps_ros.graph.msgs import ImuSample
+from insgps_ros.graph.params import ParameterError, imu_error_states, parse
+from insgps_ros.nav.ekf import (
+    DV,
+    PSI,
+    ErrorStateEKF,
+    GnssErrorProcess,
+    bias_instability_density,
+    ins_noise_density,
+)
+from insgps_ros.nav.imu_model import (
+    DEG_PER_H,
+    PPM,
+    ImuErrorModel,
+    ImuErrorStates,
+    ImuNoise,
+    compensate,
+    corrupt,
+)
+from insgps_ros.nav.strapdown import NavState
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+
+
+def _nav() -> NavState:
+    r = np.array([6378137.0 * 0.5, 0.0, 6356752.0 * math.sqrt(3.0) / 2.0])
+    return NavState(0.0, r, np.zeros(3), np.eye(3))
+
+
+def test_scale_states_add_six_and_couple_through_f_and_w():
+    """21 INS states (24 with the GNSS ones, which stay at 15:18); F couples ds_a via f, ds_g via w."""
+    noise = ImuNoise.preset("consumer")
+    es = ImuErrorStates(scale_factors=True, accelerometer_scale_sigma=1e-3, gyroscope_scale_sigma=2e-3)
+    ekf = ErrorStateEKF(noise, np.ones(15), GnssErrorProcess((0.5, 0.5, 1.0), 60.0), _nav().r_e, 0.0, es)
+    assert ekf.n == 24 and (ekf.SA, ekf.SG) == (slice(18, 21), slice(21, 24))
+    assert np.allclose(np.diag(ekf.P)[ekf.SA], 1e-6) and np.allclose(np.diag(ekf.P)[ekf.SG], 4e-6)
+    assert ErrorStateEKF(noise, np.ones(15), None, None, 0.0, es).n == 21
+    assert ErrorStateEKF(noise, np.ones(15), None, None, 0.0, replace(es, scale_factors=False)).n == 15
+    f, w, tau = np.array([0.5, -0.2, 9.8]), np.array([0.01, 0.0, 0.1]), 0.01
+    ekf.predict(_nav(), f, tau, w)
+    Phi = ekf.Phi_since
+    # Groves eq. 14.48 extended: dv_dot = -C diag(f) ds_a, psi_dot = -C diag(w) ds_g (C = I here).
+    assert np.allclose(Phi[DV, ekf.SA], -np.diag(f) * tau, rtol=1e-3, atol=1e-7)
+    assert np.allclose(Phi[PSI, ekf.SG], -np.diag(w) * tau, rtol=1e-3, atol=1e-7)
+    # A fix sees no scale-factor column; the feedback resets the states and moves the estimate.
+    ekf.x[ekf.SA] = [1e-4, 0.0, 0.0]
+    s_a, s_g = ekf.correct_scale(np.zeros(3), np.zeros(3))
+    assert s_a[0] == -1e-4 and not ekf.x[ekf.SA].any() and not s_g.any()
+
+
+def test_gauss_markov_instability_in_the_bias_noise():
+    noise = ImuNoise.preset("industrial")
+    es = ImuErrorStates(gyroscope_bias_instability=1.0 * DEG_PER_H, gyroscope_bias_correlation_time=300.0)
+    Q = bias_instability_density(ins_noise_density(noise), es)
+    q_g = 2.0 * (1.0 * DEG_PER_H) ** 2 / 300.0
+    assert Q[12, 12] == pytest.approx(noise.gyroscope_random_walk**2 + q_g)
+    assert Q[9, 9] == pytest.approx(noise.accelerometer_random_walk**2)  # no accelerometer part given
+    for tau in (0.0, math.inf):
+        off = replace(es, gyroscope_bias_correlation_time=tau)
+        assert bias_instability_density(ins_noise_density(noise), off)[12, 12] == pytest.approx(
+            noise.gyroscope_random_walk**2
+        )
+
+
+def test_parameters_choose_the_states_per_preset():
+    assert imu_error_states(parse({"imu.grade": "consumer"})).n_scale_states == 6
+    assert imu_error_states(parse({"imu.grade": "industrial"})).n_scale_states == 0
+    on = imu_error_states(parse({"imu.grade": "industrial", "imu.gyroscope_scale_sigma": 300}))
+    assert on.n_scale_states == 6 and on.gyroscope_scale_sigma == pytest.approx(300 * PPM)
+    off = parse({"imu.grade": "consumer", "filter.scale_factors": False})
+    assert imu_error_states(off).n_scale_states == 0
+    rw_only = imu_error_states(parse({"imu.grade": "consumer", "imu.gyroscope_bias_correlation_time": 0.0}))
+    assert rw_only.gyroscope_bias_correlation_time == math.inf and rw_only.gauss_markov_density()[1] == 0.0
+    with pytest.raises(ParameterError, match=r"imu\.accelerometer_scale_sigma"):
+        parse({"imu.accelerometer_scale_sigma": -1.0})
+
+
+def test_ins_applies_the_scale_estimates():
+    """/ins/imu_scale: (x - b) / (1 + s) per axis; a 15-state fusion never sends one (no change)."""
+    ins = InsComponent()
+    ins.on_reset(__import__("insgps_ros.graph.frames", fromlist=["nav_to_odom"]).nav_to_odom(_nav()))
+    s = ImuSample(0.01, np.array([0.0, 0.0, 9.81]), np.array([0.0, 0.0, 0.1]))
+    ins.on_scale(ImuSample(0.0, np.array([0.0, 0.0, 0.01]), np.array([0.0, 0.0, -0.02])))
+    ins.on_imu(s)
+    assert ins.w_ib_b[2] == pytest.approx(0.1 / 0.98)
+    assert np.allclose(compensate(np.array([2.0]), np.array([1.0]), np.array([0.25])), 0.8)
+
+
+def test_simulator_adds_gauss_markov_instability_without_changing_the_rest():
+    t = np.arange(0.0, 600.0, 0.01)
+    f = np.tile([0.0, 0.0, 9.81], (len(t), 1))
+    w = np.zeros((len(t), 3))
+    model = ImuErrorModel.preset("consumer")
+    plain = corrupt(t, f, w, model, np.random.default_rng(3))
+    gm = corrupt(t, f, w, replace(model, bias_instability=True), np.random.default_rng(3))
+    assert np.array_equal(plain.M_g, gm.M_g)
+    extra = gm.b_g - plain.b_g
+    sigma = ImuErrorStates.preset("consumer").gyroscope_bias_instability
+    assert 0.3 * sigma < float(np.std(extra)) < 3.0 * sigma
+    # The rest of a seed's draws (the GNSS errors come after the IMU's) is as before.
+    r1, r2 = np.random.default_rng(3), np.random.default_rng(3)
+    corrupt(t, f, w, model, r1)
+    corrupt(t, f, w, replace(model, bias_instability=True), r2)
+    assert r1.standard_normal() == r2.standard_normal()
+
+
+@pytest.fixture(scope="module")
+def consumer_run():
+    """paper_square (240 s, four 90 deg turns) with a consumer IMU, through the fusion and smoother."""
+    sys.path.insert(0, str(BENCH))
+    import eval as ev
+
+    from insgps_ros.sim.scenario import load_scenario, simulate
+
+    sc = load_scenario("paper_square")
+    sc = replace(sc, imu=replace(ImuErrorModel.preset("consumer"), bias_instability=True))
+    run = simulate(sc, 1)
+    return run, ev
+
+
+def test_closed_loop_estimates_the_gyro_scale_factor_and_smooths(consumer_run, tmp_path):
+    run, ev = consumer_run
+    from insgps_ros.graph.fusion import FusionComponent
+    from insgps_ros.graph.gps_sim import GpsSimComponent
+    from insgps_ros.graph.imu_sim import ImuSimComponent
+    from insgps_ros.smoother import EpochStore, rts_backward, smoothed_states
+
+    values = ev.fusion_values(run, "consumer", {})
+    fc = FusionComponent(values)
+    store = EpochStore(tmp_path)
+    fc.recorder = store
+    imu, gps = ImuSimComponent(run), GpsSimComponent(run)
+    samples = []
+    for t in run.t_imu:
+        for s, _ in imu.until(float(t)):
+            fc.on_imu(s)
+            samples.append(s)
+        for fix in gps.until(float(t)):
+            fc.on_fix(fix)
+    assert fc.ekf is not None and fc.ekf.n_scale == 6 and fc.s_g is not None
+    assert fc.ins is not None and np.array_equal(fc.ins.s_g, fc.s_g)  # carried to the INS
+    # Weakly observable with 5 m fixes (make eval: the gyro z sigma falls by a few per cent over a
+    # 20-minute run), but consistent: the estimates within 3 sigma of the truth, the sigmas below the prior.
+    ekf = fc.ekf
+    for sl, true, s_hat, prior in (
+        (ekf.SA, np.diag(run.imu.M_a), fc.s_a, ekf.error_states.accelerometer_scale_sigma),
+        (ekf.SG, np.diag(run.imu.M_g), fc.s_g, ekf.error_states.gyroscope_scale_sigma),
+    ):
+        sigma = np.sqrt(np.diag(ekf.P)[sl])
+        assert np.all(np.abs(s_hat - true) < 3.0 * sigma), (s_hat, true, sigma)
+        assert np.all(sigma < prior) and np.any(sigma < 0.999 * prior)
+    records = store.records()
+    assert "s_g" in records.dtype.names
+    sm = rts_backward(records, store.allocate_smoothed())
+    out = list(smoothed_states(records, sm, fc.config, samples))
+    assert len(out) > 0.8 * len(samples) and all(np.isfinite(o.nav.r_e).all() for o in out[::500])
+    store.close()
+
+
+def test_error_budget_adds_up_to_the_filter_error(consumer_run):
+    """From the truth, one source at a time: the terms add up (as vectors) to the total, the filter's own."""
+    run, ev = consumer_run
+    from insgps_ros.graph.fusion import FusionComponent
+    from insgps_ros.graph.gps_sim import GpsSimComponent
+    from insgps_ros.graph.imu_sim import ImuSimComponent
+    from insgps_ros.nav.earth import C_e_n, ecef_to_geodetic
+
+    t0, t1 = 150.0, 170.0  # a 20 s span with a turn (165-175 s), fixes ignored from t0 on
+    fc = FusionComponent(ev.fusion_values(run, "consumer", {"filter.scale_factors": False}))
+    imu, gps = ImuSimComponent(run), GpsSimComponent(run)
+    start = end = None
+    for t in run.t_imu:
+        t = float(t)
+        if t > t1 + 1e-9:
+            break
+        for s, _ in imu.until(t):
+            fc.on_imu(s)
+        for fix in gps.until(t):
+            if fix.t <= t0 + 1e-9:
+                fc.on_fix(fix)
+        if abs(t - t0) < 1e-6:
+            start = (fc.nav, fc.b_a.copy(), fc.b_g.copy(), ev._scale_estimates(fc))
+        end = fc.nav
+    budget = ev.error_budget(run, start, t0, t1)
+    Cn = C_e_n(*ecef_to_geodetic(run.truth.r_e[0])[:2])
+    own = (Cn @ (end.r_e - run.truth.r_e[round(t1 * 100)]))[:2]
+    total = np.array(budget["total"])
+    assert np.linalg.norm(total - own) < 0.05 * np.linalg.norm(own) + 0.05
+    parts = sum(np.array(budget[k]) for k in ev.BUDGET_TERMS)
+    assert np.linalg.norm(parts - total) < 0.1 * np.linalg.norm(total) + 0.1
