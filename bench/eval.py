@@ -58,6 +58,7 @@ SCENARIO = "harbour_patrol"
 OUTAGE = (635.0, 695.0)  # s: around the 180 deg turn at 650-680 s
 GRADES = ("tactical", "industrial", "consumer")
 AFTER = 30.0  # statistics over t >= AFTER, s
+DURATION = 760.0  # s simulated by default (the 20-minute scenario's first 760 s: outage at 635-695 s)
 DECIMATE = 10  # every 10th IMU sample (10 Hz)
 #: Simulate the grade's Gauss-Markov bias instability (``--no-instability``: the sensors of main's simulator).
 INSTABILITY = os.environ.get("INSGPS_EVAL_INSTABILITY", "1") != "0"
@@ -65,6 +66,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "default": {},
     "15": {"filter.scale_factors": False},
     "21": {"filter.scale_factors": True},
+    "27": {"filter.scale_factors": True, "filter.gyro_misalignment": True},
 }
 BUDGET_TERMS = (
     "position",
@@ -116,6 +118,7 @@ def fusion_values(run: SimulatedRun, grade: str, overrides: dict[str, Any]) -> d
             **overrides,
             "imu.gyroscope_scale_sigma": m.gyroscope_scale_factor_sigma * 1e6,
             "imu.accelerometer_scale_sigma": m.accelerometer_scale_factor_sigma * 1e6,
+            "imu.gyroscope_misalignment_sigma": m.gyroscope_misalignment_sigma * 1e3,
         }
     p.update({k: v for k, v in overrides.items() if k in known})
     return params_mod.parse(p)
@@ -192,11 +195,14 @@ def run_one(
     return out
 
 
-def _scale_estimates(fc: FusionComponent) -> tuple[np.ndarray, np.ndarray]:
-    """The filter's scale-factor estimates (accelerometer, gyro; fractions), zero without the states."""
-    s_a = getattr(fc, "s_a", None)
-    s_g = getattr(fc, "s_g", None)
-    return (np.zeros(3) if s_a is None else np.array(s_a)), (np.zeros(3) if s_g is None else np.array(s_g))
+def _scale_estimates(fc: FusionComponent) -> tuple[np.ndarray, ...]:
+    """The filter's scale-factor estimates (accelerometer, gyro; fractions) and gyro misalignments
+    (six, rad, at ``insgps_ros.nav.ekf.MISALIGNMENT``), zero without the states."""
+    out = []
+    for name, n in (("s_a", 3), ("s_g", 3), ("m_g", 6)):
+        v = getattr(fc, name, None)
+        out.append(np.zeros(n) if v is None else np.array(v))
+    return tuple(out)
 
 
 def _stats(prefix: str, t: np.ndarray, err: np.ndarray, cov: np.ndarray) -> dict[str, float]:
@@ -254,9 +260,9 @@ def error_budget(run: SimulatedRun, start: tuple, t0: float, t1: float) -> dict[
     ----------
     run : SimulatedRun
     start : tuple
-        The filter at ``t0``: ``(nav, b_a, b_g, (s_a, s_g))`` (corrected solution,
-        bias estimates, m/s^2 and rad/s, and scale-factor estimates, fractions,
-        zero if not estimated).
+        The filter at ``t0``: ``(nav, b_a, b_g, (s_a, s_g[, m_g]))`` (corrected
+        solution, bias estimates, m/s^2 and rad/s, scale-factor estimates,
+        fractions, and gyro misalignment estimates, rad; zero if not estimated).
     t0, t1 : float
         Outage start and end, s.
 
@@ -265,7 +271,9 @@ def error_budget(run: SimulatedRun, start: tuple, t0: float, t1: float) -> dict[
     dict
         Term name to ``[east, north]`` error at ``t1``, m.
     """
-    nav, b_a_hat, b_g_hat, (s_a_hat, s_g_hat) = start
+    nav, b_a_hat, b_g_hat, scale = start
+    s_a_hat, s_g_hat = scale[0], scale[1]
+    m_g_hat = scale[2] if len(scale) > 2 else np.zeros(6)
     rate = run.scenario.profile.rate
     k0 = round(t0 * rate)  # truth index of t0 (truth.t[k0] == t0)
     k1 = round(t1 * rate)
@@ -280,6 +288,7 @@ def error_budget(run: SimulatedRun, start: tuple, t0: float, t1: float) -> dict[
     Da = np.diag(np.diag(M_a) - s_a_hat)  # scale-factor error left after the estimate
     Dg = np.diag(np.diag(M_g) - s_g_hat)
     Oa, Og = M_a - np.diag(np.diag(M_a)), M_g - np.diag(np.diag(M_g))
+    Og[(np.array([0, 0, 1, 1, 2, 2]), np.array([1, 2, 0, 2, 0, 1]))] -= m_g_hat  # left after the estimate
     f_meas, w_meas = im.f_ib_b[k0:k1], im.w_ib_b[k0:k1]
     n_a = f_meas - f_true @ (np.eye(3) + M_a).T - im.b_a[k0:k1]
     n_g = w_meas - w_true @ (np.eye(3) + M_g).T - f_true @ S_g.T - im.b_g[k0:k1]
@@ -427,7 +436,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--configs", nargs="+", default=["15", "21"], choices=list(CONFIGS))
     ap.add_argument("--budget", action="store_true", help="also the error budget at the end of the outage")
     ap.add_argument("--no-smooth", action="store_true")
-    ap.add_argument("--duration", type=float, default=None, help="shorter runs (s; plumbing checks)")
+    ap.add_argument(
+        "--duration",
+        type=float,
+        default=DURATION,
+        help=f"s of harbour_patrol simulated (default {DURATION:.0f}: the outage and a minute after)",
+    )
     ap.add_argument("-j", "--jobs", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--json", default=None, help="write the rows and the table here")
     ap.add_argument("--label", default="", help="name of the filter column (e.g. main)")

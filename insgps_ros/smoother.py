@@ -125,7 +125,7 @@ from numpy.typing import NDArray
 from insgps_ros.graph.fusion import EpochRecord
 from insgps_ros.graph.ins import STAMP_TOLERANCE
 from insgps_ros.graph.msgs import MSGTYPE_NAVSATFIX, MSGTYPE_ODOMETRY, ImuSample
-from insgps_ros.nav.ekf import BA, BG, DR, N_INS_STATES, ErrorStateEKF, correct_nav
+from insgps_ros.nav.ekf import BA, BG, DR, N_INS_STATES, ErrorStateEKF, correct_nav, gyro_compensation
 from insgps_ros.nav.imu_model import compensate
 from insgps_ros.nav.loosely_coupled import FilterConfig
 from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm
@@ -165,9 +165,17 @@ def _n_tri(n: int) -> int:
     return n * (n + 1) // 2
 
 
+def scale_states(n: int) -> int:
+    """Scale-factor (and gyro misalignment) states in an ``n``-state filter: 0, 6 or 12.
+
+    15 + (3 GNSS) + (6 scale factors (+ 6 gyro misalignments)): the counts are distinct.
+    """
+    return {21: 6, 24: 6, 27: 12, 30: 12}.get(n, 0)
+
+
 def has_scale_states(n: int) -> bool:
-    """True for the state counts with scale-factor states (15 + 6, or 15 + 3 GNSS + 6)."""
-    return n in (N_INS_STATES + 6, N_INS_STATES + 9)
+    """True for the state counts with scale-factor states (15 + 6, or 15 + 3 GNSS + 6; + 6 misalignment)."""
+    return scale_states(n) > 0
 
 
 def record_dtype(n: int) -> np.dtype:
@@ -178,6 +186,8 @@ def record_dtype(n: int) -> np.dtype:
     """
     m = _n_tri(n)
     scale = [("s_a", "f8", 3), ("s_g", "f8", 3)] if has_scale_states(n) else []
+    if scale_states(n) == 12:
+        scale.append(("m_g", "f8", 6))
     return np.dtype(
         [
             *scale,
@@ -304,6 +314,8 @@ class EpochStore:
         if has_scale_states(n):
             row["s_a"] = np.zeros(3) if rec.s_a is None else rec.s_a
             row["s_g"] = np.zeros(3) if rec.s_g is None else rec.s_g
+        if scale_states(n) == 12:
+            row["m_g"] = np.zeros(6) if rec.m_g is None else rec.m_g
         row["x_minus"], row["x_plus"] = rec.x_minus, rec.x_plus
         row["P_minus"], row["P_plus"] = self._tri.pack(rec.P_minus), self._tri.pack(rec.P_plus)
         row["Phi"] = rec.Phi
@@ -404,8 +416,9 @@ def _x_tilde(x_plus: NDArray) -> NDArray:
     """
     x = np.array(x_plus, dtype=float)
     x[:N_INS_STATES] = 0.0
-    if has_scale_states(len(x)):
-        x[-6:] = 0.0
+    k = scale_states(len(x))
+    if k:
+        x[-k:] = 0.0
     return x
 
 
@@ -558,6 +571,7 @@ class _Pass:
         self.scale = has_scale_states(self.n)
         self.s_a: NDArray | None = None  # smoothed scale-factor estimates of the interval (fractions)
         self.s_g: NDArray | None = None
+        self.G_g: NDArray | None = None  # gyro compensation matrix with misalignment states
         # Smoothed correction and covariance at the propagation nodes of the current interval.
         self._nodes: list[tuple[float, NDArray, NDArray]] = []  # (t, s(t) - A s~_k, P^s(t)[:9, :9])
         self._phi_ref: NDArray | None = None
@@ -589,8 +603,12 @@ class _Pass:
             return None, None
         rec, sm = self.R[k], self.S[k]
         x, s = np.array(rec["x_plus"]), np.array(sm["s"])
-        SA, SG = self.ekf.SA, self.ekf.SG
-        return np.array(rec["s_a"]) - x[SA] - s[SA], np.array(rec["s_g"]) - x[SG] - s[SG]
+        SA, SG, MG = self.ekf.SA, self.ekf.SG, self.ekf.MG
+        s_g = np.array(rec["s_g"]) - x[SG] - s[SG]
+        self.G_g = None
+        if scale_states(self.n) == 12:
+            self.G_g = gyro_compensation(s_g, np.array(rec["m_g"]) - x[MG] - s[MG])
+        return np.array(rec["s_a"]) - x[SA] - s[SA], s_g
 
     def start(self, k: int, w_raw: NDArray) -> SmoothedState:
         """Begin the interval after epoch ``k``; returns the epoch's own output."""
@@ -627,7 +645,7 @@ class _Pass:
         assert self.nav is not None
         f = compensate(np.asarray(s.f_ib_b, float), self.b_a, self.s_a)
         w_raw = np.asarray(s.w_ib_b, float)
-        w = compensate(w_raw, self.b_g, self.s_g)
+        w = compensate(w_raw, self.b_g, self.s_g) if self.G_g is None else self.G_g @ (w_raw - self.b_g)
         self.ekf.predict(self.nav, f, s.t - self.nav.t, w)
         self.nav = mechanise(self.nav, f, w, s.t)
         if self.tail:

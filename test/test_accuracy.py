@@ -204,3 +204,36 @@ def test_error_budget_adds_up_to_the_filter_error(consumer_run):
     assert np.linalg.norm(total - own) < 0.05 * np.linalg.norm(own) + 0.05
     parts = sum(np.array(budget[k]) for k in ev.BUDGET_TERMS)
     assert np.linalg.norm(parts - total) < 0.1 * np.linalg.norm(total) + 0.1
+
+
+def test_gyro_misalignment_states_model_the_off_diagonal_errors():
+    """filter.gyro_misalignment: six more states; F predicts the attitude error of a misaligned gyro."""
+    from insgps_ros.graph.fusion import FusionComponent
+    from insgps_ros.nav.earth import C_n_e, geodetic_to_ecef
+    from insgps_ros.nav.ekf import MISALIGNMENT, gyro_compensation
+    from insgps_ros.nav.rotation import dcm_to_rotvec, euler_to_dcm
+    from insgps_ros.nav.strapdown import mechanise
+
+    lat, lon = math.radians(59.9), math.radians(10.7)
+    r = geodetic_to_ecef(lat, lon, 0.0)
+    C = C_n_e(lat, lon) @ euler_to_dcm(0.05, -0.02, 0.7)
+    nav = NavState(0.0, r, np.zeros(3), C)
+    es = ImuErrorStates(True, 1e-2, 1e-2, gyro_misalignment=True, gyroscope_misalignment_sigma=5e-3)
+    ekf = ErrorStateEKF(ImuNoise.preset("consumer"), np.full(15, 1e-6), None, r, 0.0, es)
+    assert ekf.n == 27 and ekf.MG == slice(21, 27)
+    w, f = np.array([0.02, -0.01, 0.1]), np.array([0.1, 0.3, 9.81])
+    M = np.zeros((3, 3))
+    M[0, 2], M[2, 0], M[1, 0] = 1e-3, -2e-3, 0.5e-3
+    truth = est = nav
+    for k in range(100):
+        ekf.predict(est, f, 0.01, w + M @ w)
+        truth = mechanise(truth, f, w, 0.01 * (k + 1))
+        est = mechanise(est, f, w + M @ w, 0.01 * (k + 1))
+    ekf.flush()
+    x = np.zeros(ekf.n)
+    x[ekf.MG] = -M[MISALIGNMENT]  # estimate (zero) minus truth
+    psi = dcm_to_rotvec(est.C_b_e @ truth.C_b_e.T)
+    assert np.allclose((ekf.Phi_since @ x)[PSI], psi, rtol=0.02, atol=1e-7)
+    assert np.allclose(gyro_compensation(np.zeros(3), M[MISALIGNMENT]) @ (np.eye(3) + M), np.eye(3))
+    with pytest.raises(ParameterError, match=r"ins\.mode: internal"):
+        FusionComponent(parse({"filter.gyro_misalignment": True}))

@@ -56,7 +56,7 @@ from insgps_ros.graph.msgs import (
     PoseStamped,
     Transform,
 )
-from insgps_ros.graph.params import Value, imu_error_states, imu_noise
+from insgps_ros.graph.params import ParameterError, Value, imu_error_states, imu_noise
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
 from insgps_ros.nav.ekf import (
     BA,
@@ -67,6 +67,7 @@ from insgps_ros.nav.ekf import (
     ErrorStateEKF,
     GnssErrorProcess,
     chi2_threshold,
+    gyro_compensation,
     velocity_measurement,
 )
 from insgps_ros.nav.imu_model import compensate
@@ -143,6 +144,8 @@ class EpochRecord:
         Error-state transition from the previous record's epoch (after its feedback) to ``t``.
     s_a, s_g : ndarray, shape (3,), or None
         Scale-factor estimates the INS used up to ``t`` (fractions); None without the states.
+    m_g : ndarray, shape (6,), or None
+        Gyro misalignment estimates (rad); None without the states.
     """
 
     t: float
@@ -156,6 +159,7 @@ class EpochRecord:
     Phi: NDArray
     s_a: NDArray | None = None
     s_g: NDArray | None = None
+    m_g: NDArray | None = None
 
 
 @dataclass
@@ -209,6 +213,8 @@ class FusionComponent:
         self.values = values
         self.loops = 0
         self.internal = values["ins.mode"] == "internal"
+        if values.get("filter.gyro_misalignment") and not self.internal:
+            raise ParameterError("filter.gyro_misalignment needs ins.mode: internal (ins_node gets no M_g)")
         # In-process INS: it gets samples already in the body frame and screened.
         self.ins = InsComponent(float(values["ins.buffer_length"])) if self.internal else None
         self.counters = FusionCounters()
@@ -221,6 +227,10 @@ class FusionComponent:
         #: Scale-factor estimates (fractions), None without the states (set at alignment).
         self.s_a: NDArray | None = None
         self.s_g: NDArray | None = None
+        #: Gyro misalignment estimates (six, rad; ``filter.gyro_misalignment``) and the gyro
+        #: compensation matrix ``(I + M_g)^-1`` they give, None without them.
+        self.m_g: NDArray | None = None
+        self._G_g: NDArray | None = None
         self._prev_ins: NavState | None = None  # last /ins/odom state as received (jump test)
         self._imu: deque[ImuSample] = deque()  # recent samples: levelling window and F
         self._early: deque[GnssFix] = deque()  # valid fixes stamped after the newest IMU sample
@@ -400,7 +410,7 @@ class FusionComponent:
             return out
         lat, lon, _ = ecef_to_geodetic(at.r_e)
         C = C_n_e(float(lat), float(lon))
-        w = compensate(np.asarray(sample.w_ib_b, float), self.b_g, self.s_g)
+        w = self._w(np.asarray(sample.w_ib_b, float))
         z, H = velocity_measurement(at, w, self.config.lever_arm, C @ vel.v_enu)
         sigma = float(self.values["gnss.velocity_sigma"])
         R_enu = vel.cov_enu if vel.cov_enu is not None else sigma**2 * np.eye(3)
@@ -471,12 +481,18 @@ class FusionComponent:
         out.extend(self._on_ins_state(nav, sample))
         return out
 
+    def _w(self, w_raw: NDArray) -> NDArray:
+        """Angular rate compensated with the current gyro estimates (bias, scale, misalignment), rad/s."""
+        if self._G_g is not None:
+            return self._G_g @ (w_raw - self.b_g)
+        return compensate(w_raw, self.b_g, self.s_g)
+
     def _integrate(self, nav: NavState, s: ImuSample) -> NavState:
         """What the INS computes from ``nav`` with sample ``s`` and the current bias estimates."""
         return mechanise(
             nav,
             compensate(np.asarray(s.f_ib_b, float), self.b_a, self.s_a),
-            compensate(np.asarray(s.w_ib_b, float), self.b_g, self.s_g),
+            self._w(np.asarray(s.w_ib_b, float)),
             s.t,
         )
 
@@ -502,6 +518,9 @@ class FusionComponent:
         self.ekf = ErrorStateEKF(c.noise, P0, c.gnss_process, nav.r_e, c.propagation_interval, c.error_states)
         if self.ekf.n_scale:
             self.s_a, self.s_g = np.zeros(3), np.zeros(3)
+            if self.ekf.n_scale == 12:
+                self.m_g = np.zeros(6)
+                self._G_g = np.eye(3)
         if self.map is None:  # (the datum is set at the first valid fix: on_fix)
             out.extend(self._set_map(MapFrame.at(a.fix.lat_rad, a.fix.lon_rad, a.fix.alt_m), a.fix.t))
         self.nav = nav
@@ -524,7 +543,8 @@ class FusionComponent:
             P0, x0 = self.ekf.P.copy(), self.ekf.x.copy()
             self.recorder(
                 EpochRecord(
-                    nav.t, nav, self.b_a, self.b_g, x0, P0, x0, P0, np.eye(self.ekf.n), self.s_a, self.s_g
+                    *(nav.t, nav, self.b_a, self.b_g, x0, P0, x0, P0, np.eye(self.ekf.n)),
+                    *(self.s_a, self.s_g, self.m_g),
                 )
             )
         out.extend(self._send_correction(nav, first=True))
@@ -568,7 +588,7 @@ class FusionComponent:
         if self.s_g is None:
             self.ekf.predict(prev, f, tau)
         else:
-            self.ekf.predict(prev, f, tau, compensate(np.asarray(sample.w_ib_b, float), self.b_g, self.s_g))
+            self.ekf.predict(prev, f, tau, self._w(np.asarray(sample.w_ib_b, float)))
         interval = self.gate.interval
         if tau > 1.5 * interval:
             self._bridge_gap(tau - interval, interval)
@@ -719,6 +739,9 @@ class FusionComponent:
         corrected, self.b_a, self.b_g = self.ekf.correct(at, b_a, b_g)
         if s_a is not None and s_g is not None:
             self.s_a, self.s_g = self.ekf.correct_scale(s_a, s_g)
+            if self.m_g is not None:
+                self.m_g = self.ekf.correct_misalignment(self.m_g)
+                self._G_g = gyro_compensation(self.s_g, self.m_g)
         self._navs.clear()  # older states predate the correction
         self._navs.append(corrected)
         nav = corrected
@@ -766,6 +789,7 @@ class FusionComponent:
                 Phi,
                 self.s_a,
                 self.s_g,
+                self.m_g,
             )
         )
 
@@ -867,6 +891,7 @@ class FusionComponent:
             assert self.ins is not None
             if scale is not None:
                 self.ins.on_scale(scale, reintegrate=False)
+                self.ins.G_g = self._G_g
             self.ins.on_bias(bias)
             self.ins.on_reset(reset)
         out.reset.append(reset)
@@ -980,7 +1005,7 @@ class FusionComponent:
         out = FusionOutput()
         sample = self._sample_at(nav.t)
         w_raw = np.asarray(sample.w_ib_b, float) if sample is not None else np.zeros(3)
-        w = compensate(w_raw, self.b_g, self.s_g)
+        w = self._w(w_raw)
         gyro_sigma = self.config.noise.gyroscope_noise_density / math.sqrt(self._dt)
         odom = self.map.odom(
             nav,

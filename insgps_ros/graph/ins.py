@@ -70,6 +70,8 @@ class InsComponent:
         #: Scale-factor estimates (fractions) from /ins/imu_scale; None until one comes (15-state fusion).
         self.s_a: NDArray | None = None
         self.s_g: NDArray | None = None
+        #: Full gyro compensation matrix ``(I + M_g)^-1`` (in-process fusion with misalignment states).
+        self.G_g: NDArray | None = None
         self.w_ib_b = np.zeros(3)
         self.counters = InsCounters()
         # (t, f_ib_b, w_ib_b) measured samples, and the state after each (None before initialisation).
@@ -134,7 +136,7 @@ class InsComponent:
             self.w_ib_b = w_hat
             return mechanise(nav, f - self.b_a, w_hat, t)
         # With scale-factor estimates: (x_meas - b) / (1 + s) per axis (Groves eq. 4.16 inverted).
-        w_hat = (w - self.b_g) / (1.0 + self.s_g)
+        w_hat = (w - self.b_g) / (1.0 + self.s_g) if self.G_g is None else self.G_g @ (w - self.b_g)
         self.w_ib_b = w_hat
         return mechanise(nav, (f - self.b_a) / (1.0 + self.s_a), w_hat, t)
 

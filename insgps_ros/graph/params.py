@@ -103,6 +103,7 @@ PARAMETERS: tuple[Param, ...] = (
             ("accelerometer_bias_instability", "m/s^2, Gauss-Markov in-run accelerometer bias 1-sigma"),
             ("gyroscope_bias_correlation_time", "s, its correlation time; 0 or inf: random walk only"),
             ("accelerometer_bias_correlation_time", "s, its correlation time; 0 or inf: random walk only"),
+            ("gyroscope_misalignment_sigma", "mrad, gyro misalignment 1-sigma (filter.gyro_misalignment)"),
         )
     ),
     Param(
@@ -210,6 +211,13 @@ PARAMETERS: tuple[Param, ...] = (
         (FUSION,),
     ),
     Param(
+        "filter.gyro_misalignment",
+        False,
+        "also estimate the six gyro misalignments (27 INS states; with the scale factors; "
+        "ins.mode internal only)",
+        (FUSION,),
+    ),
+    Param(
         "ins.mode",
         "external",
         "external: use ins_node via /ins/odom; internal: in-process",
@@ -268,7 +276,7 @@ _BY_NAME = {p.name: p for p in PARAMETERS}
 _NON_NEGATIVE = tuple(
     f"imu.{s}_{k}"
     for s in ("gyroscope", "accelerometer")
-    for k in ("scale_sigma", "bias_instability", "bias_correlation_time")
+    for k in ("scale_sigma", "bias_instability", "bias_correlation_time", "misalignment_sigma")
 )
 #: Accepted in files but owned by ROS itself.
 ROS_BUILTIN = ("use_sim_time",)
@@ -520,6 +528,7 @@ def imu_error_states(values: Mapping[str, Value]) -> ImuErrorStates:
     bg, _ = pick("gyroscope_bias_instability", preset.gyroscope_bias_instability)
     ta, _ = pick("accelerometer_bias_correlation_time", preset.accelerometer_bias_correlation_time)
     tg, _ = pick("gyroscope_bias_correlation_time", preset.gyroscope_bias_correlation_time)
+    mg, _ = pick("gyroscope_misalignment_sigma", preset.gyroscope_misalignment_sigma, 1e-3)
     wanted = bool(values.get("filter.scale_factors", True))
     given = (sa_given and sa > 0.0) or (sg_given and sg > 0.0)
     return ImuErrorStates(
@@ -530,6 +539,8 @@ def imu_error_states(values: Mapping[str, Value]) -> ImuErrorStates:
         gyroscope_bias_instability=bg,
         accelerometer_bias_correlation_time=ta if ta > 0.0 else math.inf,
         gyroscope_bias_correlation_time=tg if tg > 0.0 else math.inf,
+        gyro_misalignment=bool(values.get("filter.gyro_misalignment", False)) or preset.gyro_misalignment,
+        gyroscope_misalignment_sigma=mg,
     )
 
 

@@ -42,6 +42,26 @@ DR, DV, PSI, BA, BG, EPS = (slice(3 * i, 3 * i + 3) for i in range(6))
 N_INS_STATES = 15
 #: Scale-factor states (accelerometer, gyro), after the INS and GNSS states when enabled.
 N_SCALE_STATES = 6
+#: Row and column of the gyro error matrix for each misalignment state (the off-diagonal elements).
+MISALIGNMENT = (np.array([0, 0, 1, 1, 2, 2]), np.array([1, 2, 0, 2, 0, 1]))
+
+
+def gyro_compensation(s_g: NDArray, m_g: NDArray | None) -> NDArray:
+    """``(I + M_g)^-1``, which takes ``w_meas - b_g`` to the angular rate (Groves eq. 4.17 inverted).
+
+    Parameters
+    ----------
+    s_g : ndarray, shape (3,)
+        Gyro scale-factor estimates (diagonal of ``M_g``), fractions.
+    m_g : ndarray, shape (6,) or None
+        Misalignment estimates (off-diagonal of ``M_g`` at :data:`MISALIGNMENT`), rad.
+    """
+    M = np.diag(np.asarray(s_g, float))
+    if m_g is not None:
+        M[MISALIGNMENT] = m_g
+    return np.linalg.inv(np.eye(3) + M)
+
+
 _OMEGA_IE_SKEW = skew(OMEGA_IE_E)
 _I3 = np.eye(3)
 
@@ -516,7 +536,9 @@ class ErrorStateEKF:
         self.n = n_base + self.n_scale
         #: Slices of the accelerometer and gyro scale-factor states (empty without them).
         self.SA = slice(n_base, n_base + 3 if self.n_scale else n_base)
-        self.SG = slice(n_base + 3 if self.n_scale else n_base, self.n)
+        self.SG = slice(self.SA.stop, self.SA.stop + 3 if self.n_scale else n_base)
+        #: Slice of the gyro misalignment states (off-diagonal of the gyro matrix, :data:`MISALIGNMENT`).
+        self.MG = slice(self.SG.stop, self.n)
         self.x = np.zeros(self.n)
         self.P = np.zeros((self.n, self.n))
         m = min(len(P0), self.n)
@@ -524,6 +546,8 @@ class ErrorStateEKF:
         if self.n_scale and len(P0) < self.n:
             self.P[self.SA, self.SA] = es.accelerometer_scale_sigma**2 * _I3
             self.P[self.SG, self.SG] = es.gyroscope_scale_sigma**2 * _I3
+            if self.n_scale == 12:
+                self.P[self.MG, self.MG] = es.gyroscope_misalignment_sigma**2 * np.eye(6)
         self._Q_c = np.zeros((self.n, self.n))
         self._Q_c[:N_INS_STATES, :N_INS_STATES] = bias_instability_density(ins_noise_density(noise), es)
         self._gnss_var_e = np.zeros((3, 3))
@@ -541,6 +565,7 @@ class ErrorStateEKF:
         self._acc_r_e = np.zeros(3)
         self._acc_Cf = np.zeros((3, 3))  # sum of tau C diag(f_b), tau C diag(w_b): scale-factor columns
         self._acc_Cw = np.zeros((3, 3))
+        self._acc_Cm = np.zeros((3, 6))  # sum of tau C[:, i] w_j over the misalignment elements (i, j)
         self._acc_C0: NDArray | None = None  # attitude at the start of the accumulated interval
         self._prev_C0: NDArray | None = None
         self._prev_tau = 0.0
@@ -580,7 +605,10 @@ class ErrorStateEKF:
         if self.n_scale:
             self._acc_Cf += tau * (C * np.asarray(f_ib_b, float))
             if w_ib_b is not None:
-                self._acc_Cw += tau * (C * np.asarray(w_ib_b, float))
+                w = np.asarray(w_ib_b, float)
+                self._acc_Cw += tau * (C * w)
+                if self.n_scale == 12:
+                    self._acc_Cm += tau * (C[:, MISALIGNMENT[0]] * w[MISALIGNMENT[1]])
         if self._acc_tau >= self.propagation_interval:
             self.flush()
 
@@ -627,11 +655,15 @@ class ErrorStateEKF:
         F_v_sa, F_psi_sg = scale_factor_coupling(self._acc_Cf / tau, self._acc_Cw / tau)
         self._acc_Cf = np.zeros((3, 3))
         self._acc_Cw = np.zeros((3, 3))
-        ins = np.r_[0:N_INS_STATES, self.SA.start : self.SG.stop]  # INS and scale states
+        ins = np.r_[0:N_INS_STATES, self.SA.start : self.MG.stop]  # INS and scale states
         F = np.zeros((len(ins), len(ins)))
         F[:N_INS_STATES, :N_INS_STATES] = F15
         F[DV, 15:18] = F_v_sa
         F[PSI, 18:21] = F_psi_sg
+        if self.n_scale == 12:
+            # psi_dot = -C_b_e dM_g w: element (i, j) of the gyro error matrix enters as -C[:, i] w_j.
+            F[PSI, 21:27] = -self._acc_Cm / tau
+            self._acc_Cm = np.zeros((3, 6))
         Phi = np.eye(self.n)
         Phi[np.ix_(ins, ins)] = transition_matrix(F, tau)
         return Phi
@@ -730,6 +762,14 @@ class ErrorStateEKF:
         self.x[self.SG] = 0.0
         return s_a, s_g
 
+    def correct_misalignment(self, m_g: NDArray) -> NDArray:
+        """Feed the gyro misalignment estimate back (six elements, :data:`MISALIGNMENT`) and reset it."""
+        if self.n_scale != 12:
+            return m_g
+        m_g = m_g - self.x[self.MG]
+        self.x[self.MG] = 0.0
+        return m_g
+
     def _columns(self, H: NDArray) -> NDArray:
         """``H`` laid out for this filter's states.
 
@@ -750,7 +790,7 @@ class ErrorStateEKF:
         """True for the states fed back and reset at each update (INS, scale factors)."""
         m = np.zeros(self.n, bool)
         m[:N_INS_STATES] = True
-        m[self.SA.start : self.SG.stop] = True
+        m[self.SA.start : self.MG.stop] = True
         return m
 
 

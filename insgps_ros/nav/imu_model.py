@@ -235,6 +235,11 @@ class ImuErrorStates:
         and rad/s (added to the turn-on bias and the random walk); 0: none.
     accelerometer_bias_correlation_time, gyroscope_bias_correlation_time : float
         Its correlation time, s; ``inf`` or 0: no Gauss-Markov part (random walk only).
+    gyro_misalignment : bool
+        Also estimate the six off-diagonal elements of the gyro error matrix
+        (misalignment, non-orthogonality; with ``scale_factors`` only): 27 INS states.
+    gyroscope_misalignment_sigma : float
+        Their 1-sigma, rad.
     """
 
     scale_factors: bool = False
@@ -244,12 +249,16 @@ class ImuErrorStates:
     gyroscope_bias_instability: float = 0.0
     accelerometer_bias_correlation_time: float = math.inf
     gyroscope_bias_correlation_time: float = math.inf
+    gyro_misalignment: bool = False
+    gyroscope_misalignment_sigma: float = 0.0
 
     @property
     def n_scale_states(self) -> int:
-        """6 with scale-factor states, else 0."""
+        """6 with scale-factor states, 12 with the gyro misalignment states too, else 0."""
         on = self.scale_factors and (self.accelerometer_scale_sigma > 0.0 or self.gyroscope_scale_sigma > 0.0)
-        return 6 if on else 0
+        if not on:
+            return 0
+        return 12 if self.gyro_misalignment and self.gyroscope_misalignment_sigma > 0.0 else 6
 
     def gauss_markov_density(self) -> tuple[float, float]:
         """Driving PSD of the Gauss-Markov bias parts, ``2 sigma^2 / tau`` (Groves eq. 14.90 as tau -> 0).
@@ -648,6 +657,7 @@ _ERROR_STATES: dict[str, ImuErrorStates] = {
         gyroscope_bias_instability=20.0 * DEG_PER_H,
         accelerometer_bias_correlation_time=100.0,
         gyroscope_bias_correlation_time=100.0,
+        gyroscope_misalignment_sigma=5.0 * MRAD,
     ),
     "industrial": ImuErrorStates(
         scale_factors=False,
@@ -657,6 +667,7 @@ _ERROR_STATES: dict[str, ImuErrorStates] = {
         gyroscope_bias_instability=1.0 * DEG_PER_H,
         accelerometer_bias_correlation_time=300.0,
         gyroscope_bias_correlation_time=300.0,
+        gyroscope_misalignment_sigma=0.3 * MRAD,
     ),
     "tactical": ImuErrorStates(
         scale_factors=False,
@@ -666,6 +677,7 @@ _ERROR_STATES: dict[str, ImuErrorStates] = {
         gyroscope_bias_instability=0.1 * DEG_PER_H,
         accelerometer_bias_correlation_time=600.0,
         gyroscope_bias_correlation_time=600.0,
+        gyroscope_misalignment_sigma=0.1 * MRAD,
     ),
     "navigation": ImuErrorStates(
         scale_factors=False,
@@ -675,6 +687,7 @@ _ERROR_STATES: dict[str, ImuErrorStates] = {
         gyroscope_bias_instability=0.002 * DEG_PER_H,
         accelerometer_bias_correlation_time=3600.0,
         gyroscope_bias_correlation_time=3600.0,
+        gyroscope_misalignment_sigma=0.02 * MRAD,
     ),
 }
 
