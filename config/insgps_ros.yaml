@@ -18,6 +18,11 @@
     imu.accelerometer_random_walk: 4.8e-5    # m/s^3/sqrt(Hz)
     imu.gyroscope_bias_sigma: 2.4e-5       # rad/s, initial (turn-on) bias 1-sigma
     imu.accelerometer_bias_sigma: 9.8e-3   # m/s^2
+    imu.gyroscope_bias_instability: 4.85e-6      # rad/s (1 deg/h), Gauss-Markov in-run bias 1-sigma
+    imu.gyroscope_bias_correlation_time: 300.0   # s; 0: random walk only
+    imu.accelerometer_bias_instability: 2.94e-4  # m/s^2 (0.03 mg)
+    imu.accelerometer_bias_correlation_time: 300.0
+    filter.scale_factors: true             # 21 states where imu.grade says (consumer) or imu.*_scale_sigma is set
     datum: []                              # [lat_deg, lon_deg, alt_m]; empty: the first valid fix
     initial_heading: .nan                  # deg clockwise from North; set it for your vessel
     ins.mode: external                     # external: with ins_node; internal: fusion_node alone

@@ -237,3 +237,47 @@ def test_gyro_misalignment_states_model_the_off_diagonal_errors():
     assert np.allclose(gyro_compensation(np.zeros(3), M[MISALIGNMENT]) @ (np.eye(3) + M), np.eye(3))
     with pytest.raises(ParameterError, match=r"ins\.mode: internal"):
         FusionComponent(parse({"filter.gyro_misalignment": True}))
+
+
+def test_external_ins_with_imu_scale_equals_the_in_process_loop(consumer_run):
+    """ins_node + fusion_node (/ins/reset, /ins/imu_bias, /ins/imu_scale) = the in-process loop."""
+    run, ev = consumer_run
+    from insgps_ros.graph.fusion import FusionComponent
+    from insgps_ros.graph.gps_sim import GpsSimComponent
+    from insgps_ros.graph.imu_sim import ImuSimComponent
+
+    def drive(mode: str) -> tuple[np.ndarray, int]:
+        values = ev.fusion_values(run, "consumer", {})
+        values["ins.mode"] = mode
+        fc = FusionComponent(values)
+        ins = InsComponent() if mode == "external" else None
+        imu, gps = ImuSimComponent(run), GpsSimComponent(run)
+        scales = 0
+
+        def deliver(out) -> None:
+            nonlocal scales
+            if ins is None:
+                return
+            for sc in out.scale:
+                ins.on_scale(sc)
+                scales += 1
+            for b in out.bias:
+                ins.on_bias(b)
+            for r in out.reset:
+                ins.on_reset(r)
+
+        for t in run.t_imu[:9000]:
+            for s, _ in imu.until(float(t)):
+                odom = ins.on_imu(s) if ins is not None else None
+                deliver(fc.on_imu(s))
+                if odom is not None:
+                    deliver(fc.on_ins_odom(odom))
+            for fix in gps.until(float(t)):
+                deliver(fc.on_fix(fix))
+        assert fc.nav is not None and fc.s_g is not None
+        return fc.nav.r_e, scales
+
+    r_int, _ = drive("internal")
+    r_ext, scales = drive("external")
+    assert scales > 50
+    assert np.linalg.norm(r_ext - r_int) < 1e-3
