@@ -211,7 +211,14 @@ def _stats(prefix: str, t: np.ndarray, err: np.ndarray, cov: np.ndarray) -> dict
     P = cov[sel, :2, :2]
     nees = np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0])
     h = np.hypot(e[:, 0], e[:, 1])
-    return {f"{prefix}_rms_h": float(np.sqrt(np.mean(h**2))), f"{prefix}_nees_h": float(np.mean(nees))}
+    t0, t1 = OUTAGE
+    inside = (t[sel] > t0) & (t[sel] <= t1)
+    return {
+        f"{prefix}_rms_h": float(np.sqrt(np.mean(h**2))),
+        f"{prefix}_nees_h": float(np.mean(nees)),
+        f"{prefix}_nees_outage": float(np.mean(nees[inside])),
+        f"{prefix}_nees_fixes": float(np.mean(nees[~inside])),
+    }
 
 
 def _smoothed(run: SimulatedRun, fc: FusionComponent, store: Any, samples: list, C: np.ndarray) -> dict:
@@ -380,7 +387,9 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "end_median": float(np.median(end)),
             "end_p90": float(np.percentile(end, 90)),
         }
-        for key in ("fwd_rms_h", "smo_rms_h", "fwd_nees_h", "smo_nees_h", "smo_outage_max_h"):
+        keys = ("fwd_rms_h", "smo_rms_h", "fwd_nees_h", "smo_nees_h", "smo_outage_max_h")
+        keys += ("fwd_nees_outage", "smo_nees_outage", "fwd_nees_fixes", "smo_nees_fixes")
+        for key in keys:
             vals = [r[key] for r in rs if key in r]
             row[key] = float(np.mean(vals)) if vals else math.nan
         if all("budget" in r for r in rs):

@@ -51,6 +51,11 @@ s~_k[BA, BG]``. At the last epoch it is the forward solution. For a linear
 system this is exactly the RTS smoother of the total state
 (``test/test_smoother.py`` checks it against one).
 
+With scale-factor (and gyro misalignment) states the feedback ``u_k`` also
+holds them (they are fed back to the INS like the biases, :func:`_x_tilde`), each
+record carries the estimates the INS used, and the re-integration compensates the
+IMU with the smoothed ones (``(x - b) / (1 + s)``, or ``(I + M_g)^-1`` for the gyros).
+
 Between epochs (IMU rate)
 -------------------------
 The same recursion applied to a time ``t`` in ``(t_k, t_{k+1})`` with no

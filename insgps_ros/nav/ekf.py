@@ -2,7 +2,7 @@
 
 Error state (paper eq. 7; Groves section 14.2 with the paper's ordering)::
 
-    x = [dr_e, dv_e, psi_e, db_a, db_g, (eps_e), (ds_a, ds_g)]   15 (+3) (+6) states
+    x = [dr_e, dv_e, psi_e, db_a, db_g, (eps_e), (ds_a, ds_g, (dm_g))]   15 (+3) (+6 (+6)) states
 
 Every error is *estimate minus truth*: ``dr = r_hat - r``, ``dv = v_hat - v``,
 ``db = b_hat - b``, and the attitude error ``psi`` (rad, resolved in ECEF) is
@@ -15,7 +15,20 @@ are the accelerometer and gyro scale-factor errors, estimate minus truth, as
 fractions: the IMU is compensated as ``f = (f_meas - b_a) / (1 + s_a)`` per axis,
 so ``df = -db_a - diag(f) ds_a`` (Groves 2nd ed. section 14.2.6, sensor model
 eq. 4.16-4.17). They come last, so the GNSS states stay at ``EPS``; with them
-the INS part has 21 states.
+the INS part has 21 states. ``dm_g`` (``ImuErrorStates.gyro_misalignment``) are
+the six off-diagonal elements of the gyro error matrix ``M_g`` (misalignment,
+:data:`MISALIGNMENT`), compensated with ``(I + M_g)^-1``: 27 INS states.
+
+The in-run biases are random walks (Kalibr ``*_random_walk``) plus, optionally,
+a first-order Gauss-Markov instability, carried in the bias process noise
+(:func:`bias_instability_density`).
+
+Naming after Groves: ``F`` system matrix (:func:`system_matrix`,
+:func:`scale_factor_coupling`), ``Phi`` transition matrix
+(:func:`transition_matrix`), ``Q`` process noise (:func:`process_noise`,
+:func:`ins_noise_density`), ``H`` measurement matrix
+(:func:`position_measurement`), ``K`` gain and ``P`` covariance
+(:meth:`ErrorStateEKF.update`).
 
 The filter is closed-loop (paper fig. 3): after every measurement update the
 INS-error states are fed back into the navigation solution and the IMU bias
