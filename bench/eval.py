@@ -37,7 +37,7 @@ import os
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import fields, replace
 from typing import Any
 
@@ -453,17 +453,43 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("-j", "--jobs", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--json", default=None, help="write the rows and the table here")
+    ap.add_argument("--rows", default=None, help="append each run's row to this JSON-lines file as it ends")
+    ap.add_argument("--from-rows", default=None, help="only summarise the rows of this JSON-lines file")
     ap.add_argument("--label", default="", help="name of the filter column (e.g. main)")
     a = ap.parse_args(argv)
+    if a.from_rows:
+        with open(a.from_rows) as fh:
+            rows = [json.loads(line) for line in fh if line.strip()]
+        table = summarise(rows)
+        print(markdown(table, a.label))
+        if any("budget" in r for r in rows):
+            print()
+            print(budget_markdown(table))
+        return 0
+    # Seed-major order: an interrupted run (Ctrl-C) still has every grade and filter on its first seeds.
     jobs = [
         (g, s, c, not a.no_smooth, a.budget, a.duration)
+        for s in range(a.seeds)
         for g in a.grades
         for c in a.configs
-        for s in range(a.seeds)
     ]
     t = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=a.jobs) as pool:
-        rows = list(pool.map(_job, jobs))
+    rows: list[dict[str, Any]] = []
+    log = open(a.rows, "a") if a.rows else None
+    try:
+        with ProcessPoolExecutor(max_workers=a.jobs) as pool:
+            futures = [pool.submit(_job, j) for j in jobs]
+            for fut in as_completed(futures):
+                row = fut.result()
+                rows.append(row)
+                if log is not None:
+                    log.write(json.dumps(row) + "\n")
+                    log.flush()
+    except KeyboardInterrupt:
+        print(f"interrupted: {len(rows)} of {len(jobs)} runs", file=sys.stderr)
+    finally:
+        if log is not None:
+            log.close()
     table = summarise(rows)
     print(
         f"harbour_patrol, outage {OUTAGE[0]:.0f}-{OUTAGE[1]:.0f} s, seeds 0-{a.seeds - 1}, "
