@@ -111,6 +111,11 @@ class InsComponent:
         self.nav: NavState | None = None
         self.b_a = np.zeros(3)
         self.b_g = np.zeros(3)
+        #: Scale-factor estimates (fractions) from /ins/imu_scale; None until one comes (15-state fusion).
+        self.s_a: NDArray | None = None
+        self.s_g: NDArray | None = None
+        #: Full gyro compensation matrix ``(I + M_g)^-1`` (in-process fusion with misalignment states).
+        self.G_g: NDArray | None = None
         self.w_ib_b = np.zeros(3)
         self.counters = InsCounters()
         # (t, f_ib_b, w_ib_b) measured samples, and the state after each (None before initialisation).
@@ -153,6 +158,7 @@ class InsComponent:
             self._samples.clear()
             self._states.clear()
             self.b_a, self.b_g = np.zeros(3), np.zeros(3)
+            self.s_a = self.s_g = None
         elif verdict != OK:
             self.counters.dropped_samples += 1
             return None
@@ -217,8 +223,8 @@ class InsComponent:
         ts = [samples[k].t for k in run]
         f = np.array([samples[k].f_ib_b for k in run], float).reshape(-1, 3)
         w = np.array([samples[k].w_ib_b for k in run], float).reshape(-1, 3)
-        w_hat = w - self.b_g
-        r, v, C = mechanise_many(self.nav, ts, f - self.b_a, w_hat)
+        f_hat, w_hat = self._compensated(f, w)
+        r, v, C = mechanise_many(self.nav, ts, f_hat, w_hat)
         if self.free:  # no corrections to re-integrate for: arrays only
             block.runs.append((run, ts, r, v, C, w_hat))
             state = NavState(ts[-1], r[-1], v[-1], C[-1])
@@ -242,10 +248,23 @@ class InsComponent:
             self._checked_mounting, self._rotate = m, not m.identity
         return m.apply(s) if self._rotate else s
 
+    def _compensated(self, f: NDArray, w: NDArray) -> tuple[NDArray, NDArray]:
+        """Measured specific force and rate (shape (3,) or (N, 3)) with the estimated errors removed.
+
+        ``(x_meas - b) / (1 + s)`` per axis with scale-factor estimates (Groves eq.
+        4.16 inverted), ``G_g (w_meas - b_g)`` with the full gyro compensation
+        matrix, else ``x_meas - b``.
+        """
+        if self.s_a is None or self.s_g is None:
+            return f - self.b_a, w - self.b_g
+        f_hat = (f - self.b_a) / (1.0 + self.s_a)
+        w_hat = (w - self.b_g) / (1.0 + self.s_g) if self.G_g is None else (w - self.b_g) @ self.G_g.T
+        return f_hat, w_hat
+
     def _step(self, nav: NavState, f: NDArray, w: NDArray, t: float) -> NavState:
-        w_hat = w - self.b_g
+        f_hat, w_hat = self._compensated(f, w)
         self.w_ib_b = w_hat
-        return mechanise(nav, f - self.b_a, w_hat, t)
+        return mechanise(nav, f_hat, w_hat, t)
 
     def on_reset(self, reset: Odom) -> bool:
         """Apply a corrected state stamped ``t_k``; returns False if it was ignored."""
@@ -262,6 +281,22 @@ class InsComponent:
         if self.nav is None:
             return True
         start = self._state_at(bias.t)
+        return True if start is None else self._reintegrate(start)
+
+    def on_scale(self, scale: ImuSample, reintegrate: bool = True) -> bool:
+        """Apply scale-factor estimates (``/ins/imu_scale``: accelerometer in ``f_ib_b``, gyro in
+        ``w_ib_b``, fractions) valid from their stamp; returns False if ignored.
+
+        ``reintegrate=False`` only stores them (the bias and reset of the same
+        correction, applied next, re-integrate).
+        """
+        if self.free:
+            return False
+        self.s_a = np.asarray(scale.f_ib_b, float).copy()
+        self.s_g = np.asarray(scale.w_ib_b, float).copy()
+        if self.nav is None or not reintegrate:
+            return True
+        start = self._state_at(scale.t)
         return True if start is None else self._reintegrate(start)
 
     def _state_at(self, t: float) -> NavState | None:
