@@ -40,6 +40,10 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
         spin_node,
     )
 
+#: Longest time between a fix's stamp and its publication, s (the /clock tick of ``sim.rate``).
+PUBLISH_TICK = 0.01
+
+
 class GpsSimNode(ComponentNode):
     """Publishes a simulated run's GNSS fixes, paced by the node clock.
 
@@ -68,7 +72,9 @@ class GpsSimNode(ComponentNode):
             self.internal_input(Time, START_TIME_TOPIC, self._on_start_time, START_TIME_QOS, raw=False)
         self.pub_fix = self.output(NavSatFix, self.str_param("gnss_topic"), SENSOR_QOS)
         rate = float(self.run.scenario.gnss.rate_hz)
-        self.timer = self.create_timer(1.0 / rate, self._tick)
+        # Each fix goes out within PUBLISH_TICK of its stamp, as the simulated bag orders it: a timer
+        # at the fix rate would publish with the timer's phase (up to a whole fix interval late).
+        self.timer = self.create_timer(min(1.0 / rate, PUBLISH_TICK), self._tick)
         self.startup_info(
             f"scenario {self.run.scenario.name!r} (seed {self.values['seed']}): "
             f"{len(self.run.gnss.t)} GNSS epochs at {rate:g} Hz"
