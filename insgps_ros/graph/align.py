@@ -47,7 +47,7 @@ from insgps_ros.graph.msgs import GnssFix, ImuSample
 from insgps_ros.graph.params import Value, imu_noise
 from insgps_ros.nav.alignment import LevelWindow, level_window
 from insgps_ros.nav.earth import OMEGA_IE, C_e_n, C_n_e, geodetic_to_ecef
-from insgps_ros.nav.rotation import euler_to_dcm, quat_to_dcm
+from insgps_ros.nav.rotation import euler_to_dcm, quat_mul_small, quat_to_dcm
 from insgps_ros.nav.strapdown import NavState, earth_rotation
 from insgps_ros.nav.track import HeadingFit, TrackPoint, YawTracker, fit_heading
 
@@ -134,21 +134,6 @@ def gnss_course(fixes: list[GnssFix], sigma_pos: float) -> tuple[float, float, f
     return math.hypot(v[0], v[1]), sigma_pos / math.sqrt(spread), math.atan2(v[0], v[1])
 
 
-def _quat_mul_small(
-    q: tuple[float, float, float, float], ax: float, ay: float, az: float
-) -> tuple[float, float, float, float]:
-    """``q (x) (1, a)`` normalised: a body rotation by the small angle ``2 a`` (rad)."""
-    w, x, y, z = q
-    w, x, y, z = (
-        w - x * ax - y * ay - z * az,
-        x + w * ax + y * az - z * ay,
-        y + w * ay + z * ax - x * az,
-        z + w * az + x * ay - y * ax,
-    )
-    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-    return (w * n, x * n, y * n, z * n)
-
-
 def _quat_dcm(q: tuple[float, float, float, float]) -> NDArray:
     w, x, y, z = q
     return quat_to_dcm(np.array([x, y, z, w]))
@@ -207,7 +192,7 @@ class Aligner:
         f, w = s.f_ib_b, s.w_ib_b
         if self._imu:
             h = 0.5 * (s.t - self._imu[-1].t)
-            self._q = _quat_mul_small(self._q, float(w[0]) * h, float(w[1]) * h, float(w[2]) * h)
+            self._q = quat_mul_small(self._q, float(w[0]) * h, float(w[1]) * h, float(w[2]) * h)
         self.tracker.update(
             s.t, (float(f[0]), float(f[1]), float(f[2])), (float(w[0]), float(w[1]), float(w[2]))
         )

@@ -181,3 +181,18 @@ def orthonormalise(C: ArrayLike) -> NDArray:
 def wrap_angle(a: ArrayLike) -> NDArray:
     """Wrap angles to [-pi, pi), rad."""
     return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def quat_mul_small(
+    q: tuple[float, float, float, float], ax: float, ay: float, az: float
+) -> tuple[float, float, float, float]:
+    """``q (x) (1, a)`` normalised: a body rotation by the small angle ``2 a`` (rad)."""
+    w, x, y, z = q
+    w, x, y, z = (
+        w - x * ax - y * ay - z * az,
+        x + w * ax + y * az - z * ay,
+        y + w * ay + z * ax - x * az,
+        z + w * az + x * ay - y * ax,
+    )
+    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    return (w * n, x * n, y * n, z * n)

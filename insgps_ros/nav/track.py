@@ -45,6 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from insgps_ros.nav.rotation import quat_mul_small
+
 
 class YawTracker:
     """Heading of the body in an inertially fixed level frame, and the integrals of the track model.
@@ -130,15 +132,7 @@ class YawTracker:
             wz += k * (fx * uy - fy * ux)
         h = 0.5 * dt
         ax, ay, az = wx * h, wy * h, wz * h
-        # q <- q (x) (1, a): first-order quaternion update, then normalised.
-        w, x, y, z = (
-            w - x * ax - y * ay - z * az,
-            x + w * ax + y * az - z * ay,
-            y + w * ay + z * ax - x * az,
-            z + w * az + x * ay - y * ax,
-        )
-        n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-        self.q = (w * n, x * n, y * n, z * n)
+        self.q = quat_mul_small(self.q, ax, ay, az)  # first-order quaternion update, normalised
         e_prev, t_prev = self.e, self.t
         self.e = e = self._heading()
         self.t = t
