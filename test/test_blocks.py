@@ -24,7 +24,7 @@ from insgps_ros.graph.fusion import FusedState
 from insgps_ros.graph.ins import InsComponent
 from insgps_ros.nav.earth import geodetic_to_ecef
 from insgps_ros.nav.rotation import euler_to_dcm
-from insgps_ros.nav.strapdown import NavState, mechanise, mechanise_many
+from insgps_ros.nav.strapdown import NavState, integrate, mechanise
 from insgps_ros.replay import SIM_PARAMS_FILE, Loop, replay_bag
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,10 +46,10 @@ def _samples(n: int, t0: float = 0.0, dt: float = 0.01) -> tuple[np.ndarray, np.
     return t, f, w
 
 
-def test_mechanise_many_is_mechanise_step_by_step():
+def test_integrate_is_mechanise_step_by_step():
     s0 = _state()
     t, f, w = _samples(300)
-    r, v, C = mechanise_many(s0, t, f, w)
+    r, v, C = integrate(s0, t, f, w)
     s = s0
     for k in range(len(t)):
         s = mechanise(s, f[k], w[k], t[k])

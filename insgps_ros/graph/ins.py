@@ -25,7 +25,7 @@ from insgps_ros.graph.frames import nav_to_odom, odom_to_nav
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
 from insgps_ros.graph.msgs import ImuSample, Odom
 from insgps_ros.graph.params import Value
-from insgps_ros.nav.strapdown import NavState, mechanise, mechanise_many
+from insgps_ros.nav.strapdown import NavState, integrate, mechanise
 
 #: Stamps closer than this are the same instant, s (float stamps near Unix time resolve ~0.24 us).
 STAMP_TOLERANCE = 1e-6
@@ -176,7 +176,7 @@ class InsComponent:
         return state
 
     def step_block(self, samples: Sequence[ImuSample]) -> StateBlock:
-        """:meth:`step` of many samples, integrated in one call (:func:`mechanise_many`).
+        """:meth:`step` of many samples, integrated in one call (:func:`~insgps_ros.nav.strapdown.integrate`).
 
         The same screening, buffer and states as :meth:`step` one sample at a
         time; a free INS keeps no buffer once initialised (it ignores every
@@ -224,7 +224,7 @@ class InsComponent:
         f = np.array([samples[k].f_ib_b for k in run], float).reshape(-1, 3)
         w = np.array([samples[k].w_ib_b for k in run], float).reshape(-1, 3)
         f_hat, w_hat = self._compensated(f, w)
-        r, v, C = mechanise_many(self.nav, ts, f_hat, w_hat)
+        r, v, C = integrate(self.nav, ts, f_hat, w_hat)
         if self.free:  # no corrections to re-integrate for: arrays only
             block.runs.append((run, ts, r, v, C, w_hat))
             state = NavState(ts[-1], r[-1], v[-1], C[-1])

@@ -134,35 +134,36 @@ def _floats3(a: ArrayLike) -> list[float]:
     return np.asarray(a, dtype=float).reshape(3).tolist()
 
 
-def mechanise(state: NavState, f_ib_b: ArrayLike, w_ib_b: ArrayLike, t: float) -> NavState:
-    """Advance the navigation state to time ``t`` with one IMU sample.
+def _step(
+    tau: float,
+    fx: float,
+    fy: float,
+    fz: float,
+    wx: float,
+    wy: float,
+    wz: float,
+    rx: float,
+    ry: float,
+    rz: float,
+    vx: float,
+    vy: float,
+    vz: float,
+    c00: float,
+    c01: float,
+    c02: float,
+    c10: float,
+    c11: float,
+    c12: float,
+    c20: float,
+    c21: float,
+    c22: float,
+) -> tuple[float, ...]:
+    """One mechanisation step in plain floats: ``(r_e, v_e, C_b_e row-major)`` after ``tau`` s.
 
     The equations of :func:`body_rotation` and the 3x3 products written out in
-    scalar arithmetic: about 6 us per step against 25 us with numpy products
-    (the per-sample hot loop of the INS); the results agree to rounding.
-
-    Parameters
-    ----------
-    state : NavState
-        Solution at the previous sample time.
-    f_ib_b : array_like, shape (3,)
-        Mean specific force over the interval, body frame, m/s^2 (bias-corrected).
-    w_ib_b : array_like, shape (3,)
-        Mean angular rate over the interval, body frame, rad/s (bias-corrected).
-    t : float
-        Time of the sample, s.
-
-    Returns
-    -------
-    NavState
-        Solution at ``t``.
-    """
-    tau = float(t - state.t)
-    fx, fy, fz = _floats3(f_ib_b)
-    wx, wy, wz = _floats3(w_ib_b)
-    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = state.C_b_e.tolist()
-    rx, ry, rz = state.r_e.tolist()
-    vx, vy, vz = state.v_e.tolist()
+    scalar arithmetic: a few us per step against 25 us with numpy products (the
+    per-sample hot loop of the INS); the results agree to rounding.
+    """  # fmt: skip
     # Attitude increment alpha = w tau and the Rodrigues coefficients (Groves eq. 5.73, 5.86).
     ax, ay, az = wx * tau, wy * tau, wz * tau
     a2 = ax * ax + ay * ay + az * az
@@ -187,45 +188,68 @@ def mechanise(state: NavState, f_ib_b: ArrayLike, w_ib_b: ArrayLike, t: float) -
     nvz = vz + (fez + gvz) * tau
     # Groves eq. 5.38: trapezoidal position.
     h = 0.5 * tau
-    r_new = np.array((rx + h * (vx + nvx), ry + h * (vy + nvy), rz + h * (vz + nvz)))
+    nrx, nry, nrz = rx + h * (vx + nvx), ry + h * (vy + nvy), rz + h * (vz + nvz)
     # Groves eq. 5.73: C_new = Rz(w_ie tau)^T C_old exp([alpha x]); row i of C_old exp([alpha x])
     # is c_i + s1 (c_i x alpha) + s2 ((c_i . alpha) alpha - a2 c_i).
-    rows = []
-    for x, y, z in ((c00, c01, c02), (c10, c11, c12), (c20, c21, c22)):
-        d = x * ax + y * ay + z * az
-        rows.append(
-            (
-                x + s1 * (y * az - z * ay) + s2 * (d * ax - a2 * x),
-                y + s1 * (z * ax - x * az) + s2 * (d * ay - a2 * y),
-                z + s1 * (x * ay - y * ax) + s2 * (d * az - a2 * z),
-            )
-        )
-    (m00, m01, m02), (m10, m11, m12), m2 = rows
+    d = c00 * ax + c01 * ay + c02 * az
+    m00 = c00 + s1 * (c01 * az - c02 * ay) + s2 * (d * ax - a2 * c00)
+    m01 = c01 + s1 * (c02 * ax - c00 * az) + s2 * (d * ay - a2 * c01)
+    m02 = c02 + s1 * (c00 * ay - c01 * ax) + s2 * (d * az - a2 * c02)
+    d = c10 * ax + c11 * ay + c12 * az
+    m10 = c10 + s1 * (c11 * az - c12 * ay) + s2 * (d * ax - a2 * c10)
+    m11 = c11 + s1 * (c12 * ax - c10 * az) + s2 * (d * ay - a2 * c11)
+    m12 = c12 + s1 * (c10 * ay - c11 * ax) + s2 * (d * az - a2 * c12)
+    d = c20 * ax + c21 * ay + c22 * az
+    m20 = c20 + s1 * (c21 * az - c22 * ay) + s2 * (d * ax - a2 * c20)
+    m21 = c21 + s1 * (c22 * ax - c20 * az) + s2 * (d * ay - a2 * c21)
+    m22 = c22 + s1 * (c20 * ay - c21 * ax) + s2 * (d * az - a2 * c22)
     e = OMEGA_IE * tau
     ce, se = math.cos(e), math.sin(e)
-    C_new = np.array(
-        (
-            (ce * m00 + se * m10, ce * m01 + se * m11, ce * m02 + se * m12),
-            (ce * m10 - se * m00, ce * m11 - se * m01, ce * m12 - se * m02),
-            m2,
-        )
-    )
-    return NavState(t, r_new, np.array((nvx, nvy, nvz)), C_new)
+    return (
+        nrx, nry, nrz, nvx, nvy, nvz,
+        ce * m00 + se * m10, ce * m01 + se * m11, ce * m02 + se * m12,
+        ce * m10 - se * m00, ce * m11 - se * m01, ce * m12 - se * m02,
+        m20, m21, m22,
+    )  # fmt: skip
 
 
-def mechanise_many(
-    state: NavState, t: ArrayLike, f_ib_b: ArrayLike, w_ib_b: ArrayLike
-) -> tuple[NDArray, NDArray, NDArray]:
-    """:func:`mechanise` over a block of samples in one call: the same arithmetic, step by step.
-
-    No state objects are made between the steps (about 3 us per step against
-    7 us for :func:`mechanise` one call at a time); the results are
-    bit-identical to chaining :func:`mechanise` (``test/test_blocks.py``).
+def mechanise(state: NavState, f_ib_b: ArrayLike, w_ib_b: ArrayLike, t: float) -> NavState:
+    """Advance the navigation state to time ``t`` with one IMU sample (:func:`_step`).
 
     Parameters
     ----------
     state : NavState
-        Solution before ``t[0]``.
+        Solution at the previous sample time.
+    f_ib_b : array_like, shape (3,)
+        Mean specific force over the interval, body frame, m/s^2 (bias-corrected).
+    w_ib_b : array_like, shape (3,)
+        Mean angular rate over the interval, body frame, rad/s (bias-corrected).
+    t : float
+        Time of the sample, s.
+
+    Returns
+    -------
+    NavState
+        Solution at ``t``.
+    """
+    x = _step(
+        float(t - state.t), *_floats3(f_ib_b), *_floats3(w_ib_b),
+        *state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist(),
+    )  # fmt: skip
+    return NavState(t, np.array(x[0:3]), np.array(x[3:6]), np.array(x[6:15]).reshape(3, 3))
+
+
+def integrate(
+    state: NavState, t: ArrayLike, f_ib_b: ArrayLike, w_ib_b: ArrayLike
+) -> tuple[NDArray, NDArray, NDArray]:
+    """:func:`mechanise` over a sequence of samples in one call, no state objects between the steps.
+
+    Bit-identical to chaining :func:`mechanise` (``test/test_blocks.py``).
+
+    Parameters
+    ----------
+    state : NavState
+        Initial solution, at a time before ``t[0]``.
     t : array_like, shape (N,)
         Sample times, s, increasing.
     f_ib_b, w_ib_b : array_like, shape (N, 3)
@@ -241,92 +265,15 @@ def mechanise_many(
     ts = np.asarray(t, float).reshape(-1).tolist()
     fs = np.asarray(f_ib_b, float).reshape(-1, 3).tolist()
     ws = np.asarray(w_ib_b, float).reshape(-1, 3).tolist()
-    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = state.C_b_e.tolist()
-    rx, ry, rz = state.r_e.tolist()
-    vx, vy, vz = state.v_e.tolist()
+    x = (*state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist())
     t_prev = float(state.t)
-    rs, vs, Cs = [], [], []
-    two_w = 2.0 * OMEGA_IE
-    cos, sin = math.cos, math.sin
-    for tk, (fx, fy, fz), (wx, wy, wz) in zip(ts, fs, ws, strict=True):
-        tau = float(tk - t_prev)
+    out = []
+    for tk, f, w in zip(ts, fs, ws, strict=True):
+        x = _step(tk - t_prev, *f, *w, *x)
         t_prev = tk
-        ax, ay, az = wx * tau, wy * tau, wz * tau
-        a2 = ax * ax + ay * ay + az * az
-        s1, s2, s3 = _rodrigues_scalar(a2)
-        af = ax * fx + ay * fy + az * fz
-        gx = fx + s2 * (ay * fz - az * fy) + s3 * (ax * af - a2 * fx)
-        gy = fy + s2 * (az * fx - ax * fz) + s3 * (ay * af - a2 * fy)
-        gz = fz + s2 * (ax * fy - ay * fx) + s3 * (az * af - a2 * fz)
-        half_w_tau = 0.5 * OMEGA_IE * tau
-        ox = c00 * fx + c01 * fy + c02 * fz
-        oy = c10 * fx + c11 * fy + c12 * fz
-        fex = c00 * gx + c01 * gy + c02 * gz + half_w_tau * oy
-        fey = c10 * gx + c11 * gy + c12 * gz - half_w_tau * ox
-        fez = c20 * gx + c21 * gy + c22 * gz
-        gvx, gvy, gvz = gravity_ecef_xyz(rx, ry, rz)
-        nvx = vx + (fex + gvx + two_w * vy) * tau
-        nvy = vy + (fey + gvy - two_w * vx) * tau
-        nvz = vz + (fez + gvz) * tau
-        h = 0.5 * tau
-        rx, ry, rz = rx + h * (vx + nvx), ry + h * (vy + nvy), rz + h * (vz + nvz)
-        vx, vy, vz = nvx, nvy, nvz
-        d = c00 * ax + c01 * ay + c02 * az
-        m00 = c00 + s1 * (c01 * az - c02 * ay) + s2 * (d * ax - a2 * c00)
-        m01 = c01 + s1 * (c02 * ax - c00 * az) + s2 * (d * ay - a2 * c01)
-        m02 = c02 + s1 * (c00 * ay - c01 * ax) + s2 * (d * az - a2 * c02)
-        d = c10 * ax + c11 * ay + c12 * az
-        m10 = c10 + s1 * (c11 * az - c12 * ay) + s2 * (d * ax - a2 * c10)
-        m11 = c11 + s1 * (c12 * ax - c10 * az) + s2 * (d * ay - a2 * c11)
-        m12 = c12 + s1 * (c10 * ay - c11 * ax) + s2 * (d * az - a2 * c12)
-        d = c20 * ax + c21 * ay + c22 * az
-        c20, c21, c22 = (
-            c20 + s1 * (c21 * az - c22 * ay) + s2 * (d * ax - a2 * c20),
-            c21 + s1 * (c22 * ax - c20 * az) + s2 * (d * ay - a2 * c21),
-            c22 + s1 * (c20 * ay - c21 * ax) + s2 * (d * az - a2 * c22),
-        )
-        e = OMEGA_IE * tau
-        ce, se = cos(e), sin(e)
-        c00, c01, c02 = ce * m00 + se * m10, ce * m01 + se * m11, ce * m02 + se * m12
-        c10, c11, c12 = ce * m10 - se * m00, ce * m11 - se * m01, ce * m12 - se * m02
-        rs.append((rx, ry, rz))
-        vs.append((vx, vy, vz))
-        Cs.append((c00, c01, c02, c10, c11, c12, c20, c21, c22))
-    n = len(ts)
-    return np.array(rs).reshape(n, 3), np.array(vs).reshape(n, 3), np.array(Cs).reshape(n, 3, 3)
-
-
-def integrate(
-    state: NavState, t: ArrayLike, f_ib_b: ArrayLike, w_ib_b: ArrayLike
-) -> tuple[NDArray, NDArray, NDArray]:
-    """Integrate a sequence of IMU samples from ``state``.
-
-    Parameters
-    ----------
-    state : NavState
-        Initial solution, at a time before ``t[0]``.
-    t : array_like, shape (N,)
-        Sample times, s, increasing.
-    f_ib_b, w_ib_b : array_like, shape (N, 3)
-        Bias-corrected specific force (m/s^2) and angular rate (rad/s).
-
-    Returns
-    -------
-    r_e, v_e : ndarray, shape (N, 3)
-        Position (m) and velocity (m/s) in ECEF at each sample time.
-    C_b_e : ndarray, shape (N, 3, 3)
-        Attitude at each sample time.
-    """
-    t = np.asarray(t, dtype=float)
-    f_ib_b = np.asarray(f_ib_b, dtype=float)
-    w_ib_b = np.asarray(w_ib_b, dtype=float)
-    n = len(t)
-    r_out, v_out, C_out = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3, 3))
-    s = state
-    for k in range(n):
-        s = mechanise(s, f_ib_b[k], w_ib_b[k], t[k])
-        r_out[k], v_out[k], C_out[k] = s.r_e, s.v_e, s.C_b_e
-    return r_out, v_out, C_out
+        out.append(x)
+    a = np.array(out).reshape(len(ts), 15)
+    return a[:, 0:3].copy(), a[:, 3:6].copy(), a[:, 6:15].reshape(-1, 3, 3).copy()
 
 
 def inverse_mechanise(
