@@ -172,6 +172,7 @@ def run_live(
     work: Path | None = None,
     profile: Path | None = None,
     node_env: dict[str, str] | None = None,
+    node_params: dict[str, str] | None = None,
 ) -> dict:
     """Play ``bag`` into the node(s) over DDS; CPU per node, outputs received, latency.
 
@@ -187,6 +188,8 @@ def run_live(
         Directory for the nodes' cProfile files.
     node_env : dict, optional
         Extra environment of the nodes (e.g. ``RMW_FASTRTPS_PUBLICATION_MODE``).
+    node_params : dict, optional
+        Parameters of every node (``-p NAME:=VALUE``), e.g. ``{"spin_period": "0.05"}``.
 
     Returns
     -------
@@ -205,7 +208,8 @@ def run_live(
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
     params = bag / "insgps_params.yaml"
     nodes: dict[str, subprocess.Popen] = {}
-    ros = ["--ros-args", "--params-file", str(params), "-p", f"ins.mode:={mode}"]
+    extra = [a for k, v in (node_params or {}).items() for a in ("-p", f"{k}:={v}")]
+    ros = ["--ros-args", "--params-file", str(params), "-p", f"ins.mode:={mode}", *extra]
     names = ["fusion_node"] if mode == "internal" else ["ins_node", "fusion_node"]
     for name in names:
         this_env = dict(env, **(node_env or {}))
@@ -215,7 +219,7 @@ def run_live(
         args = (
             [str(BIN / name), *ros]
             if name == "fusion_node"
-            else [str(BIN / name), "--ros-args", "--params-file", str(params)]
+            else [str(BIN / name), "--ros-args", "--params-file", str(params), *extra]
         )
         nodes[name] = subprocess.Popen(
             args, env=this_env, stdout=subprocess.DEVNULL, stderr=open(work / f"{name}.log", "w")
@@ -282,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--node-env", action="append", default=[], metavar="KEY=VALUE", help="environment of the nodes"
     )
+    p.add_argument(
+        "-p", "--param", action="append", default=[], metavar="NAME:=VALUE", help="a parameter of every node"
+    )
     p.add_argument("--player", nargs=2, metavar=("BAG", "LOG"), help=argparse.SUPPRESS)
     p.add_argument("--probe", metavar="LOG", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -290,7 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.probe:
         return probe(args.probe, idle=3.0)
     extra = dict(kv.split("=", 1) for kv in args.node_env)
-    print(json.dumps(run_live(args.bag, args.mode, profile=args.profile, node_env=extra), indent=1))
+    node_params = dict(kv.split(":=", 1) for kv in args.param)
+    res = run_live(args.bag, args.mode, profile=args.profile, node_env=extra, node_params=node_params)
+    print(json.dumps(res, indent=1))
     return 0
 
 

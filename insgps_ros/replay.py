@@ -22,7 +22,7 @@ import numpy as np
 import yaml
 
 from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter
-from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
+from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import EpochRecord, FusionComponent, FusionOutput
 from insgps_ros.graph.gps_sim import GpsSimComponent
@@ -35,14 +35,12 @@ from insgps_ros.graph.msgs import (
     MSGTYPE_ODOMETRY,
     MSGTYPE_POSE_COV_STAMPED,
     MSGTYPE_TF,
-    STAMPS,
     ImuSample,
     Odom,
     diagnostics_to_msg,
     fix_from_msg,
     fix_to_cdr,
     fix_to_msg,
-    imu_from_cdr,
     imu_from_msg,
     imu_to_cdr,
     imu_to_msg,
@@ -447,22 +445,11 @@ class _BlockGraph:
                     w.write_cdr(topic, d, ns)
             items.clear()
 
-    def _samples(self, records: list[bytes]) -> list[ImuSample]:
-        decoded = imu_block_from_cdr(records)
-        if decoded is None:
-            return [imu_from_cdr(r) for r in records]
-        ns, f, w, frame_id = decoded
-        remember = STAMPS.remember
-        return [
-            ImuSample(remember(k), fk, wk, None, frame_id)
-            for k, fk, wk in zip(ns.tolist(), f, w, strict=True)
-        ]
-
     def flush(self) -> None:
         """Process the block of IMU samples and write everything it produced."""
         records = [d for d, _ in self.block]
         self.block = []
-        samples = self._samples(records) if records else []
+        samples = imu_samples_from_cdr(records) if records else []
         self.summary.imu_samples += len(samples)
         out = self.fusion.on_imu_block(samples)
         fused, ins = out.fused, out.ins

@@ -9,6 +9,7 @@ with one line naming it.
 
 from __future__ import annotations
 
+import itertools
 import os
 import time
 
@@ -122,3 +123,47 @@ def test_parameters_are_declared_with_type_and_description(context):
         assert default.describe_parameters(["datum"])[0].type == Parameter.Type.DOUBLE_ARRAY.value
     finally:
         default.destroy_node()
+
+
+def test_a_spin_period_serves_what_queued_meanwhile_in_one_wake_up(context):
+    """``LeanExecutor(period=P)``: wake-ups at least P apart, each taking every message queued, none lost."""
+    from sensor_msgs.msg import Imu
+
+    from insgps_ros.ros.common import SENSOR_QOS
+    from insgps_ros.ros.executor import LeanExecutor
+
+    period, n_msgs = 0.1, 60
+    talker = Node("insgps_test_talker", context=context)
+    hearer = Node("insgps_test_hearer", context=context)
+    pub = talker.create_publisher(Imu, "/period_test", SENSOR_QOS)
+    cycle = [0]
+    wake_ups: dict[int, tuple[float, list[int]]] = {}  # spin_once call -> (first callback, s; messages)
+
+    def on_msg(msg: Imu) -> None:
+        wake_ups.setdefault(cycle[0], (time.monotonic(), []))[1].append(msg.header.stamp.nanosec)
+
+    hearer.create_subscription(Imu, "/period_test", on_msg, SENSOR_QOS)
+    executor = LeanExecutor(context=context, period=period)
+    executor.add_node(hearer)
+    try:
+        t_end = time.monotonic() + 20.0
+        while pub.get_subscription_count() < 1 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        sent = 0
+        while time.monotonic() < t_end and sum(len(w[1]) for w in wake_ups.values()) < n_msgs:
+            for _ in range(min(10, n_msgs - sent)):  # bursts of 10, published from this thread
+                msg = Imu()
+                msg.header.stamp.nanosec = sent
+                pub.publish(msg)
+                sent += 1
+            cycle[0] += 1
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.shutdown()
+        talker.destroy_node()
+        hearer.destroy_node()
+    served = [wake_ups[c] for c in sorted(wake_ups)]
+    assert [k for _, ks in served for k in ks] == list(range(n_msgs))  # every message, in order
+    starts = [t for t, _ in served]
+    assert all(b - a >= 0.9 * period for a, b in itertools.pairwise(starts)), starts
+    assert max(len(ks) for _, ks in served) >= 10  # a wake-up takes everything queued since the last

@@ -8,7 +8,7 @@ do the work of a whole block per numpy call.
 
 * :func:`imu_block_from_cdr`: ``sensor_msgs/Imu`` CDR records of one layout
   (one ``frame_id``, no orientation) to arrays of stamps, specific force and
-  rate;
+  rate; :func:`imu_samples_from_cdr`: any records to samples, by it where it can;
 * :class:`OdomTemplate`, :class:`FixTemplate`: ``nav_msgs/Odometry`` and
   ``sensor_msgs/NavSatFix`` records of fixed frame ids, filled from arrays into
   a template (rows of one ``uint8`` array, one message per row);
@@ -28,10 +28,13 @@ from numpy.typing import NDArray
 
 from insgps_ros.graph.msgs import (
     COVARIANCE_TYPE_KNOWN,
+    STAMPS,
     STATUS_FIX,
     GnssFix,
+    ImuSample,
     Odom,
     fix_to_cdr,
+    imu_from_cdr,
     odom_to_cdr,
 )
 from insgps_ros.nav.earth import OMEGA_IE, C_e_n, ecef_to_geodetic
@@ -87,6 +90,22 @@ def imu_block_from_cdr(records: Sequence[bytes | memoryview]) -> tuple[NDArray, 
     ns = sec * _NS_PER_S + nsec
     frame_id = bytes(raw[0, 16 : 15 + n_str]).decode()
     return ns, np.ascontiguousarray(vals[:, 25:28]), np.ascontiguousarray(vals[:, 13:16]), frame_id
+
+
+def imu_samples_from_cdr(records: Sequence[bytes | memoryview]) -> list[ImuSample]:
+    """``sensor_msgs/Imu`` CDR records to samples: one numpy decode (:func:`imu_block_from_cdr`) where it can.
+
+    The same samples as :func:`~insgps_ros.graph.msgs.imu_from_cdr` of each
+    record (the stamps remembered in :data:`~insgps_ros.graph.msgs.STAMPS`).
+    """
+    decoded = imu_block_from_cdr(records)
+    if decoded is None:
+        return [imu_from_cdr(r) for r in records]
+    ns, f, w, frame_id = decoded
+    remember = STAMPS.remember
+    return [
+        ImuSample(remember(k), fk, wk, None, frame_id) for k, fk, wk in zip(ns.tolist(), f, w, strict=True)
+    ]
 
 
 # --------------------------------------------------------------------------------------- encoding

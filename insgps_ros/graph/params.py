@@ -256,6 +256,13 @@ PARAMETERS: tuple[Param, ...] = (
         EST,
     ),
     Param("diagnostics_period", 1.0, "s between /diagnostics messages", (FUSION,), True),
+    Param(
+        "spin_period",
+        0.02,
+        "s, the node wakes at most once per spin_period and takes every message queued meanwhile (less "
+        "CPU per message, up to spin_period more latency); 0: wake for every message",
+        EST,
+    ),
     Param("scenario", "harbour_patrol", "simulated scenario (config/scenarios)", (IMU_SIM, GPS_SIM)),
     Param("seed", 0, "random seed of the simulated sensor errors", (IMU_SIM, GPS_SIM)),
     Param(
@@ -338,6 +345,8 @@ def check_value(name: str, value: Any) -> Value:
         raise ParameterError(f"parameter {name!r} must have 3 elements [x, y, z], got {value!r}")
     if name == "output.rate" and not value >= 0.0:
         raise ParameterError(f"parameter {name!r} must be >= 0 (0: every IMU sample), got {value!r}")
+    if name == "spin_period" and not 0.0 <= value <= 1.0:
+        raise ParameterError(f"parameter {name!r} must be in [0, 1] s (0: every message), got {value!r}")
     if name == "sim.rate" and not value >= 0.0:
         raise ParameterError(f"parameter {name!r} must be >= 0 (0: follow the node clock), got {value!r}")
     if name == "datum" and (

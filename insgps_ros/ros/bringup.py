@@ -165,7 +165,7 @@ def build_nodes(options: Options, context: Context | None = None) -> list[Node]:
     return nodes
 
 
-def make_executor(kind: str = "lean", context: Context | None = None) -> Executor:
+def make_executor(kind: str = "lean", context: Context | None = None, period: float = 0.0) -> Executor:
     """The executor for the graph: ``lean`` (default), or rclpy's ``single`` or ``multi`` threaded.
 
     All the nodes' callbacks are Python and share one GIL, so threads add no
@@ -176,11 +176,12 @@ def make_executor(kind: str = "lean", context: Context | None = None) -> Executo
     corrections. :class:`~insgps_ros.ros.executor.LeanExecutor` does the
     single-threaded executor's job at about half its cost per message. Each
     node's callbacks are mutually exclusive with all of them (rclpy's default
-    callback group), as the components require.
+    callback group), as the components require. ``period`` (s) is the lean
+    executor's shortest time between wake-ups (the nodes' ``spin_period``).
     """
     ctx = context if context is not None else rclpy.get_default_context()
     if kind == "lean":
-        return LeanExecutor(context=ctx)
+        return LeanExecutor(context=ctx, period=period)
     if kind == "multi":
         return MultiThreadedExecutor(context=ctx)
     if kind == "single":
@@ -292,7 +293,8 @@ def main(args: list[str] | None = None) -> int:
             nodes = build_nodes(options)
         except ParameterError:  # the node has logged its line
             return EXIT_BAD_PARAMETERS
-        executor = make_executor(options.executor)
+        period = max((n.spin_period for n in nodes if isinstance(n, ComponentNode)), default=0.0)
+        executor = make_executor(options.executor, period=period)
         for n in nodes:
             executor.add_node(n)
         for n in nodes:  # every node was created: their start-up lines now (a bad parameter is one line)

@@ -268,6 +268,12 @@ class ComponentNode(Node):
         self.destroy_node()
         return ParameterError(line)
 
+    @property
+    def spin_period(self) -> float:
+        """s, the ``spin_period`` its executor wakes at most once per (0 where the node has none)."""
+        value = self.values.get("spin_period", 0.0)
+        return float(value) if isinstance(value, (int, float)) else 0.0
+
     def float_param(self, name: str) -> float:
         """A validated float parameter."""
         return schema.as_float(self.values, name)
@@ -414,7 +420,7 @@ def spin_node(factory: Callable[[], Node], args: list[str] | None = None) -> int
         node = factory()
         if isinstance(node, ComponentNode):
             node.announce()
-        executor = LeanExecutor()
+        executor = LeanExecutor(period=node.spin_period if isinstance(node, ComponentNode) else 0.0)
         executor.add_node(node)
         _spin(executor)
     except ParameterError:

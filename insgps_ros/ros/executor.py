@@ -18,13 +18,22 @@ supported (the package's nodes use neither). A node with an ``end_of_batch()``
 method has it called after the subscription callbacks of each wake-up: the
 nodes keep the IMU samples of one wake-up and process them as a block.
 
-    executor = LeanExecutor(context=context)
+With a ``period`` (the nodes' ``spin_period`` parameter) it wakes at most once
+per period: before waiting it sleeps until a period has passed since the last
+wake-up, and the wait then returns at once with everything DDS queued meanwhile. On the 2-core VM
+of the README a wake-up of a Python thread costs 100-250 us of CPU however
+little it does, so at 100 Hz and more the wake-ups, not the messages, are most
+of a node's load; the price is up to one period of latency (the queues are deep
+enough for it: ``SENSOR_QOS`` keeps 1000 samples).
+
+    executor = LeanExecutor(context=context, period=0.02)
     executor.add_node(node)
     executor.spin()
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Coroutine
 from typing import Any
 
@@ -59,10 +68,14 @@ class LeanExecutor(Executor):
     ----------
     context : rclpy.context.Context, optional
         The nodes' context (rclpy's default context if None).
+    period : float, optional
+        s, shortest time between two wake-ups (0: wake for every message).
     """
 
-    def __init__(self, *, context: Context | None = None) -> None:
+    def __init__(self, *, context: Context | None = None, period: float = 0.0) -> None:
         super().__init__(context=context)
+        self.period = period
+        self._next_wake = 0.0  # time.monotonic() before which spin_once does not wait again (s)
         self._subs: list[Any] = []
         self._timers: list[Any] = []
         self._services: list[Any] = []
@@ -86,6 +99,10 @@ class LeanExecutor(Executor):
         """Wait up to ``timeout_sec`` (None: forever) and run every callback that is ready."""
         self._collect()
         timeout = timeout_sec.timeout if isinstance(timeout_sec, TimeoutObject) else timeout_sec
+        if self.period > 0.0:  # the messages since the last wake-up queue up in DDS meanwhile
+            rest = self._next_wake - time.monotonic()
+            if rest > 0.0:
+                time.sleep(rest)  # <= period: Ctrl-C on a DDS thread waits this long at most
         try:
             self._wait_and_run(timeout_sec_to_nsec(timeout))
         except TimeoutException:
@@ -127,6 +144,7 @@ class LeanExecutor(Executor):
         for w in self._waitables:
             w.add_to_wait_set(wait_set)
         wait_set.wait(timeout_nsec)
+        self._next_wake = time.monotonic() + self.period
         if self._is_shutdown:
             raise ShutdownException()
         if not self._context.ok():

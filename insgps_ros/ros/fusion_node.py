@@ -40,15 +40,13 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import Imu, NavSatFix
 
-    from insgps_ros.graph.blocks import Encoder
+    from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
     from insgps_ros.graph.fusion import FusionComponent, FusionOutput
     from insgps_ros.graph.inputs import StampSkew
     from insgps_ros.graph.msgs import (
-        ImuSample,
         diagnostics_to_msg,
         fix_from_cdr,
         fix_to_cdr,
-        imu_from_cdr,
         imu_to_cdr,
         ns_to_t,
         odom_from_cdr,
@@ -134,7 +132,7 @@ class FusionNode(ComponentNode):
             self.internal_input(Odometry, "ins/odom", self._on_ins_odom, INS_ODOM_IN_QOS)
         # Node-clock arrival times (ns) of the IMU and /ins/odom: staleness is measured on arrival.
         self._imu_arrival: int | None = None
-        self._imu_batch: list[ImuSample] = []  # the IMU samples of this wake-up (end_of_batch)
+        self._imu_batch: list[bytes] = []  # the IMU records (CDR) of this wake-up (end_of_batch)
         self.encoder = Encoder()
         self._ins_arrival: int | None = None
         self._skew = StampSkew()
@@ -169,24 +167,26 @@ class FusionNode(ComponentNode):
                 self._emit(self.fusion.set_datum([float(v) for v in p.value], self.now_s()))
 
     def _on_imu(self, data: bytes) -> None:
-        now = self.get_clock().now().nanoseconds
-        self._imu_arrival = now
-        sample = imu_from_cdr(data)
-        if not self._skew.warned:
-            line = self._skew.check(self.str_param("imu_topic"), sample.t, ns_to_t(now))
-            if line is not None:
-                self.get_logger().warning(line)
         if isinstance(self.executor, LeanExecutor):  # it calls end_of_batch after this wake-up's messages
-            self._imu_batch.append(sample)
+            self._imu_batch.append(data)
         else:
-            self._emit(self.fusion.on_imu(sample))
+            self._imu_batch = [data]
+            self.end_of_batch()
 
     def end_of_batch(self) -> None:
-        """The IMU samples of one wake-up (LeanExecutor), through the fusion as one block."""
-        batch, self._imu_batch = self._imu_batch, []
+        """The IMU samples of one wake-up (LeanExecutor), decoded and through the fusion as one block."""
+        if not self._imu_batch:
+            return
+        batch, self._imu_batch = imu_samples_from_cdr(self._imu_batch), []
+        now = self.get_clock().now().nanoseconds  # one arrival time per wake-up (staleness: s, not ms)
+        self._imu_arrival = now
+        if not self._skew.warned:
+            line = self._skew.check(self.str_param("imu_topic"), batch[-1].t, ns_to_t(now))
+            if line is not None:
+                self.get_logger().warning(line)
         if len(batch) == 1:
             self._emit(self.fusion.on_imu(batch[0]))
-        elif batch:
+        else:
             self._emit(self.fusion.on_imu_block(batch))
 
     def _on_fix(self, data: bytes) -> None:

@@ -29,10 +29,10 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import Imu
 
-    from insgps_ros.graph.blocks import Encoder
+    from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
     from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, nav_to_odom
     from insgps_ros.graph.ins import InsComponent
-    from insgps_ros.graph.msgs import ImuSample, imu_from_cdr, odom_from_cdr, odom_to_cdr
+    from insgps_ros.graph.msgs import imu_from_cdr, odom_from_cdr, odom_to_cdr
     from insgps_ros.graph.params import INS
     from insgps_ros.nav.strapdown import NavState
     from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
@@ -73,7 +73,7 @@ class InsNode(ComponentNode):
             self.internal_input(Imu, "ins/imu_bias", self._on_bias, CORRECTION_QOS)
             self.internal_input(Imu, "ins/imu_scale", self._on_scale, CORRECTION_QOS)
         self._stale_logged = 0
-        self._imu_batch: list[ImuSample] = []  # the IMU samples of this wake-up (end_of_batch)
+        self._imu_batch: list[bytes] = []  # the IMU records (CDR) of this wake-up (end_of_batch)
         self.encoder = Encoder()
         self.base_frame = BODY_FRAME
         self._missing_logged = 0
@@ -83,15 +83,15 @@ class InsNode(ComponentNode):
         )
 
     def _on_imu(self, data: bytes) -> None:
-        self._imu_batch.append(imu_from_cdr(data))
+        self._imu_batch.append(data)
         if not isinstance(self.executor, LeanExecutor):  # only it calls end_of_batch
             self.end_of_batch()
 
     def end_of_batch(self) -> None:
-        """The IMU samples of one wake-up (LeanExecutor), integrated as one block."""
-        batch, self._imu_batch = self._imu_batch, []
-        if not batch:
+        """The IMU samples of one wake-up (LeanExecutor), decoded and integrated as one block."""
+        if not self._imu_batch:
             return
+        batch, self._imu_batch = imu_samples_from_cdr(self._imu_batch), []
         if len(batch) == 1:
             odom = self.ins.on_imu(batch[0])
             if odom is not None:
@@ -131,6 +131,7 @@ class InsNode(ComponentNode):
         self._report_stale()
 
     def _on_scale(self, data: bytes) -> None:
+        self.end_of_batch()
         self.ins.on_scale(imu_from_cdr(data))
         self._report_stale()
 
