@@ -67,8 +67,16 @@ TARGETS = {
     "rss_mb": 200.0,  # peak RSS of the replay, whatever the length (issue 12)
     "live_cpu_100hz_percent": 5.0,  # fusion_node internal at 100 Hz, % of a core (issue 12)
 }
-#: Live runs (``live_bench.run_live``): IMU rate (Hz), ins.mode; loss must be zero in each.
-LIVE_RUNS = ((100.0, "internal"), (400.0, "internal"), (400.0, "external"), (1000.0, "internal"))
+#: Live runs (``live_bench.run_live``): IMU rate (Hz), ins.mode, the nodes' spin_period (s; None: the
+#: default); loss must be zero in each.
+LIVE_RUNS: tuple[tuple[float, str, float | None], ...] = (
+    (100.0, "internal", None),
+    (100.0, "internal", 0.0),
+    (100.0, "internal", 0.05),
+    (400.0, "internal", None),
+    (400.0, "external", None),
+    (1000.0, "internal", None),
+)
 LIVE_DURATION = 60.0
 #: Samples before this time are not compared with the truth (alignment and convergence), s.
 SETTLE_TIME = 30.0
@@ -83,13 +91,13 @@ class Config:
     long_duration: float = 3600.0  # (c): 60 minutes
     timing: dict[float, float] = field(default_factory=lambda: {100.0: 1200.0, 400.0: 400.0})  # rate -> s
     compare_reference: bool = True
-    live: tuple[tuple[float, str], ...] = LIVE_RUNS
+    live: tuple[tuple[float, str, float | None], ...] = LIVE_RUNS
     live_duration: float = LIVE_DURATION
 
     @classmethod
     def quick(cls, work: Path) -> Config:
         """A few seconds of everything (smoke test)."""
-        return cls(work, 40.0, 60.0, {100.0: 30.0, 400.0: 15.0}, False, ((100.0, "internal"),), 15.0)
+        return cls(work, 40.0, 60.0, {100.0: 30.0, 400.0: 15.0}, False, ((100.0, "internal", None),), 15.0)
 
 
 # --------------------------------------------------------------------------- bags
@@ -526,21 +534,31 @@ def run(config: Config, log: Any = print) -> dict[str, Any]:
     }
     results["replay_long"] = long
     results["live"] = []
-    for rate, mode in config.live:
-        log(f"(d) live over DDS: {rate:g} Hz, ins.mode {mode} ({config.live_duration:g} s)")
-        results["live"].append(live_run(work, rate, mode, config.live_duration))
+    for rate, mode, period in config.live:
+        spin = "" if period is None else f", spin_period {period:g} s"
+        log(f"(d) live over DDS: {rate:g} Hz, ins.mode {mode}{spin} ({config.live_duration:g} s)")
+        results["live"].append(live_run(work, rate, mode, config.live_duration, period))
     results["bench_wall_s"] = time.perf_counter() - t_start
     return results
 
 
-def live_run(work: Path, rate: float, mode: str, duration: float) -> dict[str, Any]:
+def live_run(
+    work: Path, rate: float, mode: str, duration: float, spin_period: float | None = None
+) -> dict[str, Any]:
     """One :func:`live_bench.run_live` on the scenario at ``rate``; loss against the replay of the bag."""
+    from insgps_ros.graph.params import PARAMETERS
+
     sys.path.insert(0, str(BENCH_DIR))
     from live_bench import run_live  # type: ignore[import-not-found]
 
     bag = simulated_bag(work, duration, rate)
     expected = replay_in_subprocess(bag, work / "live_replay_out")["written"]["/odometry/filtered"]
-    res = run_live(bag, mode, work / f"live_{rate:g}hz_{mode}")
+    default = next(p.default for p in PARAMETERS if p.name == "spin_period")
+    period = float(default if spin_period is None else spin_period)  # type: ignore[arg-type]
+    res = run_live(
+        bag, mode, work / f"live_{rate:g}hz_{mode}_{period:g}", node_params={"spin_period": f"{period:g}"}
+    )
+    res["spin_period_s"] = period
     res["expected_outputs"] = expected
     res["lost"] = expected - res["outputs"]
     return res
@@ -600,14 +618,14 @@ def format_table(res: dict[str, Any]) -> str:
             "",
             "(d) live: player -> node(s) -> subscriber over Fast DDS (raw CDR), CPU % of one core,",
             "    fused outputs lost against the replay, latency IMU publish -> /odometry/filtered received",
-            "    rate  ins.mode   CPU per node                   lost / outputs"
+            "    rate  ins.mode  spin   CPU per node                   lost / outputs"
             "   latency median   p99    max ms",
         ]
         for r in live:
             cpu = ", ".join(f"{n} {v:.1f}" for n, v in r["cpu_percent"].items())
             lat = r["latency_ms"]
             lines.append(
-                f"    {r['imu_rate_hz']:4.0f}  {r['mode']:9s}  {cpu:30s} "
+                f"    {r['imu_rate_hz']:4.0f}  {r['mode']:9s} {r.get('spin_period_s', 0.0):5.2f}  {cpu:30s} "
                 f"{r['lost']:5d} / {r['expected_outputs']:<6d}"
                 f"    {lat['median']:8.2f}  {lat['p99']:7.2f} {lat['max']:6.1f}"
             )
@@ -615,8 +633,8 @@ def format_table(res: dict[str, Any]) -> str:
         if first is not None:
             cpu100 = first["cpu_percent"]["fusion_node"]
             lines.append(
-                f"    fusion_node at 100 Hz: {cpu100:.1f} % "
-                f"(target <= {goal:g} %: {_verdict(cpu100 <= goal)}); "
+                f"    fusion_node at 100 Hz, spin_period {first.get('spin_period_s', 0.0):g} s (default): "
+                f"{cpu100:.1f} % (target <= {goal:g} %: {_verdict(cpu100 <= goal)}); "
                 f"zero loss: {_verdict(all(r['lost'] <= 0 for r in live))}"
             )
     acc = res["accuracy"]

@@ -76,10 +76,22 @@ def test_bench_functions_and_table(tiny, tmp_path, monkeypatch):
         "timing": timing,
         "memory": {"20": replay["peak_rss_mb"], "3600": replay["peak_rss_mb"]},
         "accuracy": {"status": "no reference", "rms_h_m": 1.0},
+        "live": [  # the shape bench.live_run gives (its runs take minutes: make bench only)
+            {
+                "imu_rate_hz": 100.0,
+                "mode": "internal",
+                "spin_period_s": 0.02,
+                "cpu_percent": {"fusion_node": 4.5},
+                "lost": 0,
+                "expected_outputs": 5501,
+                "latency_ms": {"median": 12.0, "p99": 24.0, "max": 40.0},
+            }
+        ],
     }
     table = bench.format_table(results)
     for text in ("(a) offline replay", "x real time", "(b) ins + fusion", "400 Hz", "(c) peak RSS", "60 min"):
         assert text in table
+    assert "spin_period 0.02 s (default): 4.5 % (target <= 5 %: met); zero loss: met" in table
 
 
 def test_child_replay_entry_point(tmp_path):
