@@ -70,8 +70,10 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     )
     from insgps_ros.ros.executor import LeanExecutor
 
-#: From this many fused states in one output on, they are encoded from templates (numpy, per block).
-BLOCK_ENCODE = 4
+#: From this many fused states in one output on, they are encoded from templates (numpy, per block):
+#: below it the per-message codecs are cheaper (measured: 29 us per state per message, templates 44 us
+#: per state in blocks of 4, 26 in blocks of 8, 19 in blocks of 16; a wake-up at 100 Hz brings 2-5).
+BLOCK_ENCODE = 10
 
 #: Why ``publish_tf`` cannot be honoured without the tf2_msgs message package.
 NO_TF2_MSGS = (

@@ -38,8 +38,10 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
     from insgps_ros.ros.executor import LeanExecutor
 
-#: From this many states of one wake-up on, ``/ins/odom`` is encoded from a template (numpy).
-BLOCK_ENCODE = 4
+#: From this many states of one wake-up on, ``/ins/odom`` is encoded from a template (numpy): below it
+#: the per-message codec is cheaper (measured: 10 us per state per message, templates 24 us per state
+#: in blocks of 4, 17 in blocks of 8, 10 in blocks of 16).
+BLOCK_ENCODE = 16
 #: The fusion's correction topic that a free INS takes its initial state from (not namespaced).
 FREE_RESET_TOPIC = "/ins/reset"
 #: What a free INS publishes (relative: ``/ins_free/odom`` in the namespace ``/ins_free``, as the
