@@ -33,6 +33,7 @@ from collections.abc import Iterable, Iterator
 from contextlib import suppress
 from functools import cache, partial
 from io import BytesIO
+from itertools import pairwise
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -66,6 +67,7 @@ __all__ = [
     "BagMessage",
     "BagReader",
     "BagWriter",
+    "RecordBlock",
     "decoded",
     "msg_types",
     "typestore",
@@ -842,6 +844,34 @@ class BagReader:
         except Exception as exc:
             raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
 
+    def record_blocks(self, topics: Iterable[str] | None = None) -> Iterator[RecordBlock]:
+        """:meth:`raw_messages` a block of consecutive messages at a time (:class:`RecordBlock`).
+
+        From a one-file MCAP bag whose chunks do not overlap in time (what
+        ``ros2 bag record`` and :class:`BagWriter` write) a block is a chunk,
+        decompressed and indexed in one pass, without an object per message;
+        from any other bag, a thousand messages of :meth:`raw_messages`. The
+        messages and their order are those of :meth:`raw_messages`.
+
+        Raises
+        ------
+        BagError
+            As :meth:`messages`.
+        """
+        it = self.messages(topics)
+        if not isinstance(it, _Messages):
+            return
+        storage = _single_mcap(it.reader)
+        if storage is None:
+            yield from _grouped_blocks(self.raw_messages(topics))
+            return
+        try:
+            yield from _chunk_blocks(storage, {c.topic for c in it.conns})
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
+
     def _iter(self, reader: Reader, conns: list[Connection]) -> Iterator[tuple[str, int, BagMessage]]:
         ts, path = self.typestore, self.path
         try:
@@ -851,6 +881,157 @@ class BagReader:
             raise
         except Exception as exc:
             raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
+
+
+# --------------------------------------------------------------------------- record blocks
+
+
+class RecordBlock:
+    """Consecutive messages of a bag (in log-time order) as one byte buffer: what the offline host reads.
+
+    Attributes
+    ----------
+    topics : list of str
+        Topic names; ``topic[k]`` is an index into it.
+    topic : ndarray of int, shape (N,)
+        Topic of each message.
+    ns : ndarray of int64, shape (N,)
+        Log times, ns.
+    start, size : ndarray of int64, shape (N,)
+        Offset and length of each message's CDR bytes in ``buffer``.
+    buffer : ndarray of uint8
+        The bytes (e.g. a decompressed MCAP chunk).
+    """
+
+    __slots__ = ("buffer", "ns", "size", "start", "topic", "topics")
+
+    def __init__(
+        self, topics: list[str], topic: NDArray, ns: NDArray, start: NDArray, size: NDArray, buffer: NDArray
+    ) -> None:
+        self.topics, self.topic, self.ns, self.start, self.size, self.buffer = (
+            topics,
+            topic,
+            ns,
+            start,
+            size,
+            buffer,
+        )
+
+    def __len__(self) -> int:
+        return len(self.ns)
+
+    def record(self, i: int) -> bytes:
+        """The CDR bytes of message ``i``."""
+        a = int(self.start[i])
+        return self.buffer[a : a + int(self.size[i])].tobytes()
+
+    def rows(self, index: NDArray) -> NDArray | None:
+        """Messages ``index`` of one length as the rows of a uint8 array (N, L); None if lengths differ."""
+        if len(index) == 0:
+            return np.zeros((0, 0), np.uint8)
+        sizes = self.size[index]
+        size = int(sizes[0])
+        if np.any(sizes != size):
+            return None
+        return self.buffer[self.start[index][:, None] + np.arange(size)]
+
+
+#: MCAP Message record header after the opcode: length, channel id, sequence, log time.
+_MCAP_RECORD = struct.Struct("<BQHIQ")
+
+
+def _single_mcap(reader: Reader) -> Any:
+    """rosbags' MCAP storage of a one-file bag whose chunks follow each other in time, else None.
+
+    Its chunks can then be read one after the other, each in stamp order
+    (:func:`_chunk_blocks`), which is the order ``Reader.messages`` yields.
+    """
+    storage = getattr(reader, "storage", None)
+    storages = getattr(storage, "storages", None)
+    if storages is not None:
+        if len(storages) != 1 or getattr(storage, "metadata", None) is None:
+            return None
+        if storage.metadata.compression_mode:
+            return None  # (message or file compression)
+        storage = storages[0]
+    if type(storage) is not _mcap.McapReader or not storage.chunks or storage.bio is None:
+        return None
+    chunks = sorted(storage.chunks, key=lambda c: c.chunk_start_offset)
+    for a, b in pairwise(chunks):
+        if a.message_end_time > b.message_start_time:
+            return None  # overlapping chunks: rosbags merges them
+    if not all(c.compression in _mcap.DECOMPRESSORS for c in chunks):
+        return None
+    return storage
+
+
+def _chunk_blocks(storage: Any, wanted: set[str]) -> Iterator[RecordBlock]:
+    """The messages of ``wanted`` topics, a :class:`RecordBlock` per MCAP chunk, in log-time order."""
+    topics = sorted(wanted)
+    index = {name: k for k, name in enumerate(topics)}
+    channel_topic = {cid: index.get(ch.topic, -1) for cid, ch in storage.channels.items()}
+    unpack = _MCAP_RECORD.unpack_from
+    bio = storage.bio
+    for chunk in sorted(storage.chunks, key=lambda c: c.chunk_start_offset):
+        bio.seek(chunk.chunk_start_offset + 9 + 24)
+        crc = int.from_bytes(_mcap.read_exact(bio, 4), "little")
+        bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
+        data = _mcap.decompress(
+            _mcap.read_exact(bio, chunk.compressed_size), chunk.compression, chunk.uncompressed_size, crc
+        )
+        end = len(data)
+        pos = 0
+        tp, ns, st, sz = [], [], [], []
+        while pos < end:
+            if data[pos] == 0x05:
+                _, length, cid, _, log = unpack(data, pos)
+                k = channel_topic.get(cid, -1)
+                if k >= 0:
+                    tp.append(k)
+                    ns.append(log)
+                    st.append(pos + 31)
+                    sz.append(length - 22)
+            else:
+                length = int.from_bytes(data[pos + 1 : pos + 9], "little")
+            pos += 9 + length
+        if pos != end:
+            raise BagError(f"truncated record in the MCAP chunk at offset {chunk.chunk_start_offset}")
+        if not ns:
+            continue
+        ns_a = np.array(ns, np.int64)
+        order = None if np.all(ns_a[1:] >= ns_a[:-1]) else np.argsort(ns_a, kind="stable")
+        arrays = [np.array(tp, np.int32), ns_a, np.array(st, np.int64), np.array(sz, np.int64)]
+        if order is not None:
+            arrays = [a[order] for a in arrays]
+        yield RecordBlock(topics, *arrays, np.frombuffer(data, np.uint8))
+
+
+def _grouped_blocks(messages: Iterator[tuple[str, int, bytes]], size: int = 1000) -> Iterator[RecordBlock]:
+    """:class:`RecordBlock` of ``size`` messages at a time from ``(topic, stamp_ns, data)``."""
+    index: dict[str, int] = {}
+    topics: list[str] = []
+    tp, ns, parts = [], [], []
+    for topic, stamp_ns, data in messages:
+        k = index.get(topic)
+        if k is None:
+            k = index[topic] = len(topics)
+            topics.append(topic)
+        tp.append(k)
+        ns.append(stamp_ns)
+        parts.append(bytes(data))
+        if len(parts) >= size:
+            yield _joined(topics, tp, ns, parts)
+            tp, ns, parts = [], [], []
+    if parts:
+        yield _joined(topics, tp, ns, parts)
+
+
+def _joined(topics: list[str], tp: list[int], ns: list[int], parts: list[bytes]) -> RecordBlock:
+    sizes = np.array([len(p) for p in parts], np.int64)
+    starts = np.zeros(len(parts), np.int64)
+    np.cumsum(sizes[:-1], out=starts[1:])
+    buffer = np.frombuffer(b"".join(parts), np.uint8)
+    return RecordBlock(list(topics), np.array(tp, np.int32), np.array(ns, np.int64), starts, sizes, buffer)
 
 
 class _Messages:

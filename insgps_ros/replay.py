@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from numpy.typing import NDArray
 
-from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter
+from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter, RecordBlock
 from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import EpochRecord, FusionComponent, FusionOutput
@@ -365,18 +366,32 @@ def _block_loop(
     progress: Callable[[float], None] | None,
     total: int,
 ) -> None:
-    """The replay's message loop with IMU samples in blocks (between the other inputs' messages)."""
+    """The replay's message loop with IMU samples in blocks (between the other inputs' messages).
+
+    The bag is read a :class:`~insgps_ros.bag.RecordBlock` at a time; IMU
+    records and copied records go to the graph as rows of arrays, the
+    messages of the other inputs (GNSS, GNSS velocity, set_pose) one by one,
+    each after the IMU samples before it.
+    """
     imu_topic, gnss_topic, vel_topic, set_pose = inputs
+    events = {t for t in (gnss_topic, vel_topic, set_pose) if t}
+    done = 0
     try:
-        for n, (topic, stamp_ns, data) in enumerate(reader.raw_messages()):
-            if topic == imu_topic:
-                graph.add_imu(data, stamp_ns)
-                if topic in copied:
-                    graph.copy(topic, data, stamp_ns)
-                if len(graph.block) >= _BlockGraph.BLOCK:
-                    graph.flush()
-            elif topic == gnss_topic or topic == vel_topic or topic == set_pose:
+        for block in reader.record_blocks():
+            # Per topic of the block: 1 IMU, 2 another input, 0 anything else.
+            kinds = np.array([1 if t == imu_topic else 2 if t in events else 0 for t in block.topics])
+            n = len(block)
+            a = 0
+            for e in [*np.flatnonzero(kinds[block.topic] == 2).tolist(), n]:
+                if e > a:
+                    graph.add_records(block, a, e, kinds, copied)
+                    if graph.pending >= _BlockGraph.BLOCK:
+                        graph.flush()
+                if e == n:
+                    break
+                a = e + 1
                 graph.flush()
+                topic, stamp_ns, data = block.topics[block.topic[e]], int(block.ns[e]), block.record(e)
                 if topic in copied:
                     graph.copy(topic, data, stamp_ns)
                 msg = BagMessage(copied.get(topic) or MSGTYPE_NAVSATFIX, data, graph.typestore, reader.path)
@@ -387,10 +402,9 @@ def _block_loop(
                     graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
                 else:
                     graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
-            elif topic in copied:
-                graph.copy(topic, data, stamp_ns)
-            if progress is not None and n % 2000 == 0:
-                progress(n / total)
+            done += n
+            if progress is not None:
+                progress(done / total)
     finally:
         graph.flush()
 
@@ -420,17 +434,35 @@ class _BlockGraph:
         self.writer: BagWriter | None = None
         self.typestore = typestore()
         self.log: list[tuple[int, str]] = []
-        self.block: list[tuple[bytes, int]] = []
-        self._copies: dict[str, list[tuple[bytes, int]]] = {}
+        #: IMU records waiting for :meth:`flush`: rows (N, L) uint8, or a list of records of other layouts.
+        self.block: list[NDArray | list[bytes]] = []
+        self.pending = 0  # IMU records in ``block``
+        #: Copied records per topic: ``(log times ns, rows or list of records)``.
+        self._copies: dict[str, list[tuple[NDArray, NDArray | list[bytes]]]] = {}
         self.encoder = Encoder()
 
-    def add_imu(self, data: bytes, stamp_ns: int) -> None:
-        """One ``/imu/data`` record of the input (log time ``stamp_ns``)."""
-        self.block.append((data, stamp_ns))
+    def add_records(self, block: RecordBlock, a: int, e: int, kinds: NDArray, copied: dict[str, str]) -> None:
+        """Messages ``a`` to ``e - 1`` of ``block``: no other input among them (IMU and copied records)."""
+        topic = block.topic[a:e]
+        for k, name in enumerate(block.topics):
+            if kinds[k] != 1 and name not in copied:
+                continue
+            index = np.flatnonzero(topic == k) + a
+            if len(index) == 0:
+                continue
+            rows = block.rows(index)
+            records: NDArray | list[bytes] = (
+                rows if rows is not None else [block.record(i) for i in index.tolist()]
+            )
+            if kinds[k] == 1:
+                self.block.append(records)
+                self.pending += len(index)
+            if name in copied:
+                self._copies.setdefault(name, []).append((block.ns[index], records))
 
     def copy(self, topic: str, data: bytes, stamp_ns: int) -> None:
         """An input record copied into the output."""
-        self._copies.setdefault(topic, []).append((data, stamp_ns))
+        self._copies.setdefault(topic, []).append((np.array([stamp_ns], np.int64), [data]))
 
     def _write_copies(self) -> None:
         w = self.writer
@@ -438,31 +470,38 @@ class _BlockGraph:
         for topic, items in self._copies.items():
             if not items:
                 continue
-            size = len(items[0][0])
-            if len(items) > 1 and all(len(d) == size for d, _ in items):
-                rows = np.frombuffer(b"".join(d for d, _ in items), np.uint8).reshape(len(items), size)
-                w.write_block(topic, np.array([ns for _, ns in items], np.int64), rows)
+            if all(isinstance(r, np.ndarray) for _, r in items) and len({r.shape[1] for _, r in items}) == 1:
+                rows = np.concatenate([r for _, r in items])  # type: ignore[misc]
+                w.write_block(topic, np.concatenate([ns for ns, _ in items]), rows)
             else:
-                for d, ns in items:
-                    w.write_cdr(topic, d, ns)
+                for ns, records in items:
+                    if isinstance(records, np.ndarray):
+                        w.write_block(topic, ns, records)
+                    else:
+                        for d, k in zip(records, ns.tolist(), strict=True):
+                            w.write_cdr(topic, d, k)
             items.clear()
 
-    def _samples(self, records: list[bytes]) -> list[ImuSample]:
-        decoded = imu_block_from_cdr(records)
-        if decoded is None:
-            return [imu_from_cdr(r) for r in records]
-        ns, f, w, frame_id = decoded
+    def _samples(self, parts: list[NDArray | list[bytes]]) -> list[ImuSample]:
+        out: list[ImuSample] = []
         remember = STAMPS.remember
-        return [
-            ImuSample(remember(k), fk, wk, None, frame_id)
-            for k, fk, wk in zip(ns.tolist(), f, w, strict=True)
-        ]
+        for records in parts:
+            decoded = imu_block_from_cdr(records)
+            if decoded is None:
+                rows = records if isinstance(records, list) else [r.tobytes() for r in records]
+                out.extend(imu_from_cdr(r) for r in rows)
+                continue
+            ns, f, w, frame_id = decoded
+            out.extend(
+                ImuSample(remember(k), fk, wk, None, frame_id)
+                for k, fk, wk in zip(ns.tolist(), f, w, strict=True)
+            )
+        return out
 
     def flush(self) -> None:
         """Process the block of IMU samples and write everything it produced."""
-        records = [d for d, _ in self.block]
-        self.block = []
-        samples = self._samples(records) if records else []
+        parts, self.block, self.pending = self.block, [], 0
+        samples = self._samples(parts) if parts else []
         self.summary.imu_samples += len(samples)
         out = self.fusion.on_imu_block(samples)
         fused, ins = out.fused, out.ins

@@ -218,3 +218,42 @@ def test_output_rate_decimates_the_fused_outputs(bag, tmp_path):
     bad.write_text(params.read_text().replace("output.rate: 10.0", "output.rate: -1.0"))
     with pytest.raises(ValueError, match=r"output\.rate"):
         replay_bag(bag, tmp_path / "bad", bad)
+
+
+def test_record_blocks_are_the_raw_messages(bag, tmp_path):
+    """The chunk reader (and its fallback) yields the messages of ``raw_messages``, in the same order."""
+    from insgps_ros.bag import _grouped_blocks
+
+    def flat(blocks):
+        return [(b.topics[b.topic[i]], int(b.ns[i]), b.record(i)) for b in blocks for i in range(len(b))]
+
+    with BagReader(bag) as r:
+        want = [(t, k, bytes(d)) for t, k, d in r.raw_messages()]
+        assert flat(r.record_blocks()) == want
+        assert flat(_grouped_blocks(r.raw_messages(), 333)) == want
+        only = [x for x in want if x[0] == "/gps/fix"]
+        assert flat(r.record_blocks(["/gps/fix"])) == only
+        block = next(iter(r.record_blocks()))
+        imu = np.flatnonzero(block.topic == block.topics.index("/imu/data"))
+        rows = block.rows(imu)
+        assert rows is not None and [bytes(x) for x in rows] == [block.record(i) for i in imu]
+    # A bag whose chunks overlap in time is read by rosbags' merge (the fallback), in its order.
+    out = tmp_path / "overlap"
+    with BagWriter(out) as w:
+        w.add_topic("/a", m.MSGTYPE_IMU, "sensor")
+        rec = m.imu_to_cdr(m.ImuSample(1.0, np.zeros(3), np.zeros(3)))
+        big = 4000  # > 1 MiB of records: a chunk per call, the second one's stamps between the first's
+        rows = np.frombuffer(rec * big, np.uint8).reshape(big, -1)
+        w.write_block("/a", np.arange(big) * 2, rows)
+        w.write_block("/a", np.arange(big) * 2 + 1, rows)
+    with BagReader(out) as r:
+        assert r.message_count() == 2 * big
+        assert _chunks_overlap(r)
+        assert flat(r.record_blocks()) == [(t, k, bytes(d)) for t, k, d in r.raw_messages()]
+
+
+def _chunks_overlap(r: BagReader) -> bool:
+    """True if the bag's chunks overlap in time (the chunk reader then leaves it to rosbags)."""
+    from insgps_ros.bag import _single_mcap
+
+    return _single_mcap(r.messages().reader) is None

@@ -48,13 +48,17 @@ _RAD2DEG = 180.0 / np.pi
 # --------------------------------------------------------------------------------------- decoding
 
 
-def imu_block_from_cdr(records: Sequence[bytes | memoryview]) -> tuple[NDArray, NDArray, NDArray, str] | None:
+def imu_block_from_cdr(
+    records: Sequence[bytes | memoryview] | NDArray,
+) -> tuple[NDArray, NDArray, NDArray, str] | None:
     """Decode ``sensor_msgs/Imu`` CDR records of one layout in one numpy call.
 
     Parameters
     ----------
-    records : sequence of bytes
-        CDR records (with the encapsulation header), as read from a bag.
+    records : sequence of bytes, or ndarray of uint8, shape (N, L)
+        CDR records (with the encapsulation header), as read from a bag; or
+        records of one length as the rows of an array
+        (:meth:`insgps_ros.bag.RecordBlock.rows`).
 
     Returns
     -------
@@ -64,18 +68,27 @@ def imu_block_from_cdr(records: Sequence[bytes | memoryview]) -> tuple[NDArray, 
         are not all little-endian CDR of one length and frame id, or one of them
         carries an orientation (the per-message decoder handles those).
     """
-    if not records:
+    if len(records) == 0:
         return None
-    first = bytes(records[0][:16])
-    size = len(records[0])
-    if len(first) < 16 or first[0] != 0 or first[1] != 1:
+    if isinstance(records, np.ndarray):
+        raw = records
+        size = raw.shape[1] if raw.ndim == 2 else 0
+        if raw.ndim != 2 or raw.dtype != np.uint8 or size < 16:
+            return None
+        first = raw[0, :16].tobytes()
+    else:
+        first = bytes(records[0][:16])
+        size = len(records[0])
+        if len(first) < 16 or any(len(r) != size for r in records):
+            return None
+        raw = np.frombuffer(b"".join(records), np.uint8).reshape(len(records), size)
+    if first[0] != 0 or first[1] != 1:
         return None
     n_str = int.from_bytes(first[12:16], "little")
     pos = 12 + n_str
     body = 4 + pos + (-pos % 8)
-    if body + 37 * 8 != size or any(len(r) != size for r in records):
+    if body + 37 * 8 != size:
         return None
-    raw = np.frombuffer(b"".join(records), np.uint8).reshape(len(records), size)
     head = raw[:, 12 : 16 + n_str]
     if np.any(head != head[0]):
         return None  # frame ids differ
