@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 from insgps_ros.graph.align import Aligner
 from insgps_ros.graph.frames import MapFrame, OdomFrame, bias_to_imu, nav_to_fix, nav_to_odom, odom_to_nav
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting, fix_problem
-from insgps_ros.graph.ins import STAMP_TOLERANCE, InsComponent
+from insgps_ros.graph.ins import STAMP_TOLERANCE, InsComponent, SampleArrays, StateBlock, sample_arrays
 from insgps_ros.graph.msgs import (
     COVARIANCE_TYPE_DIAGONAL_KNOWN,
     COVARIANCE_TYPE_UNKNOWN,
@@ -366,6 +366,7 @@ class FusionComponent:
         out = FusionOutput()
         n, i = len(samples), 0
         gate = self.gate
+        arrays: SampleArrays | None = None
         while i < n:
             ins = self.ins
             if not (
@@ -380,39 +381,119 @@ class FusionComponent:
                 out.extend(self.on_imu(samples[i]))
                 i += 1
                 continue
-            run: list[ImuSample] = []
-            checked: tuple[ImuSample, str, int] | None = None
-            while i < n:
-                s = samples[i]
-                i += 1
+            if arrays is None:
+                arrays = sample_arrays(samples)
+            k = gate.check_run(arrays.t[i:], arrays.finite[i:])
+            if k:
+                self._imu_run(samples, arrays, i, i + k, ins, out)
+                i += k
+            if i < n:  # a sample the gate does not pass plainly (or one after a gap): as on_imu
                 gaps = gate.gaps
-                verdict = gate.check(s)
-                if verdict != OK or gate.gaps > gaps:
-                    checked = (s, verdict, gaps)
-                    break
-                run.append(s)
-            if run:
-                self._imu_run(run, ins, out)
-            if checked is not None:
-                out.extend(self._after_gate(*checked))
+                out.extend(self._after_gate(samples[i], gate.check(samples[i]), gaps))
+                i += 1
         return out
 
-    def _imu_run(self, run: list[ImuSample], ins: InsComponent, out: FusionOutput) -> None:
-        """Samples the gate passed, body frame, the filter aligned and no fix waiting: see on_imu_block."""
-        block = ins.step_block(run)
-        window = self._imu_window()
-        imu = self._imu
-        k, m = 0, len(block)
-        for j, s in enumerate(run):
+    def _imu_run(
+        self,
+        samples: Sequence[ImuSample],
+        arrays: SampleArrays,
+        a: int,
+        b: int,
+        ins: InsComponent,
+        out: FusionOutput,
+    ) -> None:
+        """Samples ``a`` to ``b - 1``, passed by the gate, body frame, the filter aligned and no fix waiting.
+
+        The INS integrates them in one call; the covariance is propagated over
+        them in one :meth:`ErrorStateEKF.predict_many`, and the outputs are
+        what :meth:`_on_ins_state` gives for each (it is what runs when the run
+        has a sample it does not cover: a state missing, scale-factor states,
+        ``publish_tf``, ``output.rate``, an interval beyond the gate's).
+        """
+        run = samples[a:b]
+        sub = SampleArrays(arrays.t[a:b], arrays.f[a:b], arrays.w[a:b], arrays.finite[a:b])
+        block = ins.step_block(run, sub)
+        if not self._run_outputs(run, sub, block, out):
+            window = self._imu_window()
+            imu = self._imu
+            k, m = 0, len(block)
+            for j, s in enumerate(run):
+                imu.append(s)
+                while imu[0].t < s.t - window:
+                    imu.popleft()
+                if k < m and block.index[k] == j:
+                    nav = block.states[k]
+                    if self.share_ins:
+                        out.ins.append((nav, block.w_ib_b[k]))
+                    k += 1
+                    out.extend(self._on_ins_state(nav, s))
+
+    def _run_outputs(
+        self, run: Sequence[ImuSample], sub: SampleArrays, block: StateBlock, out: FusionOutput
+    ) -> bool:
+        """:meth:`_on_ins_state` of every state of a run at once; False (nothing done) if it cannot."""
+        assert (
+            self.ekf is not None and self.nav is not None and self.config is not None and self.map is not None
+        )
+        n = len(run)
+        states = block.states
+        if (
+            len(states) != n
+            or block.runs
+            or (n and block.index[-1] != n - 1)
+            or self.s_g is not None
+            or self.odom_frame is not None
+            or float(self.values["output.rate"]) > 0.0
+        ):
+            return False
+        prev = self.nav
+        t = sub.t
+        tau_a = np.diff(t, prepend=prev.t)
+        if not (tau_a.min() > STAMP_TOLERANCE and tau_a.max() <= 1.5 * self.gate.interval):
+            return False  # a state not newer, or an interval _on_ins_state bridges as a gap
+        C_prev = np.array([prev.C_b_e, *(x.C_b_e for x in states[:-1])])
+        r_prev = np.array([prev.r_e, *(x.r_e for x in states[:-1])])
+        P9 = self.ekf.P[:9, :9].copy()
+        propagated = self.ekf.predict_many(
+            C_prev, r_prev, compensate(sub.f, self.b_a, self.s_a), tau_a.tolist()
+        )
+        w = self._w(sub.w)
+        v = self.values
+        gyro_sigma = self.config.noise.gyroscope_noise_density / math.sqrt(self._dt)
+        service, base, map_frame, frame = (
+            self._service_out(),
+            str(v["base_frame"]),
+            str(v["map_frame"]),
+            self.map,
+        )
+        window, keep = self._imu_window(), float(v["ins.buffer_length"])
+        period = float(v["diagnostics_period"])
+        imu, navs, fused = self._imu, self._navs, out.fused
+        share = self.share_ins
+        p = 0
+        next_p = propagated[0][0] if propagated else -1
+        for j in range(n):
+            s = run[j]
+            nav = states[j]
             imu.append(s)
             while imu[0].t < s.t - window:
                 imu.popleft()
-            if k < m and block.index[k] == j:
-                nav = block.states[k]
-                if self.share_ins:
-                    out.ins.append((nav, block.w_ib_b[k]))
-                k += 1
-                out.extend(self._on_ins_state(nav, s))
+            if share:
+                out.ins.append((nav, block.w_ib_b[j]))
+            if j == next_p:
+                P9 = propagated[p][1][:9, :9].copy()
+                p += 1
+                next_p = propagated[p][0] if p < len(propagated) else -1
+            navs.append(nav)
+            while navs[0].t < nav.t - keep:
+                navs.popleft()
+            fused.append(FusedState(nav, w[j], P9, gyro_sigma, frame, service, base, map_frame))
+            if nav.t - self._last_diag_t >= period:
+                self.nav, self._last_ins_t = nav, nav.t
+                out.extend(self._diagnostics(nav.t, force=False))
+        if n:
+            self.nav, self._last_ins_t = states[-1], states[-1].t
+        return True
 
     def _imu_window(self) -> float:
         """Length of the IMU history kept (levelling, course window and INS buffer), s."""

@@ -73,6 +73,47 @@ class ImuGate:
             self.last_t = s.t
         return verdict
 
+    def check_run(self, t: NDArray, finite: NDArray) -> int:
+        """:meth:`check` of samples in arrival order while each is ``ok`` and opens no gap: how many are.
+
+        The samples a vectorised screen finds plain (finite, each newer than
+        the one before by more than 1 ns, no interval beyond ``gap_warning``)
+        are accepted as :meth:`check` accepts them, without a call per sample;
+        the first one that is not is left to :meth:`check`.
+
+        Parameters
+        ----------
+        t : ndarray, shape (N,)
+            Stamps, s.
+        finite : ndarray of bool, shape (N,)
+            True where the sample's values are all finite.
+
+        Returns
+        -------
+        int
+            The number of leading samples accepted (``ok``, no gap counted).
+        """
+        n = len(t)
+        if n == 0:
+            return 0
+        prev = np.empty(n)
+        prev[0] = self.last_t
+        prev[1:] = t[:-1]
+        dt = t - prev
+        bad = ~np.asarray(finite, bool) | ~(t > prev + 1e-9)
+        if math.isfinite(self.last_t):
+            bad |= dt > self.gap_warning
+        else:
+            bad[1:] |= dt[1:] > self.gap_warning
+        stop = np.flatnonzero(bad)
+        k = int(stop[0]) if len(stop) else n
+        if k == 0:
+            return 0
+        first = 0 if math.isfinite(self.last_t) else 1
+        for d in dt[first:k].tolist():
+            self._count_missing(d)
+        self.last_t = float(t[k - 1])
+        return k
 
     def _count_missing(self, dt: float) -> None:
         """Count the samples an interval of ``dt`` s lacks, and track the nominal interval.

@@ -75,6 +75,35 @@ class StateBlock:
         return t, *(np.concatenate([p[k] for p in pieces]) for k in range(2, 6))  # type: ignore[return-value]
 
 
+@dataclass(frozen=True)
+class SampleArrays:
+    """IMU samples as arrays (:func:`sample_arrays`).
+
+    Attributes
+    ----------
+    t : ndarray, shape (N,)
+        Stamps, s.
+    f, w : ndarray, shape (N, 3)
+        Specific force (m/s^2) and angular rate (rad/s), the samples' frame.
+    finite : ndarray of bool, shape (N,)
+        True where the stamp and the six values are finite.
+    """
+
+    t: NDArray
+    f: NDArray
+    w: NDArray
+    finite: NDArray
+
+
+def sample_arrays(samples: Sequence[ImuSample]) -> SampleArrays:
+    """The stamps and values of ``samples`` as arrays (for the block paths of the components)."""
+    t = np.array([s.t for s in samples], float)
+    f = np.array([s.f_ib_b for s in samples], float).reshape(-1, 3)
+    w = np.array([s.w_ib_b for s in samples], float).reshape(-1, 3)
+    finite = np.isfinite(t) & np.isfinite(f).all(axis=1) & np.isfinite(w).all(axis=1)
+    return SampleArrays(t, f, w, finite)
+
+
 @dataclass
 class InsCounters:
     """What the INS dropped or could not apply, for diagnostics."""
@@ -175,7 +204,7 @@ class InsComponent:
             self._states.popleft()
         return state
 
-    def step_block(self, samples: Sequence[ImuSample]) -> StateBlock:
+    def step_block(self, samples: Sequence[ImuSample], arrays: SampleArrays | None = None) -> StateBlock:
         """:meth:`step` of many samples, integrated in one call (:func:`~insgps_ros.nav.strapdown.integrate`).
 
         The same screening, buffer and states as :meth:`step` one sample at a
@@ -183,6 +212,13 @@ class InsComponent:
         later correction, so nothing would re-integrate it). Before
         initialisation, with a mounting rotation, or from a loop on, the
         samples go through :meth:`step` one by one.
+
+        Parameters
+        ----------
+        samples : sequence of ImuSample
+            In arrival order.
+        arrays : SampleArrays, optional
+            The same samples as arrays (:func:`sample_arrays`), if the caller has them.
 
         Returns
         -------
@@ -198,33 +234,29 @@ class InsComponent:
                     block.add(i, state, self.w_ib_b)
                 i += 1
                 continue
-            gate, t_last = self.gate, self.nav.t
-            run: list[int] = []
-            verdict = OK
-            while i < n:
-                sample = samples[i]
-                verdict = gate.check(sample)
-                if verdict != OK or not sample.t > t_last:
-                    break
-                run.append(i)
-                t_last = sample.t
-                i += 1
-            if run:
-                self._integrate_run(samples, run, block)
-            if i < n:  # a sample the gate did not pass plainly (or not newer): as step() does
-                state = self._accept(samples[i], verdict)
+            if arrays is None:
+                arrays = sample_arrays(samples)
+            t = arrays.t
+            # The samples the gate passes plainly, newer than the state: one integration.
+            k = self.gate.check_run(t[i:], arrays.finite[i:]) if samples[i].t > self.nav.t else 0
+            if k:
+                self._integrate_run(arrays, i, i + k, block)
+                i += k
+            if i < n:  # a sample the gate does not pass plainly (or not newer): as step() does
+                state = self._accept(samples[i], self.gate.check(samples[i]))
                 if state is not None:
                     block.add(i, state, self.w_ib_b)
                 i += 1
         return block
 
-    def _integrate_run(self, samples: Sequence[ImuSample], run: list[int], block: StateBlock) -> None:
+    def _integrate_run(self, arrays: SampleArrays, a: int, b: int, block: StateBlock) -> None:
+        """Samples ``a`` to ``b - 1`` (passed by the gate, newer than the state, body frame): integrated."""
         assert self.nav is not None
-        ts = [samples[k].t for k in run]
-        f = np.array([samples[k].f_ib_b for k in run], float).reshape(-1, 3)
-        w = np.array([samples[k].w_ib_b for k in run], float).reshape(-1, 3)
+        ts = arrays.t[a:b].tolist()
+        f, w = arrays.f[a:b], arrays.w[a:b]
         f_hat, w_hat = self._compensated(f, w)
         r, v, C = integrate(self.nav, ts, f_hat, w_hat)
+        run = list(range(a, b))
         if self.free:  # no corrections to re-integrate for: arrays only
             block.runs.append((run, ts, r, v, C, w_hat))
             state = NavState(ts[-1], r[-1], v[-1], C[-1])

@@ -608,22 +608,75 @@ class ErrorStateEKF:
         w_ib_b : ndarray, shape (3,), optional
             Compensated mean angular rate, rad/s (needed with scale-factor states only).
         """
-        C = nav.C_b_e
+        w = None if w_ib_b is None else np.asarray(w_ib_b, float)[None]
+        self.predict_many(nav.C_b_e[None], nav.r_e[None], np.asarray(f_ib_b, float)[None], [tau], w)
+
+    def predict_many(
+        self,
+        C_b_e: NDArray,
+        r_e: NDArray,
+        f_ib_b: NDArray,
+        tau: list[float],
+        w_ib_b: NDArray | None = None,
+    ) -> list[tuple[int, NDArray]]:
+        """:meth:`predict` of ``N`` consecutive samples at once.
+
+        Parameters
+        ----------
+        C_b_e : ndarray, shape (N, 3, 3)
+            Attitude at the start of each sample's interval.
+        r_e : ndarray, shape (N, 3)
+            ECEF position at the start of each interval, m.
+        f_ib_b : ndarray, shape (N, 3)
+            Bias-corrected mean specific force over each interval, body frame, m/s^2.
+        tau : list of float
+            The intervals, s.
+        w_ib_b : ndarray, shape (N, 3), optional
+            Compensated mean angular rates, rad/s (scale-factor states only).
+
+        Returns
+        -------
+        list of (int, ndarray)
+            After each covariance propagation: the sample it followed, and
+            :attr:`P` then (the array object; later propagations make new ones).
+        """
+        out: list[tuple[int, NDArray]] = []
+        interval = self.propagation_interval
+        acc = self._acc_tau
+        a = 0
+        for j, tj in enumerate(tau):
+            acc += tj
+            if acc >= interval:
+                self._accumulate(
+                    C_b_e[a : j + 1], r_e[a : j + 1], f_ib_b[a : j + 1], tau[a : j + 1], w_ib_b, a, acc
+                )
+                self.flush()
+                out.append((j, self.P))
+                a, acc = j + 1, 0.0
+        if a < len(tau):
+            self._accumulate(C_b_e[a:], r_e[a:], f_ib_b[a:], tau[a:], w_ib_b, a, acc)
+        return out
+
+    def _accumulate(
+        self, C: NDArray, r: NDArray, f: NDArray, tau: list[float], w: NDArray | None, a: int, acc: float
+    ) -> None:
+        """Add samples to the interval means of ``F`` (``w``: rows from ``a``); ``acc``: the new time, s."""
         if self._acc_C0 is None:
-            self._acc_C0 = C
-        self._acc_tau += tau
-        self._acc_C += tau * C
-        self._acc_f_e += tau * (C @ f_ib_b)
-        self._acc_r_e = nav.r_e
+            self._acc_C0 = C[0]
+        self._acc_tau = acc
+        tC = np.asarray(tau, float)[:, None, None] * C
+        self._acc_C = self._acc_C + tC.sum(axis=0)
+        self._acc_f_e = self._acc_f_e + (tC @ f[:, :, None]).sum(axis=0)[:, 0]
+        self._acc_r_e = r[-1]
         if self.n_scale:
-            self._acc_Cf += tau * (C * np.asarray(f_ib_b, float))
-            if w_ib_b is not None:
-                w = np.asarray(w_ib_b, float)
-                self._acc_Cw += tau * (C * w)
+            self._acc_Cf = self._acc_Cf + (tC * f[:, None, :]).sum(axis=0)
+            if w is not None:
+                w = w[a : a + len(tau)]
+                self._acc_Cw = self._acc_Cw + (tC * w[:, None, :]).sum(axis=0)
                 if self.n_scale == 12:
-                    self._acc_Cm += tau * (C[:, MISALIGNMENT[0]] * w[MISALIGNMENT[1]])
-        if self._acc_tau >= self.propagation_interval:
-            self.flush()
+                    self._acc_Cm = self._acc_Cm + (
+                        tC[:, :, MISALIGNMENT[0]] * w[:, None, MISALIGNMENT[1]]
+                    ).sum(axis=0)
 
     def flush(self) -> None:
         """Propagate the covariance over the time accumulated by :meth:`predict`."""
