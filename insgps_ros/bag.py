@@ -202,6 +202,10 @@ def _direct_mcap(writer: Writer) -> McapWriter | None:
     )
     if fast_close and _mcap_version()[:2] in ((0, 10), (0, 11)):
         storage.close_chunk = partial(_close_chunk, storage)  # type: ignore[method-assign]
+        bio = _ChunkBuffer()
+        if chunk.bio.tell():
+            bio.write(chunk.bio.getvalue())
+        chunk.bio = bio
     return storage
 
 
@@ -215,27 +219,90 @@ def _mcap_version() -> tuple[int, ...]:
         return ()
 
 
+class _ChunkBuffer:
+    """The open chunk's records as a list of byte strings: ``BytesIO``'s ``write``/``tell``/``getvalue``.
+
+    A chunk of the offline host's output is written once, when it closes, with
+    no growing buffer to copy into and out of (:func:`_close_chunk` writes the
+    pieces of an uncompressed chunk to the file as they are).
+    """
+
+    __slots__ = ("parts", "size")
+
+    def __init__(self) -> None:
+        self.parts: list[bytes | memoryview] = []
+        self.size = 0
+
+    def write(self, data: bytes | memoryview) -> int:
+        if type(data) is not bytes:
+            data = bytes(data)
+        self.parts.append(data)
+        self.size += len(data)
+        return len(data)
+
+    def write_array(self, a: NDArray) -> None:
+        """Append a C-contiguous array's bytes without copying them (the array must not change)."""
+        view = memoryview(a).cast("B")
+        self.parts.append(view)  # type: ignore[arg-type]
+        self.size += len(view)
+
+    def tell(self) -> int:
+        return self.size
+
+    def getvalue(self) -> bytes:
+        return b"".join(self.parts)
+
+    def getbuffer(self) -> memoryview:
+        return memoryview(self.getvalue())
+
+
+def _message_index(msgs: list) -> bytes:
+    """A channel's MessageIndex entries (``(log_time, offset)`` tuples, or (N, 2) arrays of them) as bytes."""
+    pieces: list[NDArray] = []
+    run: list[tuple[int, int]] = []
+    for item in msgs:
+        if isinstance(item, np.ndarray):
+            if run:
+                pieces.append(np.array(run, "<u8").reshape(-1, 2))
+                run = []
+            pieces.append(item)
+        else:
+            run.append(item)
+    if run:
+        pieces.append(np.array(run, "<u8").reshape(-1, 2))
+    return (pieces[0] if len(pieces) == 1 else np.concatenate(pieces)).astype("<u8").tobytes()
+
+
 def _close_chunk(storage: McapWriter) -> None:
     """``McapWriter.close_chunk`` of rosbags 0.10-0.11 with the message indexes packed by numpy.
 
     The same bytes (``test_direct_mcap_append_writes_what_rosbags_writes``); rosbags
     writes every index entry with two calls, a third of the output's writing time.
+    An uncompressed chunk's records go to the file as the pieces they were written in.
     """
     chunk = storage.chunk
-    rec = BytesIO()
-    rec.write(struct.pack("<QQQI", chunk.message_start_time, chunk.message_end_time, chunk.bio.tell(), 0))
-    compressed = storage.compressor(chunk.bio.getvalue())
-    _mcap.write_string(rec, storage.compression)
-    rec.write(struct.pack("<Q", len(compressed)))
-    rec.write(compressed)
+    bio = chunk.bio
+    size = bio.tell()
+    if storage.compression or not isinstance(bio, _ChunkBuffer):
+        data = [storage.compressor(bio.getvalue())]
+    else:
+        data = bio.parts
+    compressed = sum(len(d) for d in data)
+    head = BytesIO()
+    head.write(struct.pack("<QQQI", chunk.message_start_time, chunk.message_end_time, size, 0))
+    _mcap.write_string(head, storage.compression)
+    head.write(struct.pack("<Q", compressed))
     out = storage.bio
     chunk_start = out.tell()
-    _mcap.write_record(out, 0x06, rec)
+    out.write(struct.pack("<BQ", 0x06, head.tell() + compressed))
+    out.write(head.getvalue())
+    for d in data:
+        out.write(d)
     chunk_end = out.tell()
     offsets: list[tuple[int, int]] = []
     for cid, msgs in chunk.msgs.items():
         offsets.append((cid, out.tell()))
-        index = np.array(msgs, "<u8").tobytes()
+        index = _message_index(msgs)
         out.write(struct.pack("<BQHI", 0x07, 6 + len(index), cid, len(index)))
         out.write(index)
     rec = BytesIO()
@@ -253,9 +320,9 @@ def _close_chunk(storage: McapWriter) -> None:
         rec.write(struct.pack("<HQ", cid, offset))
     rec.write(struct.pack("<Q", out.tell() - chunk_end))
     _mcap.write_string(rec, storage.compression)
-    rec.write(struct.pack("<QQ", len(compressed), chunk.bio.tell()))
+    rec.write(struct.pack("<QQ", compressed, size))
     storage.chunks.append(rec)
-    storage.chunk = _mcap.PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
+    storage.chunk = _mcap.PendingChunk(2**63 - 1, 0, _ChunkBuffer(), defaultdict(list))  # type: ignore[arg-type]
 
 
 def _append_mcap(writer: Writer, storage: McapWriter, cid: int, ns: int, data: bytes | memoryview) -> None:
@@ -568,8 +635,19 @@ class BagWriter:
             start = bio.tell()
             stride = 31 + size
             ns_list = ns.tolist()
-            chunk.msgs[conn.id].extend(zip(ns_list, range(start, start + n * stride, stride), strict=True))
-            bio.write(rec.tobytes())
+            if isinstance(bio, _ChunkBuffer):  # (then _close_chunk, which takes arrays, closes the chunk)
+                index = np.empty((n, 2), "<u8")
+                index[:, 0] = ns
+                index[:, 1] = np.arange(start, start + n * stride, stride)
+                chunk.msgs[conn.id].append(index)
+            else:
+                chunk.msgs[conn.id].extend(
+                    zip(ns_list, range(start, start + n * stride, stride), strict=True)
+                )
+            if isinstance(bio, _ChunkBuffer):
+                bio.write_array(rec)
+            else:
+                bio.write(rec.tobytes())
             lo, hi = min(ns_list), max(ns_list)
             chunk.message_start_time = min(chunk.message_start_time, lo)
             chunk.message_end_time = max(chunk.message_end_time, hi)
