@@ -25,10 +25,10 @@ from numpy.typing import NDArray
 from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter, RecordBlock
 from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
-from insgps_ros.graph.fusion import EpochRecord, FusionComponent, FusionOutput
+from insgps_ros.graph.fusion import EpochRecord, FusedState, FusionComponent, FusionOutput
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
-from insgps_ros.graph.ins import InsComponent, StateBlock
+from insgps_ros.graph.ins import InsComponent
 from insgps_ros.graph.msgs import (
     MSGTYPE_DIAGNOSTIC_ARRAY,
     MSGTYPE_IMU,
@@ -56,6 +56,7 @@ from insgps_ros.graph.msgs import (
 )
 from insgps_ros.graph.params import FUSION, INS, imu_error_states, load_params
 from insgps_ros.nav.loosely_coupled import FilterConfig
+from insgps_ros.nav.strapdown import NavState
 from insgps_ros.sim.scenario import load_scenario, matching_parameters, simulate
 
 #: Output topics of the estimation nodes: name -> (type, offered QoS).
@@ -406,7 +407,7 @@ def _block_loop(
             if progress is not None:
                 progress(done / total)
     finally:
-        graph.flush()
+        graph.flush(final=True)
 
 
 class _BlockGraph:
@@ -421,8 +422,10 @@ class _BlockGraph:
     (:mod:`insgps_ros.graph.blocks`). The inputs are copied as blocks too.
     """
 
-    #: Samples decoded and written per block at most.
+    #: Samples decoded and processed per block at most.
     BLOCK = 500
+    #: Outputs are encoded and written every this many samples (numpy calls over whole arrays).
+    WRITE = 2000
 
     def __init__(self, values: dict, ins_values: dict, summary: ReplaySummary) -> None:
         from insgps_ros.bag import typestore
@@ -440,6 +443,11 @@ class _BlockGraph:
         #: Copied records per topic: ``(log times ns, rows or list of records)``.
         self._copies: dict[str, list[tuple[NDArray, NDArray | list[bytes]]]] = {}
         self.encoder = Encoder()
+        # IMU-rate outputs waiting to be written: fused states, INS states and rates, free-INS arrays.
+        self._fused: list[FusedState] = []
+        self._ins: list[tuple[NavState, NDArray]] = []
+        self._free: list[tuple[list[float], NDArray, NDArray, NDArray, NDArray]] = []
+        self._unwritten = 0  # IMU samples processed since the last write
 
     def add_records(self, block: RecordBlock, a: int, e: int, kinds: NDArray, copied: dict[str, str]) -> None:
         """Messages ``a`` to ``e - 1`` of ``block``: no other input among them (IMU and copied records)."""
@@ -498,29 +506,39 @@ class _BlockGraph:
             )
         return out
 
-    def flush(self) -> None:
-        """Process the block of IMU samples and write everything it produced."""
+    def flush(self, final: bool = False) -> None:
+        """Process the block of IMU samples; write outputs every :attr:`WRITE` samples and if ``final``."""
         parts, self.block, self.pending = self.block, [], 0
         samples = self._samples(parts) if parts else []
         self.summary.imu_samples += len(samples)
         out = self.fusion.on_imu_block(samples)
-        fused, ins = out.fused, out.ins
         self.emit(out, block=True)
         # After the fusion: an initialising correction in this block reaches the free INS first.
         free = self.ins_free.step_block(samples)
-        self._write_copies()
-        self._write_states(fused, ins, free)
+        self._fused.extend(out.fused)
+        self._ins.extend(out.ins)
+        if len(free):
+            self._free.append(free.arrays())
+        self._unwritten += len(samples)
+        if final or self._unwritten >= self.WRITE:
+            self._write_copies()
+            self._write_states()
+            self._unwritten = 0
 
-    def _write_states(self, fused: list, ins: list, free: StateBlock | None = None) -> None:
+    def _write_states(self) -> None:
+        """Encode and write the IMU-rate outputs waiting (``/ins/odom``, ``/ins_free/odom``, fused)."""
         w = self.writer
         assert w is not None
         enc = self.encoder
+        fused, ins, free = self._fused, self._ins, self._free
+        self._fused, self._ins, self._free = [], [], []
         if ins and self.publish_ins:
             rates = np.array([r for _, r in ins])
             w.write_block("/ins/odom", *enc.ins([n for n, _ in ins], rates, *INS_FRAMES))
-        if free is not None and len(free):
-            t, *arrays = free.arrays()
-            w.write_block("/ins_free/odom", *enc.ins_arrays(t, tuple(arrays), *INS_FRAMES))  # type: ignore[arg-type]
+        if free:
+            t = [x for f in free for x in f[0]]
+            arrays = tuple(np.concatenate([f[k] for f in free]) for k in range(1, 5))
+            w.write_block("/ins_free/odom", *enc.ins_arrays(t, arrays, *INS_FRAMES))  # type: ignore[arg-type]
         for ns, odom, fix in enc.fused(fused):
             w.write_block("/odometry/filtered", ns, odom)
             w.write_block("/gps/filtered", ns, fix)
@@ -530,8 +548,9 @@ class _BlockGraph:
         w = self.writer
         assert w is not None
         types = w.types
-        if not block and out.fused:
-            self._write_states(out.fused, out.ins)
+        if not block:  # (written with the block's, in stamp order)
+            self._fused.extend(out.fused)
+            self._ins.extend(out.ins)
         for t, statuses in out.diagnostics:
             w.write("/diagnostics", diagnostics_to_msg(types, t, statuses), t_to_ns(t))
         for o in out.gps_odom:

@@ -245,14 +245,25 @@ def fused_arrays(states: Sequence[FusedState]) -> tuple[NDArray, NDArray]:
     """
     frame = states[0].map
     r, v, C = _stack([s.nav for s in states])
-    P = np.array([s.P for s in states], float).reshape(-1, 9, 9)
+    # States between two covariance propagations share one P: its products are made once.
+    first: dict[int, int] = {}
+    unique: list[NDArray] = []
+    index = []
+    for s in states:
+        k = first.get(id(s.P))
+        if k is None:
+            k = first[id(s.P)] = len(unique)
+            unique.append(s.P)
+        index.append(k)
+    P_u = np.array(unique, float).reshape(-1, 9, 9)
     w = np.array([s.w_ib_b for s in states], float).reshape(-1, 3)
     g2 = np.array([s.gyro_sigma for s in states], float) ** 2
     C_map = frame.C_e_map
     R = frame._R_pose
     n = len(states)
-    pose_cov = R @ P @ R.T
-    pose_cov = 0.5 * (pose_cov + np.swapaxes(pose_cov, 1, 2))
+    pose_u = R @ P_u @ R.T
+    pose_cov = (0.5 * (pose_u + np.swapaxes(pose_u, 1, 2)))[index]
+    P = P_u[index]
     twist_cov = np.zeros((n, 6, 6))
     twist_cov[:, 0:3, 0:3] = np.swapaxes(C, 1, 2) @ P[:, 3:6, 3:6] @ C
     twist_cov[:, 3, 3] = twist_cov[:, 4, 4] = twist_cov[:, 5, 5] = g2
@@ -294,7 +305,7 @@ class Encoder:
 
     def fused(self, states: Sequence[FusedState]) -> list[tuple[NDArray, NDArray, NDArray]]:
         """``(stamps_ns, odometry_rows, fix_rows)`` per run of states of one map frame, service, frames."""
-        from insgps_ros.graph.msgs import t_to_ns
+        from insgps_ros.graph.msgs import ts_to_ns
 
         out = []
         start = 0
@@ -310,7 +321,7 @@ class Encoder:
                 end += 1
             run = states[start:end]
             odom, fix = fused_arrays(run)
-            ns = np.array([t_to_ns(s.nav.t) for s in run], np.int64)
+            ns = ts_to_ns([s.nav.t for s in run])
             out.append(
                 (
                     ns,
@@ -325,9 +336,9 @@ class Encoder:
         self, navs: Sequence[NavState], w_ib_b: NDArray, frame_id: str, child_frame_id: str
     ) -> tuple[NDArray, NDArray]:
         """``(stamps_ns, odometry_rows)`` of INS states (``/ins/odom``), rates (N, 3) rad/s."""
-        from insgps_ros.graph.msgs import t_to_ns
+        from insgps_ros.graph.msgs import ts_to_ns
 
-        ns = np.array([t_to_ns(n.t) for n in navs], np.int64)
+        ns = ts_to_ns([n.t for n in navs])
         return ns, self._odom(frame_id, child_frame_id).encode(ns, nav_arrays(navs, w_ib_b))
 
     def ins_arrays(
@@ -338,7 +349,7 @@ class Encoder:
         child_frame_id: str,
     ) -> tuple[NDArray, NDArray]:
         """:meth:`ins` of states given as arrays ``(r_e, v_e, C_b_e, w_ib_b)`` at times ``t`` (s)."""
-        from insgps_ros.graph.msgs import t_to_ns
+        from insgps_ros.graph.msgs import ts_to_ns
 
-        ns = np.array([t_to_ns(x) for x in t], np.int64)
+        ns = ts_to_ns(t)
         return ns, self._odom(frame_id, child_frame_id).encode(ns, nav_arrays_from(*arrays))

@@ -52,7 +52,7 @@ import functools
 import math
 import struct
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -337,6 +337,15 @@ def t_to_ns(t: float) -> int:
     sec = math.floor(t)
     # t - floor(t) is exact in binary floating point, so no precision is lost for large t.
     return sec * _NS_PER_S + round((t - sec) * 1e9)
+
+
+def ts_to_ns(ts: Sequence[float]) -> NDArray:
+    """:func:`t_to_ns` of many times: int64 ns, shape (N,) (one dictionary look-up per remembered stamp)."""
+    new = STAMPS._new
+    ns = [new.get(t) for t in ts]
+    if None in ns:
+        ns = [t_to_ns(t) if k is None else k for t, k in zip(ts, ns, strict=True)]
+    return np.array(ns, np.int64)
 
 
 def ns_to_t(ns: int) -> float:
