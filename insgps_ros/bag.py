@@ -1011,7 +1011,9 @@ class RecordBlock:
         size = int(sizes[0])
         if np.any(sizes != size):
             return None
-        return self.buffer[self.start[index][:, None] + np.arange(size)]
+        mv = memoryview(self.buffer)
+        joined = b"".join([mv[a : a + size] for a in self.start[index].tolist()])
+        return np.frombuffer(joined, np.uint8).reshape(len(index), size)
 
 
 #: MCAP Message record header after the opcode: length, channel id, sequence, log time.

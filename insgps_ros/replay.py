@@ -492,7 +492,6 @@ class _BlockGraph:
 
     def _samples(self, parts: list[NDArray | list[bytes]]) -> list[ImuSample]:
         out: list[ImuSample] = []
-        remember = STAMPS.remember
         for records in parts:
             decoded = imu_block_from_cdr(records)
             if decoded is None:
@@ -501,8 +500,8 @@ class _BlockGraph:
                 continue
             ns, f, w, frame_id = decoded
             out.extend(
-                ImuSample(remember(k), fk, wk, None, frame_id)
-                for k, fk, wk in zip(ns.tolist(), f, w, strict=True)
+                ImuSample(t, fk, wk, None, frame_id)
+                for t, fk, wk in zip(STAMPS.remember_many(ns), f, w, strict=True)
             )
         return out
 

@@ -300,6 +300,16 @@ class StampBook:
             self._old, self._new = new, {}
         return t
 
+    def remember_many(self, ns: NDArray) -> list[float]:
+        """:meth:`remember` of many stamps (int64 ns array): their float times, the same floats."""
+        sec, rem = np.divmod(np.asarray(ns, np.int64), _NS_PER_S)
+        ts = (sec.astype(float) + rem / 1e9).tolist()  # (ns_to_t's operations, element by element)
+        new = self._new
+        new.update(zip(ts, ns.tolist(), strict=True))
+        if len(new) >= self._size:
+            self._old, self._new = new, {}
+        return ts
+
     def get(self, t: float) -> int | None:
         """The remembered stamp (ns) of float time ``t``, or None."""
         ns = self._new.get(t)
