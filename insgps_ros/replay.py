@@ -28,7 +28,7 @@ from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import EpochRecord, FusedState, FusionComponent, FusionOutput
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
-from insgps_ros.graph.ins import InsComponent
+from insgps_ros.graph.ins import InsComponent, SampleArrays
 from insgps_ros.graph.msgs import (
     MSGTYPE_DIAGNOSTIC_ARRAY,
     MSGTYPE_IMU,
@@ -490,30 +490,40 @@ class _BlockGraph:
                             w.write_cdr(topic, d, k)
             items.clear()
 
-    def _samples(self, parts: list[NDArray | list[bytes]]) -> list[ImuSample]:
+    def _samples(self, parts: list[NDArray | list[bytes]]) -> tuple[list[ImuSample], SampleArrays | None]:
+        """The IMU samples of the records, and the same as arrays if every part decoded as a block."""
         out: list[ImuSample] = []
+        t, f, w = [], [], []
+        blocks = True
         for records in parts:
             decoded = imu_block_from_cdr(records)
             if decoded is None:
                 rows = records if isinstance(records, list) else [r.tobytes() for r in records]
                 out.extend(imu_from_cdr(r) for r in rows)
+                blocks = False
                 continue
-            ns, f, w, frame_id = decoded
-            out.extend(
-                ImuSample(t, fk, wk, None, frame_id)
-                for t, fk, wk in zip(STAMPS.remember_many(ns), f, w, strict=True)
-            )
-        return out
+            ns, fb, wb, frame_id = decoded
+            tb = STAMPS.remember_many(ns)
+            out.extend(ImuSample(tk, fk, wk, None, frame_id) for tk, fk, wk in zip(tb, fb, wb, strict=True))
+            t.extend(tb)
+            f.append(fb)
+            w.append(wb)
+        if not blocks or not out:
+            return out, None
+        t_a = np.array(t)
+        f_a, w_a = np.concatenate(f), np.concatenate(w)
+        finite = np.isfinite(t_a) & np.isfinite(f_a).all(axis=1) & np.isfinite(w_a).all(axis=1)
+        return out, SampleArrays(t_a, f_a, w_a, finite)
 
     def flush(self, final: bool = False) -> None:
         """Process the block of IMU samples; write outputs every :attr:`WRITE` samples and if ``final``."""
         parts, self.block, self.pending = self.block, [], 0
-        samples = self._samples(parts) if parts else []
+        samples, arrays = self._samples(parts) if parts else ([], None)
         self.summary.imu_samples += len(samples)
-        out = self.fusion.on_imu_block(samples)
+        out = self.fusion.on_imu_block(samples, arrays)
         self.emit(out, block=True)
         # After the fusion: an initialising correction in this block reaches the free INS first.
-        free = self.ins_free.step_block(samples)
+        free = self.ins_free.step_block(samples, arrays)
         self._fused.extend(out.fused)
         self._ins.extend(out.ins)
         if len(free):

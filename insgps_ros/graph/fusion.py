@@ -30,9 +30,11 @@ from __future__ import annotations
 
 import math
 import re
+import statistics
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from itertools import pairwise
 
 import numpy as np
 from numpy.typing import NDArray
@@ -353,7 +355,7 @@ class FusionComponent:
         gaps = self.gate.gaps
         return self._after_gate(s, self.gate.check(s), gaps)
 
-    def on_imu_block(self, samples: Sequence[ImuSample]) -> FusionOutput:
+    def on_imu_block(self, samples: Sequence[ImuSample], arrays: SampleArrays | None = None) -> FusionOutput:
         """Many ``/imu/data`` samples in arrival order: what :meth:`on_imu` of each gives, in one output.
 
         With the INS hosted (``ins.mode: internal`` or ``share_ins``), the
@@ -361,12 +363,13 @@ class FusionComponent:
         state, the samples the gate passes plainly are integrated by the INS in
         one call (:meth:`InsComponent.step_block`; no correction can come
         between them) and then go through the filter one by one as in
-        :meth:`on_imu`; any other sample is :meth:`on_imu`'s.
+        :meth:`on_imu`; any other sample is :meth:`on_imu`'s. ``arrays``: the
+        samples as arrays (:func:`~insgps_ros.graph.ins.sample_arrays`), if the
+        host has them.
         """
         out = FusionOutput()
         n, i = len(samples), 0
         gate = self.gate
-        arrays: SampleArrays | None = None
         while i < n:
             ins = self.ins
             if not (
@@ -869,7 +872,8 @@ class FusionComponent:
             return out
         self._fix_stamps.append(fix.t)
         if len(self._fix_stamps) >= 3:
-            self._fix_interval = float(np.median(np.diff(self._fix_stamps)))
+            st = list(self._fix_stamps)
+            self._fix_interval = float(statistics.median([b - a for a, b in pairwise(st)]))
         if self._frozen(fix, at_fix):
             self.counters.fixes_frozen += 1
             self._frozen_run += 1
