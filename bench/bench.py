@@ -25,6 +25,7 @@ output bags are deleted after each measurement.
 Usage::
 
     python bench/bench.py [--quick] [--work DIR] [--json FILE]
+    python bench/bench.py --offline [N]          # (a) N times (least CPU), (c), accuracy only
     python bench/bench.py --write-reference      # re-record the reference path
 """
 
@@ -85,6 +86,12 @@ class Config:
     compare_reference: bool = True
     live: tuple[tuple[float, str], ...] = LIVE_RUNS
     live_duration: float = LIVE_DURATION
+    replay_repeats: int = 1  # (a) in this many fresh processes: the least CPU time is reported
+
+    @classmethod
+    def offline(cls, work: Path, repeats: int = 3) -> Config:
+        """(a), (c) and the accuracy only (no per-message timing, no live runs): the replay's figures."""
+        return cls(work, timing={}, live=(), replay_repeats=repeats)
 
     @classmethod
     def quick(cls, work: Path) -> Config:
@@ -493,7 +500,14 @@ def run(config: Config, log: Any = print) -> dict[str, Any]:
     bag = simulated_bag(work, config.replay_duration)
     log("(a) replaying it in a fresh process")
     out = work / "replay_out"
-    replay = replay_in_subprocess(bag, out, keep=True)
+    runs = [
+        replay_in_subprocess(bag, out, keep=k == config.replay_repeats - 1)
+        for k in range(config.replay_repeats)
+    ]
+    replay = dict(min(runs, key=lambda r: r["cpu_s"]))
+    replay["runs"] = len(runs)
+    replay["cpu_s_all"] = [r["cpu_s"] for r in runs]
+    replay["wall_s_all"] = [r["wall_s"] for r in runs]
     results["replay"] = replay
     digest = input_digest(bag)
     if config.compare_reference:
@@ -569,10 +583,17 @@ def format_table(res: dict[str, Any]) -> str:
         f"    x real time           {a['realtime_factor']:8.1f}        "
         f"(CPU time: {a['realtime_factor_cpu']:.1f}; target >= {T['realtime_factor']:g}: "
         f"{_verdict(a['realtime_factor'] >= T['realtime_factor'])})",
-        "",
-        "(b) ins + fusion per IMU message, wall median      p99      max   "
-        f"(target {T['median_ms']:g} / {T['p99_ms']:g} ms)",
     ]
+    if a.get("runs", 1) > 1:
+        cpus = ", ".join(f"{c:.1f}" for c in a["cpu_s_all"])
+        walls = ", ".join(f"{c:.1f}" for c in a["wall_s_all"])
+        lines.append(f"    {a['runs']} runs, the one of least CPU time shown; CPU {cpus} s, wall {walls} s")
+    if res["timing"]:
+        lines += [
+            "",
+            "(b) ins + fusion per IMU message, wall median      p99      max   "
+            f"(target {T['median_ms']:g} / {T['p99_ms']:g} ms)",
+        ]
     for rate, t in res["timing"].items():
         ok = t["median_ms"] <= T["median_ms"] and t["p99_ms"] <= T["p99_ms"]
         lines.append(
@@ -640,6 +661,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=BENCH_DIR / "results.json", help="results file")
     p.add_argument("--quick", action="store_true", help="seconds-long bags: a smoke test, not the benchmark")
     p.add_argument(
+        "--offline",
+        type=int,
+        nargs="?",
+        const=3,
+        metavar="N",
+        help="only (a) (N fresh replays, default 3: the least CPU time), (c) and the accuracy; "
+        "results in bench/results_offline.json unless --json",
+    )
+    p.add_argument(
         "--write-reference",
         action="store_true",
         help="replay and record the reference paths (with the code before an optimisation)",
@@ -653,7 +683,14 @@ def main(argv: list[str] | None = None) -> int:
         for duration in REFERENCE_DURATIONS:
             record_reference(args.work, duration)
         return 0
-    config = Config.quick(args.work) if args.quick else Config(args.work)
+    if args.quick:
+        config = Config.quick(args.work)
+    elif args.offline:
+        config = Config.offline(args.work, args.offline)
+        if args.json == BENCH_DIR / "results.json":
+            args.json = BENCH_DIR / "results_offline.json"
+    else:
+        config = Config(args.work)
 
     def log(line: str) -> None:
         print(f"bench: {line}", file=sys.stderr, flush=True)

@@ -1018,6 +1018,8 @@ class RecordBlock:
 
 #: MCAP Message record header after the opcode: length, channel id, sequence, log time.
 _MCAP_RECORD = struct.Struct("<BQHIQ")
+#: MCAP MessageIndex record header: opcode, length, channel id, length of the entries.
+_MCAP_INDEX = struct.Struct("<BQHI")
 
 
 def _single_mcap(reader: Reader) -> Any:
@@ -1059,6 +1061,12 @@ def _chunk_blocks(storage: Any, wanted: set[str]) -> Iterator[RecordBlock]:
         data = _mcap.decompress(
             _mcap.read_exact(bio, chunk.compressed_size), chunk.compression, chunk.uncompressed_size, crc
         )
+        buffer = np.frombuffer(data, np.uint8)
+        indexed = _indexed_messages(storage, chunk, data, buffer, channel_topic)
+        if indexed is not None:
+            if len(indexed[0]):
+                yield RecordBlock(topics, *indexed, buffer)
+            continue
         end = len(data)
         pos = 0
         tp, ns, st, sz = [], [], [], []
@@ -1083,7 +1091,80 @@ def _chunk_blocks(storage: Any, wanted: set[str]) -> Iterator[RecordBlock]:
         arrays = [np.array(tp, np.int32), ns_a, np.array(st, np.int64), np.array(sz, np.int64)]
         if order is not None:
             arrays = [a[order] for a in arrays]
-        yield RecordBlock(topics, *arrays, np.frombuffer(data, np.uint8))
+        yield RecordBlock(topics, *arrays, buffer)
+
+
+def _indexed_messages(
+    storage: Any, chunk: Any, data: bytes, buffer: NDArray, channel_topic: dict[int, int]
+) -> tuple[NDArray, NDArray, NDArray, NDArray] | None:
+    """A chunk's messages from its MessageIndex records (numpy, no loop over the records), or None.
+
+    Only when the index accounts for every Message record of the chunk: the
+    indexed records are checked in place (opcode, channel, log time) and the
+    bytes between them walked (schemas and channels only). Sorted by log time
+    and then offset, the order of a scan sorted stably by log time.
+
+    Returns
+    -------
+    (topic, ns, start, size) or None
+        As :class:`RecordBlock` takes them (wanted topics only).
+    """
+    if not chunk.message_index_offsets:
+        return None
+    bio = storage.bio
+    cids, logs, offs = [], [], []
+    for cid, offset in chunk.message_index_offsets.items():
+        bio.seek(offset)
+        op, _, c, n = _MCAP_INDEX.unpack(_mcap.read_exact(bio, _MCAP_INDEX.size))
+        if op != 0x07 or c != cid or n % 16:
+            return None
+        e = np.frombuffer(_mcap.read_exact(bio, n), "<u8").reshape(-1, 2)
+        cids.append(np.full(len(e), cid, np.int64))
+        logs.append(e[:, 0])
+        offs.append(e[:, 1])
+    cid_a = np.concatenate(cids)
+    off = np.concatenate(offs).astype(np.int64)
+    log = np.concatenate(logs).astype(np.int64)
+    size = len(data)
+    if len(off) == 0 or off.min() < 0 or off.max() + 31 > size:
+        return None
+    by_off = np.argsort(off, kind="stable")
+    off, log, cid_a = off[by_off], log[by_off], cid_a[by_off]
+
+    def field(at: NDArray, n: int, dtype: str) -> NDArray:
+        return buffer[at[:, None] + np.arange(n)].copy().view(dtype)[:, 0]
+
+    length = field(off + 1, 8, "<u8").astype(np.int64)
+    if (
+        np.any(buffer[off] != 0x05)
+        or np.any(field(off + 9, 2, "<u2") != cid_a)
+        or np.any(field(off + 15, 8, "<u8").astype(np.int64) != log)
+        or np.any(length < 22)
+    ):
+        return None
+    ends = off + 9 + length
+    if np.any(ends[:-1] > off[1:]) or ends[-1] > size:
+        return None
+    # The bytes not covered by indexed messages must hold no Message record.
+    gaps = [(0, int(off[0]))]
+    between = np.flatnonzero(ends[:-1] != off[1:])
+    gaps += [(int(ends[i]), int(off[i + 1])) for i in between.tolist()]
+    gaps.append((int(ends[-1]), size))
+    for a, b in gaps:
+        while a < b:
+            if data[a] == 0x05 or a + 9 > b:
+                return None
+            a += 9 + int.from_bytes(data[a + 1 : a + 9], "little")
+        if a != b:
+            return None
+    lookup = np.full(int(cid_a.max()) + 1, -1, np.int32)
+    for cid, k in channel_topic.items():
+        if cid < len(lookup):
+            lookup[cid] = k
+    topic = lookup[cid_a]
+    keep = topic >= 0
+    order = np.lexsort((off[keep], log[keep]))
+    return topic[keep][order], log[keep][order], (off[keep] + 31)[order], (length[keep] - 22)[order]
 
 
 def _grouped_blocks(messages: Iterator[tuple[str, int, bytes]], size: int = 1000) -> Iterator[RecordBlock]:
