@@ -257,3 +257,27 @@ def _chunks_overlap(r: BagReader) -> bool:
     from insgps_ros.bag import _single_mcap
 
     return _single_mcap(r.messages().reader) is None
+
+
+def test_gate_check_run_accepts_what_check_accepts():
+    """ImuGate.check_run takes the leading samples check() passes plainly, with the same gate state after."""
+    from insgps_ros.graph.inputs import OK, ImuGate
+
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.choice([0.01, 0.01, 0.01, 0.02, 0.0, 0.7, -0.005], 400))
+    finite = rng.random(400) > 0.02
+    a, b = ImuGate(), ImuGate()
+    i = 0
+    while i < len(t):
+        k = a.check_run(t[i:], finite[i:])
+        for j in range(i, i + k):  # the same samples, one by one
+            gaps = b.gaps
+            sample = m.ImuSample(float(t[j]), np.zeros(3) if finite[j] else np.full(3, np.nan), np.zeros(3))
+            assert b.check(sample) == OK and b.gaps == gaps
+        assert (a.last_t, a.interval, a.missing, a.gaps) == (b.last_t, b.interval, b.missing, b.gaps)
+        i += k
+        if i < len(t):  # the one it left: check() for both
+            s = m.ImuSample(float(t[i]), np.zeros(3) if finite[i] else np.full(3, np.nan), np.zeros(3))
+            assert a.check(s) == b.check(s)
+            i += 1
+    assert a.counts == b.counts and a.gaps > 0 and a.counts["duplicate"] > 0
