@@ -33,6 +33,7 @@ from collections.abc import Iterable, Iterator
 from contextlib import suppress
 from functools import cache, partial
 from io import BytesIO
+from itertools import pairwise
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -66,6 +67,7 @@ __all__ = [
     "BagMessage",
     "BagReader",
     "BagWriter",
+    "RecordBlock",
     "decoded",
     "msg_types",
     "typestore",
@@ -200,6 +202,10 @@ def _direct_mcap(writer: Writer) -> McapWriter | None:
     )
     if fast_close and _mcap_version()[:2] in ((0, 10), (0, 11)):
         storage.close_chunk = partial(_close_chunk, storage)  # type: ignore[method-assign]
+        bio = _ChunkBuffer()
+        if chunk.bio.tell():
+            bio.write(chunk.bio.getvalue())
+        chunk.bio = bio
     return storage
 
 
@@ -213,27 +219,90 @@ def _mcap_version() -> tuple[int, ...]:
         return ()
 
 
+class _ChunkBuffer:
+    """The open chunk's records as a list of byte strings: ``BytesIO``'s ``write``/``tell``/``getvalue``.
+
+    A chunk of the offline host's output is written once, when it closes, with
+    no growing buffer to copy into and out of (:func:`_close_chunk` writes the
+    pieces of an uncompressed chunk to the file as they are).
+    """
+
+    __slots__ = ("parts", "size")
+
+    def __init__(self) -> None:
+        self.parts: list[bytes | memoryview] = []
+        self.size = 0
+
+    def write(self, data: bytes | memoryview) -> int:
+        if type(data) is not bytes:
+            data = bytes(data)
+        self.parts.append(data)
+        self.size += len(data)
+        return len(data)
+
+    def write_array(self, a: NDArray) -> None:
+        """Append a C-contiguous array's bytes without copying them (the array must not change)."""
+        view = memoryview(a).cast("B")
+        self.parts.append(view)  # type: ignore[arg-type]
+        self.size += len(view)
+
+    def tell(self) -> int:
+        return self.size
+
+    def getvalue(self) -> bytes:
+        return b"".join(self.parts)
+
+    def getbuffer(self) -> memoryview:
+        return memoryview(self.getvalue())
+
+
+def _message_index(msgs: list) -> bytes:
+    """A channel's MessageIndex entries (``(log_time, offset)`` tuples, or (N, 2) arrays of them) as bytes."""
+    pieces: list[NDArray] = []
+    run: list[tuple[int, int]] = []
+    for item in msgs:
+        if isinstance(item, np.ndarray):
+            if run:
+                pieces.append(np.array(run, "<u8").reshape(-1, 2))
+                run = []
+            pieces.append(item)
+        else:
+            run.append(item)
+    if run:
+        pieces.append(np.array(run, "<u8").reshape(-1, 2))
+    return (pieces[0] if len(pieces) == 1 else np.concatenate(pieces)).astype("<u8").tobytes()
+
+
 def _close_chunk(storage: McapWriter) -> None:
     """``McapWriter.close_chunk`` of rosbags 0.10-0.11 with the message indexes packed by numpy.
 
     The same bytes (``test_direct_mcap_append_writes_what_rosbags_writes``); rosbags
     writes every index entry with two calls, a third of the output's writing time.
+    An uncompressed chunk's records go to the file as the pieces they were written in.
     """
     chunk = storage.chunk
-    rec = BytesIO()
-    rec.write(struct.pack("<QQQI", chunk.message_start_time, chunk.message_end_time, chunk.bio.tell(), 0))
-    compressed = storage.compressor(chunk.bio.getvalue())
-    _mcap.write_string(rec, storage.compression)
-    rec.write(struct.pack("<Q", len(compressed)))
-    rec.write(compressed)
+    bio = chunk.bio
+    size = bio.tell()
+    if storage.compression or not isinstance(bio, _ChunkBuffer):
+        data = [storage.compressor(bio.getvalue())]
+    else:
+        data = bio.parts
+    compressed = sum(len(d) for d in data)
+    head = BytesIO()
+    head.write(struct.pack("<QQQI", chunk.message_start_time, chunk.message_end_time, size, 0))
+    _mcap.write_string(head, storage.compression)
+    head.write(struct.pack("<Q", compressed))
     out = storage.bio
     chunk_start = out.tell()
-    _mcap.write_record(out, 0x06, rec)
+    out.write(struct.pack("<BQ", 0x06, head.tell() + compressed))
+    out.write(head.getvalue())
+    for d in data:
+        out.write(d)
     chunk_end = out.tell()
     offsets: list[tuple[int, int]] = []
     for cid, msgs in chunk.msgs.items():
         offsets.append((cid, out.tell()))
-        index = np.array(msgs, "<u8").tobytes()
+        index = _message_index(msgs)
         out.write(struct.pack("<BQHI", 0x07, 6 + len(index), cid, len(index)))
         out.write(index)
     rec = BytesIO()
@@ -251,9 +320,9 @@ def _close_chunk(storage: McapWriter) -> None:
         rec.write(struct.pack("<HQ", cid, offset))
     rec.write(struct.pack("<Q", out.tell() - chunk_end))
     _mcap.write_string(rec, storage.compression)
-    rec.write(struct.pack("<QQ", len(compressed), chunk.bio.tell()))
+    rec.write(struct.pack("<QQ", compressed, size))
     storage.chunks.append(rec)
-    storage.chunk = _mcap.PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
+    storage.chunk = _mcap.PendingChunk(2**63 - 1, 0, _ChunkBuffer(), defaultdict(list))  # type: ignore[arg-type]
 
 
 def _append_mcap(writer: Writer, storage: McapWriter, cid: int, ns: int, data: bytes | memoryview) -> None:
@@ -566,8 +635,19 @@ class BagWriter:
             start = bio.tell()
             stride = 31 + size
             ns_list = ns.tolist()
-            chunk.msgs[conn.id].extend(zip(ns_list, range(start, start + n * stride, stride), strict=True))
-            bio.write(rec.tobytes())
+            if isinstance(bio, _ChunkBuffer):  # (then _close_chunk, which takes arrays, closes the chunk)
+                index = np.empty((n, 2), "<u8")
+                index[:, 0] = ns
+                index[:, 1] = np.arange(start, start + n * stride, stride)
+                chunk.msgs[conn.id].append(index)
+            else:
+                chunk.msgs[conn.id].extend(
+                    zip(ns_list, range(start, start + n * stride, stride), strict=True)
+                )
+            if isinstance(bio, _ChunkBuffer):
+                bio.write_array(rec)
+            else:
+                bio.write(rec.tobytes())
             lo, hi = min(ns_list), max(ns_list)
             chunk.message_start_time = min(chunk.message_start_time, lo)
             chunk.message_end_time = max(chunk.message_end_time, hi)
@@ -842,6 +922,34 @@ class BagReader:
         except Exception as exc:
             raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
 
+    def record_blocks(self, topics: Iterable[str] | None = None) -> Iterator[RecordBlock]:
+        """:meth:`raw_messages` a block of consecutive messages at a time (:class:`RecordBlock`).
+
+        From a one-file MCAP bag whose chunks do not overlap in time (what
+        ``ros2 bag record`` and :class:`BagWriter` write) a block is a chunk,
+        decompressed and indexed in one pass, without an object per message;
+        from any other bag, a thousand messages of :meth:`raw_messages`. The
+        messages and their order are those of :meth:`raw_messages`.
+
+        Raises
+        ------
+        BagError
+            As :meth:`messages`.
+        """
+        it = self.messages(topics)
+        if not isinstance(it, _Messages):
+            return
+        storage = _single_mcap(it.reader)
+        if storage is None:
+            yield from _grouped_blocks(self.raw_messages(topics))
+            return
+        try:
+            yield from _chunk_blocks(storage, {c.topic for c in it.conns})
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
+
     def _iter(self, reader: Reader, conns: list[Connection]) -> Iterator[tuple[str, int, BagMessage]]:
         ts, path = self.typestore, self.path
         try:
@@ -851,6 +959,240 @@ class BagReader:
             raise
         except Exception as exc:
             raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
+
+
+# --------------------------------------------------------------------------- record blocks
+
+
+class RecordBlock:
+    """Consecutive messages of a bag (in log-time order) as one byte buffer: what the offline host reads.
+
+    Attributes
+    ----------
+    topics : list of str
+        Topic names; ``topic[k]`` is an index into it.
+    topic : ndarray of int, shape (N,)
+        Topic of each message.
+    ns : ndarray of int64, shape (N,)
+        Log times, ns.
+    start, size : ndarray of int64, shape (N,)
+        Offset and length of each message's CDR bytes in ``buffer``.
+    buffer : ndarray of uint8
+        The bytes (e.g. a decompressed MCAP chunk).
+    """
+
+    __slots__ = ("buffer", "ns", "size", "start", "topic", "topics")
+
+    def __init__(
+        self, topics: list[str], topic: NDArray, ns: NDArray, start: NDArray, size: NDArray, buffer: NDArray
+    ) -> None:
+        self.topics, self.topic, self.ns, self.start, self.size, self.buffer = (
+            topics,
+            topic,
+            ns,
+            start,
+            size,
+            buffer,
+        )
+
+    def __len__(self) -> int:
+        return len(self.ns)
+
+    def record(self, i: int) -> bytes:
+        """The CDR bytes of message ``i``."""
+        a = int(self.start[i])
+        return self.buffer[a : a + int(self.size[i])].tobytes()
+
+    def rows(self, index: NDArray) -> NDArray | None:
+        """Messages ``index`` of one length as the rows of a uint8 array (N, L); None if lengths differ."""
+        if len(index) == 0:
+            return np.zeros((0, 0), np.uint8)
+        sizes = self.size[index]
+        size = int(sizes[0])
+        if np.any(sizes != size):
+            return None
+        mv = memoryview(self.buffer)
+        joined = b"".join([mv[a : a + size] for a in self.start[index].tolist()])
+        return np.frombuffer(joined, np.uint8).reshape(len(index), size)
+
+
+#: MCAP Message record header after the opcode: length, channel id, sequence, log time.
+_MCAP_RECORD = struct.Struct("<BQHIQ")
+#: MCAP MessageIndex record header: opcode, length, channel id, length of the entries.
+_MCAP_INDEX = struct.Struct("<BQHI")
+
+
+def _single_mcap(reader: Reader) -> Any:
+    """rosbags' MCAP storage of a one-file bag whose chunks follow each other in time, else None.
+
+    Its chunks can then be read one after the other, each in stamp order
+    (:func:`_chunk_blocks`), which is the order ``Reader.messages`` yields.
+    """
+    storage = getattr(reader, "storage", None)
+    storages = getattr(storage, "storages", None)
+    if storages is not None:
+        if len(storages) != 1 or getattr(storage, "metadata", None) is None:
+            return None
+        if storage.metadata.compression_mode:
+            return None  # (message or file compression)
+        storage = storages[0]
+    if type(storage) is not _mcap.McapReader or not storage.chunks or storage.bio is None:
+        return None
+    chunks = sorted(storage.chunks, key=lambda c: c.chunk_start_offset)
+    for a, b in pairwise(chunks):
+        if a.message_end_time > b.message_start_time:
+            return None  # overlapping chunks: rosbags merges them
+    if not all(c.compression in _mcap.DECOMPRESSORS for c in chunks):
+        return None
+    return storage
+
+
+def _chunk_blocks(storage: Any, wanted: set[str]) -> Iterator[RecordBlock]:
+    """The messages of ``wanted`` topics, a :class:`RecordBlock` per MCAP chunk, in log-time order."""
+    topics = sorted(wanted)
+    index = {name: k for k, name in enumerate(topics)}
+    channel_topic = {cid: index.get(ch.topic, -1) for cid, ch in storage.channels.items()}
+    unpack = _MCAP_RECORD.unpack_from
+    bio = storage.bio
+    for chunk in sorted(storage.chunks, key=lambda c: c.chunk_start_offset):
+        bio.seek(chunk.chunk_start_offset + 9 + 24)
+        crc = int.from_bytes(_mcap.read_exact(bio, 4), "little")
+        bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
+        data = _mcap.decompress(
+            _mcap.read_exact(bio, chunk.compressed_size), chunk.compression, chunk.uncompressed_size, crc
+        )
+        buffer = np.frombuffer(data, np.uint8)
+        indexed = _indexed_messages(storage, chunk, data, buffer, channel_topic)
+        if indexed is not None:
+            if len(indexed[0]):
+                yield RecordBlock(topics, *indexed, buffer)
+            continue
+        end = len(data)
+        pos = 0
+        tp, ns, st, sz = [], [], [], []
+        while pos < end:
+            if data[pos] == 0x05:
+                _, length, cid, _, log = unpack(data, pos)
+                k = channel_topic.get(cid, -1)
+                if k >= 0:
+                    tp.append(k)
+                    ns.append(log)
+                    st.append(pos + 31)
+                    sz.append(length - 22)
+            else:
+                length = int.from_bytes(data[pos + 1 : pos + 9], "little")
+            pos += 9 + length
+        if pos != end:
+            raise BagError(f"truncated record in the MCAP chunk at offset {chunk.chunk_start_offset}")
+        if not ns:
+            continue
+        ns_a = np.array(ns, np.int64)
+        order = None if np.all(ns_a[1:] >= ns_a[:-1]) else np.argsort(ns_a, kind="stable")
+        arrays = [np.array(tp, np.int32), ns_a, np.array(st, np.int64), np.array(sz, np.int64)]
+        if order is not None:
+            arrays = [a[order] for a in arrays]
+        yield RecordBlock(topics, *arrays, buffer)
+
+
+def _indexed_messages(
+    storage: Any, chunk: Any, data: bytes, buffer: NDArray, channel_topic: dict[int, int]
+) -> tuple[NDArray, NDArray, NDArray, NDArray] | None:
+    """A chunk's messages from its MessageIndex records (numpy, no loop over the records), or None.
+
+    Only when the index accounts for every Message record of the chunk: the
+    indexed records are checked in place (opcode, channel, log time) and the
+    bytes between them walked (schemas and channels only). Sorted by log time
+    and then offset, the order of a scan sorted stably by log time.
+
+    Returns
+    -------
+    (topic, ns, start, size) or None
+        As :class:`RecordBlock` takes them (wanted topics only).
+    """
+    if not chunk.message_index_offsets:
+        return None
+    bio = storage.bio
+    cids, logs, offs = [], [], []
+    for cid, offset in chunk.message_index_offsets.items():
+        bio.seek(offset)
+        op, _, c, n = _MCAP_INDEX.unpack(_mcap.read_exact(bio, _MCAP_INDEX.size))
+        if op != 0x07 or c != cid or n % 16:
+            return None
+        e = np.frombuffer(_mcap.read_exact(bio, n), "<u8").reshape(-1, 2)
+        cids.append(np.full(len(e), cid, np.int64))
+        logs.append(e[:, 0])
+        offs.append(e[:, 1])
+    cid_a = np.concatenate(cids)
+    off = np.concatenate(offs).astype(np.int64)
+    log = np.concatenate(logs).astype(np.int64)
+    size = len(data)
+    if len(off) == 0 or off.min() < 0 or off.max() + 31 > size:
+        return None
+    by_off = np.argsort(off, kind="stable")
+    off, log, cid_a = off[by_off], log[by_off], cid_a[by_off]
+
+    def field(at: NDArray, n: int, dtype: str) -> NDArray:
+        return buffer[at[:, None] + np.arange(n)].copy().view(dtype)[:, 0]
+
+    length = field(off + 1, 8, "<u8").astype(np.int64)
+    if (
+        np.any(buffer[off] != 0x05)
+        or np.any(field(off + 9, 2, "<u2") != cid_a)
+        or np.any(field(off + 15, 8, "<u8").astype(np.int64) != log)
+        or np.any(length < 22)
+    ):
+        return None
+    ends = off + 9 + length
+    if np.any(ends[:-1] > off[1:]) or ends[-1] > size:
+        return None
+    # The bytes not covered by indexed messages must hold no Message record.
+    gaps = [(0, int(off[0]))]
+    between = np.flatnonzero(ends[:-1] != off[1:])
+    gaps += [(int(ends[i]), int(off[i + 1])) for i in between.tolist()]
+    gaps.append((int(ends[-1]), size))
+    for a, b in gaps:
+        while a < b:
+            if data[a] == 0x05 or a + 9 > b:
+                return None
+            a += 9 + int.from_bytes(data[a + 1 : a + 9], "little")
+        if a != b:
+            return None
+    lookup = np.full(int(cid_a.max()) + 1, -1, np.int32)
+    for cid, k in channel_topic.items():
+        if cid < len(lookup):
+            lookup[cid] = k
+    topic = lookup[cid_a]
+    keep = topic >= 0
+    order = np.lexsort((off[keep], log[keep]))
+    return topic[keep][order], log[keep][order], (off[keep] + 31)[order], (length[keep] - 22)[order]
+
+
+def _grouped_blocks(messages: Iterator[tuple[str, int, bytes]], size: int = 1000) -> Iterator[RecordBlock]:
+    """:class:`RecordBlock` of ``size`` messages at a time from ``(topic, stamp_ns, data)``."""
+    index: dict[str, int] = {}
+    topics: list[str] = []
+    tp, ns, parts = [], [], []
+    for topic, stamp_ns, data in messages:
+        k = index.get(topic)
+        if k is None:
+            k = index[topic] = len(topics)
+            topics.append(topic)
+        tp.append(k)
+        ns.append(stamp_ns)
+        parts.append(bytes(data))
+        if len(parts) >= size:
+            yield _joined(topics, tp, ns, parts)
+            tp, ns, parts = [], [], []
+    if parts:
+        yield _joined(topics, tp, ns, parts)
+
+
+def _joined(topics: list[str], tp: list[int], ns: list[int], parts: list[bytes]) -> RecordBlock:
+    sizes = np.array([len(p) for p in parts], np.int64)
+    starts = np.zeros(len(parts), np.int64)
+    np.cumsum(sizes[:-1], out=starts[1:])
+    buffer = np.frombuffer(b"".join(parts), np.uint8)
+    return RecordBlock(list(topics), np.array(tp, np.int32), np.array(ns, np.int64), starts, sizes, buffer)
 
 
 class _Messages:

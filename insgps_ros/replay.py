@@ -20,14 +20,15 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from numpy.typing import NDArray
 
-from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter
-from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
+from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter, RecordBlock
+from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
-from insgps_ros.graph.fusion import EpochRecord, FusionComponent, FusionOutput
+from insgps_ros.graph.fusion import EpochRecord, FusedState, FusionComponent, FusionOutput
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
-from insgps_ros.graph.ins import InsComponent, StateBlock
+from insgps_ros.graph.ins import InsComponent, SampleArrays
 from insgps_ros.graph.msgs import (
     MSGTYPE_DIAGNOSTIC_ARRAY,
     MSGTYPE_IMU,
@@ -35,12 +36,14 @@ from insgps_ros.graph.msgs import (
     MSGTYPE_ODOMETRY,
     MSGTYPE_POSE_COV_STAMPED,
     MSGTYPE_TF,
+    STAMPS,
     ImuSample,
     Odom,
     diagnostics_to_msg,
     fix_from_msg,
     fix_to_cdr,
     fix_to_msg,
+    imu_from_cdr,
     imu_from_msg,
     imu_to_cdr,
     imu_to_msg,
@@ -53,6 +56,7 @@ from insgps_ros.graph.msgs import (
 )
 from insgps_ros.graph.params import FUSION, INS, imu_error_states, load_params
 from insgps_ros.nav.loosely_coupled import FilterConfig
+from insgps_ros.nav.strapdown import NavState
 from insgps_ros.sim.scenario import load_scenario, matching_parameters, simulate
 
 #: Output topics of the estimation nodes: name -> (type, offered QoS).
@@ -363,18 +367,32 @@ def _block_loop(
     progress: Callable[[float], None] | None,
     total: int,
 ) -> None:
-    """The replay's message loop with IMU samples in blocks (between the other inputs' messages)."""
+    """The replay's message loop with IMU samples in blocks (between the other inputs' messages).
+
+    The bag is read a :class:`~insgps_ros.bag.RecordBlock` at a time; IMU
+    records and copied records go to the graph as rows of arrays, the
+    messages of the other inputs (GNSS, GNSS velocity, set_pose) one by one,
+    each after the IMU samples before it.
+    """
     imu_topic, gnss_topic, vel_topic, set_pose = inputs
+    events = {t for t in (gnss_topic, vel_topic, set_pose) if t}
+    done = 0
     try:
-        for n, (topic, stamp_ns, data) in enumerate(reader.raw_messages()):
-            if topic == imu_topic:
-                graph.add_imu(data, stamp_ns)
-                if topic in copied:
-                    graph.copy(topic, data, stamp_ns)
-                if len(graph.block) >= _BlockGraph.BLOCK:
-                    graph.flush()
-            elif topic == gnss_topic or topic == vel_topic or topic == set_pose:
+        for block in reader.record_blocks():
+            # Per topic of the block: 1 IMU, 2 another input, 0 anything else.
+            kinds = np.array([1 if t == imu_topic else 2 if t in events else 0 for t in block.topics])
+            n = len(block)
+            a = 0
+            for e in [*np.flatnonzero(kinds[block.topic] == 2).tolist(), n]:
+                if e > a:
+                    graph.add_records(block, a, e, kinds, copied)
+                    if graph.pending >= _BlockGraph.BLOCK:
+                        graph.flush()
+                if e == n:
+                    break
+                a = e + 1
                 graph.flush()
+                topic, stamp_ns, data = block.topics[block.topic[e]], int(block.ns[e]), block.record(e)
                 if topic in copied:
                     graph.copy(topic, data, stamp_ns)
                 msg = BagMessage(copied.get(topic) or MSGTYPE_NAVSATFIX, data, graph.typestore, reader.path)
@@ -385,12 +403,11 @@ def _block_loop(
                     graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
                 else:
                     graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
-            elif topic in copied:
-                graph.copy(topic, data, stamp_ns)
-            if progress is not None and n % 2000 == 0:
-                progress(n / total)
+            done += n
+            if progress is not None:
+                progress(done / total)
     finally:
-        graph.flush()
+        graph.flush(final=True)
 
 
 class _BlockGraph:
@@ -405,8 +422,10 @@ class _BlockGraph:
     (:mod:`insgps_ros.graph.blocks`). The inputs are copied as blocks too.
     """
 
-    #: Samples decoded and written per block at most.
+    #: Samples decoded and processed per block at most.
     BLOCK = 500
+    #: Outputs are encoded and written every this many samples (numpy calls over whole arrays).
+    WRITE = 2000
 
     def __init__(self, values: dict, ins_values: dict, summary: ReplaySummary) -> None:
         from insgps_ros.bag import typestore
@@ -418,17 +437,40 @@ class _BlockGraph:
         self.writer: BagWriter | None = None
         self.typestore = typestore()
         self.log: list[tuple[int, str]] = []
-        self.block: list[tuple[bytes, int]] = []
-        self._copies: dict[str, list[tuple[bytes, int]]] = {}
+        #: IMU records waiting for :meth:`flush`: rows (N, L) uint8, or a list of records of other layouts.
+        self.block: list[NDArray | list[bytes]] = []
+        self.pending = 0  # IMU records in ``block``
+        #: Copied records per topic: ``(log times ns, rows or list of records)``.
+        self._copies: dict[str, list[tuple[NDArray, NDArray | list[bytes]]]] = {}
         self.encoder = Encoder()
+        # IMU-rate outputs waiting to be written: fused states, INS states and rates, free-INS arrays.
+        self._fused: list[FusedState] = []
+        self._ins: list[tuple[NavState, NDArray]] = []
+        self._free: list[tuple[list[float], NDArray, NDArray, NDArray, NDArray]] = []
+        self._unwritten = 0  # IMU samples processed since the last write
 
-    def add_imu(self, data: bytes, stamp_ns: int) -> None:
-        """One ``/imu/data`` record of the input (log time ``stamp_ns``)."""
-        self.block.append((data, stamp_ns))
+    def add_records(self, block: RecordBlock, a: int, e: int, kinds: NDArray, copied: dict[str, str]) -> None:
+        """Messages ``a`` to ``e - 1`` of ``block``: no other input among them (IMU and copied records)."""
+        topic = block.topic[a:e]
+        for k, name in enumerate(block.topics):
+            if kinds[k] != 1 and name not in copied:
+                continue
+            index = np.flatnonzero(topic == k) + a
+            if len(index) == 0:
+                continue
+            rows = block.rows(index)
+            records: NDArray | list[bytes] = (
+                rows if rows is not None else [block.record(i) for i in index.tolist()]
+            )
+            if kinds[k] == 1:
+                self.block.append(records)
+                self.pending += len(index)
+            if name in copied:
+                self._copies.setdefault(name, []).append((block.ns[index], records))
 
     def copy(self, topic: str, data: bytes, stamp_ns: int) -> None:
         """An input record copied into the output."""
-        self._copies.setdefault(topic, []).append((data, stamp_ns))
+        self._copies.setdefault(topic, []).append((np.array([stamp_ns], np.int64), [data]))
 
     def _write_copies(self) -> None:
         w = self.writer
@@ -436,39 +478,76 @@ class _BlockGraph:
         for topic, items in self._copies.items():
             if not items:
                 continue
-            size = len(items[0][0])
-            if len(items) > 1 and all(len(d) == size for d, _ in items):
-                rows = np.frombuffer(b"".join(d for d, _ in items), np.uint8).reshape(len(items), size)
-                w.write_block(topic, np.array([ns for _, ns in items], np.int64), rows)
+            if all(isinstance(r, np.ndarray) for _, r in items) and len({r.shape[1] for _, r in items}) == 1:
+                rows = np.concatenate([r for _, r in items])  # type: ignore[misc]
+                w.write_block(topic, np.concatenate([ns for ns, _ in items]), rows)
             else:
-                for d, ns in items:
-                    w.write_cdr(topic, d, ns)
+                for ns, records in items:
+                    if isinstance(records, np.ndarray):
+                        w.write_block(topic, ns, records)
+                    else:
+                        for d, k in zip(records, ns.tolist(), strict=True):
+                            w.write_cdr(topic, d, k)
             items.clear()
 
-    def flush(self) -> None:
-        """Process the block of IMU samples and write everything it produced."""
-        records = [d for d, _ in self.block]
-        self.block = []
-        samples = imu_samples_from_cdr(records) if records else []
+    def _samples(self, parts: list[NDArray | list[bytes]]) -> tuple[list[ImuSample], SampleArrays | None]:
+        """The IMU samples of the records, and the same as arrays if every part decoded as a block."""
+        out: list[ImuSample] = []
+        t, f, w = [], [], []
+        blocks = True
+        for records in parts:
+            decoded = imu_block_from_cdr(records)
+            if decoded is None:
+                rows = records if isinstance(records, list) else [r.tobytes() for r in records]
+                out.extend(imu_from_cdr(r) for r in rows)
+                blocks = False
+                continue
+            ns, fb, wb, frame_id = decoded
+            tb = STAMPS.remember_many(ns)
+            out.extend(ImuSample(tk, fk, wk, None, frame_id) for tk, fk, wk in zip(tb, fb, wb, strict=True))
+            t.extend(tb)
+            f.append(fb)
+            w.append(wb)
+        if not blocks or not out:
+            return out, None
+        t_a = np.array(t)
+        f_a, w_a = np.concatenate(f), np.concatenate(w)
+        finite = np.isfinite(t_a) & np.isfinite(f_a).all(axis=1) & np.isfinite(w_a).all(axis=1)
+        return out, SampleArrays(t_a, f_a, w_a, finite)
+
+    def flush(self, final: bool = False) -> None:
+        """Process the block of IMU samples; write outputs every :attr:`WRITE` samples and if ``final``."""
+        parts, self.block, self.pending = self.block, [], 0
+        samples, arrays = self._samples(parts) if parts else ([], None)
         self.summary.imu_samples += len(samples)
-        out = self.fusion.on_imu_block(samples)
-        fused, ins = out.fused, out.ins
+        out = self.fusion.on_imu_block(samples, arrays)
         self.emit(out, block=True)
         # After the fusion: an initialising correction in this block reaches the free INS first.
-        free = self.ins_free.step_block(samples)
-        self._write_copies()
-        self._write_states(fused, ins, free)
+        free = self.ins_free.step_block(samples, arrays)
+        self._fused.extend(out.fused)
+        self._ins.extend(out.ins)
+        if len(free):
+            self._free.append(free.arrays())
+        self._unwritten += len(samples)
+        if final or self._unwritten >= self.WRITE:
+            self._write_copies()
+            self._write_states()
+            self._unwritten = 0
 
-    def _write_states(self, fused: list, ins: list, free: StateBlock | None = None) -> None:
+    def _write_states(self) -> None:
+        """Encode and write the IMU-rate outputs waiting (``/ins/odom``, ``/ins_free/odom``, fused)."""
         w = self.writer
         assert w is not None
         enc = self.encoder
+        fused, ins, free = self._fused, self._ins, self._free
+        self._fused, self._ins, self._free = [], [], []
         if ins and self.publish_ins:
             rates = np.array([r for _, r in ins])
             w.write_block("/ins/odom", *enc.ins([n for n, _ in ins], rates, *INS_FRAMES))
-        if free is not None and len(free):
-            t, *arrays = free.arrays()
-            w.write_block("/ins_free/odom", *enc.ins_arrays(t, tuple(arrays), *INS_FRAMES))  # type: ignore[arg-type]
+        if free:
+            t = [x for f in free for x in f[0]]
+            arrays = tuple(np.concatenate([f[k] for f in free]) for k in range(1, 5))
+            w.write_block("/ins_free/odom", *enc.ins_arrays(t, arrays, *INS_FRAMES))  # type: ignore[arg-type]
         for ns, odom, fix in enc.fused(fused):
             w.write_block("/odometry/filtered", ns, odom)
             w.write_block("/gps/filtered", ns, fix)
@@ -478,8 +557,9 @@ class _BlockGraph:
         w = self.writer
         assert w is not None
         types = w.types
-        if not block and out.fused:
-            self._write_states(out.fused, out.ins)
+        if not block:  # (written with the block's, in stamp order)
+            self._fused.extend(out.fused)
+            self._ins.extend(out.ins)
         for t, statuses in out.diagnostics:
             w.write("/diagnostics", diagnostics_to_msg(types, t, statuses), t_to_ns(t))
         for o in out.gps_odom:

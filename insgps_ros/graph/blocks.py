@@ -51,13 +51,17 @@ _RAD2DEG = 180.0 / np.pi
 # --------------------------------------------------------------------------------------- decoding
 
 
-def imu_block_from_cdr(records: Sequence[bytes | memoryview]) -> tuple[NDArray, NDArray, NDArray, str] | None:
+def imu_block_from_cdr(
+    records: Sequence[bytes | memoryview] | NDArray,
+) -> tuple[NDArray, NDArray, NDArray, str] | None:
     """Decode ``sensor_msgs/Imu`` CDR records of one layout in one numpy call.
 
     Parameters
     ----------
-    records : sequence of bytes
-        CDR records (with the encapsulation header), as read from a bag.
+    records : sequence of bytes, or ndarray of uint8, shape (N, L)
+        CDR records (with the encapsulation header), as read from a bag; or
+        records of one length as the rows of an array
+        (:meth:`insgps_ros.bag.RecordBlock.rows`).
 
     Returns
     -------
@@ -67,18 +71,27 @@ def imu_block_from_cdr(records: Sequence[bytes | memoryview]) -> tuple[NDArray, 
         are not all little-endian CDR of one length and frame id, or one of them
         carries an orientation (the per-message decoder handles those).
     """
-    if not records:
+    if len(records) == 0:
         return None
-    first = bytes(records[0][:16])
-    size = len(records[0])
-    if len(first) < 16 or first[0] != 0 or first[1] != 1:
+    if isinstance(records, np.ndarray):
+        raw = records
+        size = raw.shape[1] if raw.ndim == 2 else 0
+        if raw.ndim != 2 or raw.dtype != np.uint8 or size < 16:
+            return None
+        first = raw[0, :16].tobytes()
+    else:
+        first = bytes(records[0][:16])
+        size = len(records[0])
+        if len(first) < 16 or any(len(r) != size for r in records):
+            return None
+        raw = np.frombuffer(b"".join(records), np.uint8).reshape(len(records), size)
+    if first[0] != 0 or first[1] != 1:
         return None
     n_str = int.from_bytes(first[12:16], "little")
     pos = 12 + n_str
     body = 4 + pos + (-pos % 8)
-    if body + 37 * 8 != size or any(len(r) != size for r in records):
+    if body + 37 * 8 != size:
         return None
-    raw = np.frombuffer(b"".join(records), np.uint8).reshape(len(records), size)
     head = raw[:, 12 : 16 + n_str]
     if np.any(head != head[0]):
         return None  # frame ids differ
@@ -102,10 +115,8 @@ def imu_samples_from_cdr(records: Sequence[bytes | memoryview]) -> list[ImuSampl
     if decoded is None:
         return [imu_from_cdr(r) for r in records]
     ns, f, w, frame_id = decoded
-    remember = STAMPS.remember
-    return [
-        ImuSample(remember(k), fk, wk, None, frame_id) for k, fk, wk in zip(ns.tolist(), f, w, strict=True)
-    ]
+    t = STAMPS.remember_many(ns)
+    return [ImuSample(tk, fk, wk, None, frame_id) for tk, fk, wk in zip(t, f, w, strict=True)]
 
 
 # --------------------------------------------------------------------------------------- encoding
@@ -251,14 +262,25 @@ def fused_arrays(states: Sequence[FusedState]) -> tuple[NDArray, NDArray]:
     """
     frame = states[0].map
     r, v, C = _stack([s.nav for s in states])
-    P = np.array([s.P for s in states], float).reshape(-1, 9, 9)
+    # States between two covariance propagations share one P: its products are made once.
+    first: dict[int, int] = {}
+    unique: list[NDArray] = []
+    index = []
+    for s in states:
+        k = first.get(id(s.P))
+        if k is None:
+            k = first[id(s.P)] = len(unique)
+            unique.append(s.P)
+        index.append(k)
+    P_u = np.array(unique, float).reshape(-1, 9, 9)
     w = np.array([s.w_ib_b for s in states], float).reshape(-1, 3)
     g2 = np.array([s.gyro_sigma for s in states], float) ** 2
     C_map = frame.C_e_map
     R = frame._R_pose
     n = len(states)
-    pose_cov = R @ P @ R.T
-    pose_cov = 0.5 * (pose_cov + np.swapaxes(pose_cov, 1, 2))
+    pose_u = R @ P_u @ R.T
+    pose_cov = (0.5 * (pose_u + np.swapaxes(pose_u, 1, 2)))[index]
+    P = P_u[index]
     twist_cov = np.zeros((n, 6, 6))
     twist_cov[:, 0:3, 0:3] = np.swapaxes(C, 1, 2) @ P[:, 3:6, 3:6] @ C
     twist_cov[:, 3, 3] = twist_cov[:, 4, 4] = twist_cov[:, 5, 5] = g2
@@ -300,7 +322,7 @@ class Encoder:
 
     def fused(self, states: Sequence[FusedState]) -> list[tuple[NDArray, NDArray, NDArray]]:
         """``(stamps_ns, odometry_rows, fix_rows)`` per run of states of one map frame, service, frames."""
-        from insgps_ros.graph.msgs import t_to_ns
+        from insgps_ros.graph.msgs import ts_to_ns
 
         out = []
         start = 0
@@ -316,7 +338,7 @@ class Encoder:
                 end += 1
             run = states[start:end]
             odom, fix = fused_arrays(run)
-            ns = np.array([t_to_ns(s.nav.t) for s in run], np.int64)
+            ns = ts_to_ns([s.nav.t for s in run])
             out.append(
                 (
                     ns,
@@ -331,9 +353,9 @@ class Encoder:
         self, navs: Sequence[NavState], w_ib_b: NDArray, frame_id: str, child_frame_id: str
     ) -> tuple[NDArray, NDArray]:
         """``(stamps_ns, odometry_rows)`` of INS states (``/ins/odom``), rates (N, 3) rad/s."""
-        from insgps_ros.graph.msgs import t_to_ns
+        from insgps_ros.graph.msgs import ts_to_ns
 
-        ns = np.array([t_to_ns(n.t) for n in navs], np.int64)
+        ns = ts_to_ns([n.t for n in navs])
         return ns, self._odom(frame_id, child_frame_id).encode(ns, nav_arrays(navs, w_ib_b))
 
     def ins_arrays(
@@ -344,7 +366,7 @@ class Encoder:
         child_frame_id: str,
     ) -> tuple[NDArray, NDArray]:
         """:meth:`ins` of states given as arrays ``(r_e, v_e, C_b_e, w_ib_b)`` at times ``t`` (s)."""
-        from insgps_ros.graph.msgs import t_to_ns
+        from insgps_ros.graph.msgs import ts_to_ns
 
-        ns = np.array([t_to_ns(x) for x in t], np.int64)
+        ns = ts_to_ns(t)
         return ns, self._odom(frame_id, child_frame_id).encode(ns, nav_arrays_from(*arrays))

@@ -52,7 +52,7 @@ import functools
 import math
 import struct
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -300,6 +300,16 @@ class StampBook:
             self._old, self._new = new, {}
         return t
 
+    def remember_many(self, ns: NDArray) -> list[float]:
+        """:meth:`remember` of many stamps (int64 ns array): their float times, the same floats."""
+        sec, rem = np.divmod(np.asarray(ns, np.int64), _NS_PER_S)
+        ts = (sec.astype(float) + rem / 1e9).tolist()  # (ns_to_t's operations, element by element)
+        new = self._new
+        new.update(zip(ts, ns.tolist(), strict=True))
+        if len(new) >= self._size:
+            self._old, self._new = new, {}
+        return ts
+
     def get(self, t: float) -> int | None:
         """The remembered stamp (ns) of float time ``t``, or None."""
         ns = self._new.get(t)
@@ -337,6 +347,15 @@ def t_to_ns(t: float) -> int:
     sec = math.floor(t)
     # t - floor(t) is exact in binary floating point, so no precision is lost for large t.
     return sec * _NS_PER_S + round((t - sec) * 1e9)
+
+
+def ts_to_ns(ts: Sequence[float]) -> NDArray:
+    """:func:`t_to_ns` of many times: int64 ns, shape (N,) (one dictionary look-up per remembered stamp)."""
+    new = STAMPS._new
+    ns = [new.get(t) for t in ts]
+    if None in ns:
+        ns = [t_to_ns(t) if k is None else k for t, k in zip(ts, ns, strict=True)]
+    return np.array(ns, np.int64)
 
 
 def ns_to_t(ns: int) -> float:
