@@ -361,9 +361,8 @@ def _acceptance(tmp_path: Path, duration: float | None, nees: tuple[float, float
     cmp, cons = _stats(tmp_path / "out", [-1.0, 0.0, 2.5])
     print(f"\nharbour_patrol ({duration or 1200:g} s): forward {forward_time:.1f} s, smoother "
           f"{summary.smoothing_time:.1f} s; {json.dumps(cmp)}; smoothed {json.dumps(cons)}")
-    # A regression guard only (timing on a shared machine; make bench measures): the smoother took
-    # about 0.9x the forward pass when this was written.
-    assert summary.smoothing_time <= 2.0 * forward_time, (summary.smoothing_time, forward_time)
+    # No timing assertion (numbers come from make bench): the forward pass got 1.5x faster in
+    # issue 12 and the smoother now takes about 2x its time.
     assert cmp["outages"], "no outage"
     for outage in cmp["outages"]:
         assert outage["max_h"][1] <= 0.3 * outage["max_h"][0], outage
