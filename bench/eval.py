@@ -56,6 +56,14 @@ from insgps_ros.sim.trajectory import ideal_imu
 
 SCENARIO = "harbour_patrol"
 OUTAGE = (635.0, 695.0)  # s: around the 180 deg turn at 650-680 s
+#: Outage added to the scenario (harbour_patrol's own are 15 and 30 s); None: the scenario's first.
+EXTRA_OUTAGE: tuple[float, float] | None = OUTAGE
+#: ``--scenario``: name -> (extra outage or None, default duration or None for the whole run).
+#: ``sea_trial_60n`` is the held-out run (issue 11): nothing is tuned on it.
+SCENARIOS: dict[str, tuple[tuple[float, float] | None, float | None]] = {
+    "harbour_patrol": ((635.0, 695.0), 760.0),
+    "sea_trial_60n": (None, None),
+}
 GRADES = ("tactical", "industrial", "consumer")
 AFTER = 30.0  # statistics over t >= AFTER, s
 DURATION = 760.0  # s simulated by default (the 20-minute scenario's first 760 s: outage at 635-695 s)
@@ -68,6 +76,8 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "21": {"filter.scale_factors": True},
     "27": {"filter.scale_factors": True, "filter.gyro_misalignment": True},
 }
+# Experiment variants: INSGPS_EVAL_CONFIGS='{"name": {...params...}}' adds configs.
+CONFIGS.update(json.loads(os.environ.get("INSGPS_EVAL_CONFIGS", "{}")))
 BUDGET_TERMS = (
     "position",
     "velocity",
@@ -88,16 +98,26 @@ BUDGET_TERMS = (
 BUDGET_REFERENCE = 15.0
 
 
-def scenario(grade: str, outage: tuple[float, float] = OUTAGE, duration: float | None = None) -> Any:
-    """``harbour_patrol`` with the ``grade`` IMU and the extra outage."""
+def configure(name: str) -> None:
+    """Evaluate scenario ``name`` (:data:`SCENARIOS`): sets SCENARIO, OUTAGE and EXTRA_OUTAGE."""
+    global SCENARIO, OUTAGE, EXTRA_OUTAGE
+    extra, _ = SCENARIOS[name]
+    SCENARIO, EXTRA_OUTAGE = name, extra
+    OUTAGE = extra if extra is not None else tuple(load_scenario(name).gnss.outages[0])
+
+
+def scenario(grade: str, outage: tuple[float, float] | None = None, duration: float | None = None) -> Any:
+    """:data:`SCENARIO` with the ``grade`` IMU (and, for ``harbour_patrol``, the extra outage)."""
     from insgps_ros.nav.imu_model import ImuErrorModel
 
+    outage = EXTRA_OUTAGE if outage is None else outage
     sc = load_scenario(SCENARIO)
     model = ImuErrorModel.preset(grade)
     if INSTABILITY and "bias_instability" in {f.name for f in fields(model)}:
         model = replace(model, bias_instability=True)
     sc = replace(sc, imu=model)
-    sc = replace(sc, gnss=replace(sc.gnss, outages=(*sc.gnss.outages, tuple(outage))))
+    if outage is not None:
+        sc = replace(sc, gnss=replace(sc.gnss, outages=(*sc.gnss.outages, tuple(outage))))
     if duration is not None:
         sc = replace(sc, profile=replace(sc.profile, duration=float(duration)))
     return sc
@@ -367,7 +387,10 @@ def _job(args: tuple) -> dict[str, Any]:
         os.nice(5)
     except OSError:
         pass
-    return run_one(*args)
+    configure(args[-1])
+    row = run_one(*args[:-1])
+    row["scenario"] = args[-1]
+    return row
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -448,8 +471,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--duration",
         type=float,
-        default=DURATION,
-        help=f"s of harbour_patrol simulated (default {DURATION:.0f}: the outage and a minute after)",
+        default=None,
+        help=f"s simulated (default: harbour_patrol {DURATION:.0f}, the outage and a minute after; "
+        "sea_trial_60n the whole run)",
+    )
+    ap.add_argument(
+        "--scenario",
+        default="harbour_patrol",
+        choices=list(SCENARIOS),
+        help="harbour_patrol (default; extra outage 635-695 s) or the held-out sea_trial_60n",
     )
     ap.add_argument("-j", "--jobs", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--json", default=None, help="write the rows and the table here")
@@ -467,8 +497,10 @@ def main(argv: list[str] | None = None) -> int:
             print(budget_markdown(table))
         return 0
     # Seed-major order: an interrupted run (Ctrl-C) still has every grade and filter on its first seeds.
+    configure(a.scenario)
+    duration = a.duration if a.duration is not None else SCENARIOS[a.scenario][1]
     jobs = [
-        (g, s, c, not a.no_smooth, a.budget, a.duration)
+        (g, s, c, not a.no_smooth, a.budget, duration, a.scenario)
         for s in range(a.seeds)
         for g in a.grades
         for c in a.configs
@@ -492,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
             log.close()
     table = summarise(rows)
     print(
-        f"harbour_patrol, outage {OUTAGE[0]:.0f}-{OUTAGE[1]:.0f} s, seeds 0-{a.seeds - 1}, "
+        f"{SCENARIO}, outage {OUTAGE[0]:.0f}-{OUTAGE[1]:.0f} s, seeds 0-{a.seeds - 1}, "
         f"{time.perf_counter() - t:.0f} s"
     )
     print(markdown(table, a.label))

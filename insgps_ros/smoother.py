@@ -183,16 +183,23 @@ def has_scale_states(n: int) -> bool:
     return scale_states(n) > 0
 
 
-def record_dtype(n: int) -> np.dtype:
+def gm_states(dtype: np.dtype) -> int:
+    """Gauss-Markov bias states (the last six, ``ErrorStateEKF.GA``/``GG``) of a record layout: 0 or 6."""
+    return 6 if dtype.names is not None and "gm_states" in dtype.names else 0
+
+
+def record_dtype(n: int, n_gm: int = 0) -> np.dtype:
     """One forward epoch, packed (``n`` error states; covariances as upper triangles).
 
     With scale-factor states (:func:`has_scale_states`) also the scale-factor
     estimates the INS used (``s_a``, ``s_g``, fractions).
     """
     m = _n_tri(n)
-    scale = [("s_a", "f8", 3), ("s_g", "f8", 3)] if has_scale_states(n) else []
-    if scale_states(n) == 12:
+    scale = [("s_a", "f8", 3), ("s_g", "f8", 3)] if has_scale_states(n - n_gm) else []
+    if scale_states(n - n_gm) == 12:
         scale.append(("m_g", "f8", 6))
+    if n_gm:
+        scale.append(("gm_states", "i1"))  # marker: the last six states are Gauss-Markov biases
     return np.dtype(
         [
             *scale,
@@ -280,6 +287,7 @@ class EpochStore:
         self.workdir = None if workdir is None else Path(workdir)
         self.max_in_memory = max(1, int(MAX_IN_MEMORY if max_in_memory is None else max_in_memory))
         self.n: int | None = None
+        self.n_gm = 0
         self._segment_key = segment
         self._key: Any = None
         self._segment = -1
@@ -300,10 +308,12 @@ class EpochStore:
         if self._records is not None:
             raise RuntimeError("EpochStore: records() was called; the store is closed for appending")
         n = len(rec.x_plus)
+        n_gm = int(getattr(rec, "n_gm", 0))
         if self.n is None:
             self.n = n
+            self.n_gm = n_gm
             self._tri = _Tri(n)
-            self._buf = np.zeros(self.max_in_memory, record_dtype(n))
+            self._buf = np.zeros(self.max_in_memory, record_dtype(n, n_gm))
         elif n != self.n:
             raise ValueError(f"EpochStore: epoch with {n} states after epochs with {self.n}")
         assert self._buf is not None and self._tri is not None
@@ -316,10 +326,10 @@ class EpochStore:
         row["segment"] = self._segment
         row["r"], row["v"], row["C"] = rec.nav.r_e, rec.nav.v_e, rec.nav.C_b_e
         row["b_a"], row["b_g"] = rec.b_a, rec.b_g
-        if has_scale_states(n):
+        if has_scale_states(n - n_gm):
             row["s_a"] = np.zeros(3) if rec.s_a is None else rec.s_a
             row["s_g"] = np.zeros(3) if rec.s_g is None else rec.s_g
-        if scale_states(n) == 12:
+        if scale_states(n - n_gm) == 12:
             row["m_g"] = np.zeros(6) if rec.m_g is None else rec.m_g
         row["x_minus"], row["x_plus"] = rec.x_minus, rec.x_plus
         row["P_minus"], row["P_plus"] = self._tri.pack(rec.P_minus), self._tri.pack(rec.P_plus)
@@ -364,7 +374,7 @@ class EpochStore:
             self._file.close()
             assert self._dir is not None
             self._records = np.memmap(
-                self._dir / "epochs.bin", record_dtype(self.n), mode="r", shape=(self._count,)
+                self._dir / "epochs.bin", record_dtype(self.n, self.n_gm), mode="r", shape=(self._count,)
             )
         return self._records
 
@@ -414,14 +424,14 @@ def _smoothed_cov(P: NDArray, Phi: NDArray, C: NDArray, P_pred: NDArray, P_s_nex
     return 0.5 * (P_s + P_s.T)
 
 
-def _x_tilde(x_plus: NDArray) -> NDArray:
+def _x_tilde(x_plus: NDArray, n_gm: int = 0) -> NDArray:
     """The error estimate of the corrected nominal: ``x^+`` with the fed-back INS part zeroed.
 
     The scale-factor states (the last six, if any) are fed back too.
     """
     x = np.array(x_plus, dtype=float)
     x[:N_INS_STATES] = 0.0
-    k = scale_states(len(x))
+    k = scale_states(len(x) - n_gm) + n_gm  # (the Gauss-Markov bias states, last, are fed back too)
     if k:
         x[-k:] = 0.0
     return x
@@ -461,6 +471,7 @@ def rts_backward(records: NDArray, out: NDArray | None = None) -> NDArray:
     """
     N = len(records)
     n = records.dtype["x_plus"].shape[0]
+    n_gm = gm_states(records.dtype)
     if out is None:
         out = np.zeros(N, smoothed_dtype(n))
     if N == 0:
@@ -470,7 +481,7 @@ def rts_backward(records: NDArray, out: NDArray | None = None) -> NDArray:
     P_s = np.zeros((n, n))
     for k in range(N - 1, -1, -1):
         cur = records[k]
-        x_t = _x_tilde(cur["x_plus"])
+        x_t = _x_tilde(cur["x_plus"], n_gm)
         P_plus = tri.unpack(cur["P_plus"])
         linked = k < N - 1 and records[k + 1]["segment"] == cur["segment"]
         if linked:
@@ -573,7 +584,8 @@ class _Pass:
         self.nav: NavState | None = None  # latest re-integrated state
         self.b_a = np.zeros(3)
         self.b_g = np.zeros(3)
-        self.scale = has_scale_states(self.n)
+        self.n_gm = gm_states(records.dtype)
+        self.scale = has_scale_states(self.n - self.n_gm)
         self.s_a: NDArray | None = None  # smoothed scale-factor estimates of the interval (fractions)
         self.s_g: NDArray | None = None
         self.G_g: NDArray | None = None  # gyro compensation matrix with misalignment states
@@ -599,8 +611,12 @@ class _Pass:
         x, s = np.array(rec["x_plus"]), np.array(sm["s"])
         nav = NavState(float(rec["t"]), np.array(rec["r"]), np.array(rec["v"]), np.array(rec["C"]))
         nav_plus = correct_nav(nav, x)  # the forward filter's corrected nominal
-        b_a, b_g = np.array(rec["b_a"]) - x[BA], np.array(rec["b_g"]) - x[BG]
-        return correct_nav(nav_plus, s), b_a - s[BA], b_g - s[BG], self.tri.unpack(sm["P"])
+        GA, GG = self.ekf.GA, self.ekf.GG  # (empty without Gauss-Markov bias states)
+        b_a = np.array(rec["b_a"]) - x[BA] - (x[GA] if self.n_gm else 0.0)
+        b_g = np.array(rec["b_g"]) - x[BG] - (x[GG] if self.n_gm else 0.0)
+        d_a = s[BA] + (s[GA] if self.n_gm else 0.0)
+        d_g = s[BG] + (s[GG] if self.n_gm else 0.0)
+        return correct_nav(nav_plus, s), b_a - d_a, b_g - d_g, self.tri.unpack(sm["P"])
 
     def epoch_scale(self, k: int) -> tuple[NDArray | None, NDArray | None]:
         """Smoothed scale-factor estimates at epoch ``k`` (fractions), None without the states."""
@@ -611,7 +627,7 @@ class _Pass:
         SA, SG, MG = self.ekf.SA, self.ekf.SG, self.ekf.MG
         s_g = np.array(rec["s_g"]) - x[SG] - s[SG]
         self.G_g = None
-        if scale_states(self.n) == 12:
+        if scale_states(self.n - self.n_gm) == 12:
             self.G_g = gyro_compensation(s_g, np.array(rec["m_g"]) - x[MG] - s[MG])
         return np.array(rec["s_a"]) - x[SA] - s[SA], s_g
 
@@ -636,7 +652,8 @@ class _Pass:
                 tri.unpack(nxt["P_minus"]),
                 tri.unpack(self.S[k + 1]["P"]),
                 np.array(self.S[k]["d_next"]),
-                np.array(self.S[k]["s"]) - _x_tilde(self.R[k]["x_plus"]),  # s~_k - x~_k = C_k d_next
+                # s~_k - x~_k = C_k d_next
+                np.array(self.S[k]["s"]) - _x_tilde(self.R[k]["x_plus"], self.n_gm),
             )
         return SmoothedState(nav.t, nav, b_a, b_g, w_raw - b_g, P[:_N_NAV, :_N_NAV].copy())
 
@@ -714,6 +731,9 @@ class _Pass:
             C = rotvec_to_dcm(-corr[:, 6:9]) @ x[:, 6:15].reshape(-1, 3, 3)
             b_a = self.b_a - d_samples[:, BA]
             b_g = self.b_g - d_samples[:, BG]
+            if self.n_gm:
+                b_a = b_a - d_samples[:, self.ekf.GA]
+                b_g = b_g - d_samples[:, self.ekf.GG]
             w = x[:, 15:18] - b_g
             for i in range(m - 1):
                 nav = NavState(float(ts[i]), r[i], v[i], C[i])

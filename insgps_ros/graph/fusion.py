@@ -210,6 +210,8 @@ class EpochRecord:
         Scale-factor estimates the INS used up to ``t`` (fractions); None without the states.
     m_g : ndarray, shape (6,), or None
         Gyro misalignment estimates (rad); None without the states.
+    n_gm : int
+        Gauss-Markov bias states (the last ones of ``x``; 0 or 6), fed back into ``b_a``, ``b_g``.
     """
 
     t: float
@@ -224,6 +226,7 @@ class EpochRecord:
     s_a: NDArray | None = None
     s_g: NDArray | None = None
     m_g: NDArray | None = None
+    n_gm: int = 0
 
 
 @dataclass
@@ -684,7 +687,7 @@ class FusionComponent:
             self.recorder(
                 EpochRecord(
                     *(nav.t, nav, self.b_a, self.b_g, x0, P0, x0, P0, np.eye(self.ekf.n)),
-                    *(self.s_a, self.s_g, self.m_g),
+                    *(self.s_a, self.s_g, self.m_g, self.ekf.n_gm),
                 )
             )
         out.extend(self._send_correction(nav, first=True))
@@ -930,6 +933,7 @@ class FusionComponent:
                 self.s_a,
                 self.s_g,
                 self.m_g,
+                self.ekf.n_gm,
             )
         )
 

@@ -211,6 +211,13 @@ PARAMETERS: tuple[Param, ...] = (
         (FUSION,),
     ),
     Param(
+        "filter.bias_states",
+        True,
+        "carry the Gauss-Markov bias instability as six states of their own (exact discretisation) "
+        "where the imu.grade preset says so (consumer); false: as extra random-walk noise of the biases",
+        (FUSION,),
+    ),
+    Param(
         "filter.gyro_misalignment",
         False,
         "also estimate the six gyro misalignments (27 INS states; with the scale factors; "
@@ -550,6 +557,7 @@ def imu_error_states(values: Mapping[str, Value]) -> ImuErrorStates:
         gyroscope_bias_correlation_time=tg if tg > 0.0 else math.inf,
         gyro_misalignment=bool(values.get("filter.gyro_misalignment", False)) or preset.gyro_misalignment,
         gyroscope_misalignment_sigma=mg,
+        bias_states=bool(values.get("filter.bias_states", True)) and preset.bias_states,
     )
 
 

@@ -546,12 +546,17 @@ class ErrorStateEKF:
         self.error_states = es = error_states or ImuErrorStates()
         n_base = N_INS_STATES + (3 if gnss_process else 0)
         self.n_scale = es.n_scale_states
-        self.n = n_base + self.n_scale
+        self.n_gm = es.n_bias_states
+        self.n = n_base + self.n_scale + self.n_gm
         #: Slices of the accelerometer and gyro scale-factor states (empty without them).
         self.SA = slice(n_base, n_base + 3 if self.n_scale else n_base)
         self.SG = slice(self.SA.stop, self.SA.stop + 3 if self.n_scale else n_base)
         #: Slice of the gyro misalignment states (off-diagonal of the gyro matrix, :data:`MISALIGNMENT`).
-        self.MG = slice(self.SG.stop, self.n)
+        self.MG = slice(self.SG.stop, self.n - self.n_gm)
+        #: Slices of the Gauss-Markov bias states (accelerometer, gyro; empty without them):
+        #: the bias error is ``x[BA] + x[GA]`` (``x[BG] + x[GG]``).
+        self.GA = slice(self.MG.stop, self.MG.stop + (3 if self.n_gm else 0))
+        self.GG = slice(self.GA.stop, self.n)
         self.x = np.zeros(self.n)
         self.P = np.zeros((self.n, self.n))
         m = min(len(P0), self.n)
@@ -562,7 +567,19 @@ class ErrorStateEKF:
             if self.n_scale == 12:
                 self.P[self.MG, self.MG] = es.gyroscope_misalignment_sigma**2 * np.eye(6)
         self._Q_c = np.zeros((self.n, self.n))
-        self._Q_c[:N_INS_STATES, :N_INS_STATES] = bias_instability_density(ins_noise_density(noise), es)
+        Q_ins = ins_noise_density(noise)
+        self._Q_c[:N_INS_STATES, :N_INS_STATES] = Q_ins if self.n_gm else bias_instability_density(Q_ins, es)
+        #: Gauss-Markov bias states: steady-state variance and correlation time, per sensor.
+        self._gm: tuple[tuple[slice, float, float], ...] = ()
+        if self.n_gm:
+            self._gm = (
+                (self.GA, es.accelerometer_bias_instability**2, es.accelerometer_bias_correlation_time),
+                (self.GG, es.gyroscope_bias_instability**2, es.gyroscope_bias_correlation_time),
+            )
+            for sl, var, T in self._gm:
+                if math.isfinite(T) and T > 0.0:
+                    self.P[sl, sl] = var * _I3
+                    self._Q_c[sl, sl] = 2.0 * var / T * _I3
         self._gnss_var_e = np.zeros((3, 3))
         if gnss_process:
             lat, lon, _ = ecef_to_geodetic(np.zeros(3) if r_e is None else np.asarray(r_e, float))
@@ -631,7 +648,8 @@ class ErrorStateEKF:
         if tau <= 0.0:
             return
         f_e = self._acc_f_e / tau
-        F = system_matrix_e(self._acc_C / tau, f_e, self._acc_r_e)
+        C_mean = self._acc_C / tau
+        F = system_matrix_e(C_mean, f_e, self._acc_r_e)
         self.F = F
         # The previous interval's mean rate, from the attitudes at the starts of the two intervals.
         C0 = self._acc_C0
@@ -645,11 +663,15 @@ class ErrorStateEKF:
         self._acc_C0 = None
         n = self.n
         Phi = np.eye(n)
-        if self.n_scale:
-            Phi = self._transition_with_scale(F, tau)
+        if self.n_scale or self.n_gm:
+            Phi = self._transition_with_scale(F, tau, C_mean)
         else:
             Phi[:N_INS_STATES, :N_INS_STATES] = transition_matrix(F, tau)
         Q = process_noise(Phi, self._Q_c, tau)
+        for sl, var, T in self._gm:
+            # Exact discretisation of the Gauss-Markov bias states (Groves eq. 14.90).
+            if math.isfinite(T) and T > 0.0:
+                Q[sl, sl] = (1.0 - math.exp(-2.0 * tau / T)) * var * _I3
         if self.gnss_process:
             # Exact discretisation of the Gauss-Markov states (Groves eq. 14.90).
             a = np.exp(-tau / self.gnss_process.correlation_time)
@@ -660,25 +682,43 @@ class ErrorStateEKF:
         self.P = 0.5 * (self.P + self.P.T)
         self.Phi_since = Phi @ self.Phi_since
 
-    def _transition_with_scale(self, F15: NDArray, tau: float) -> NDArray:
-        """``Phi`` (Groves eq. 14.72) of the INS states with the scale-factor columns of ``F``.
+    def _transition_with_scale(self, F15: NDArray, tau: float, C_b_e: NDArray | None = None) -> NDArray:
+        """``Phi`` (Groves eq. 14.72) of the INS states with the scale-factor and bias-state columns of ``F``.
 
-        The GNSS states' block is set by :meth:`flush` (exact Gauss-Markov).
+        The GNSS states' block is set by :meth:`flush` (exact Gauss-Markov). The
+        Gauss-Markov bias states enter as the biases do (``-C_b_e``, Groves eq. 14.48)
+        and decay with ``exp(-tau / T)`` (eq. 14.90).
         """
-        F_v_sa, F_psi_sg = scale_factor_coupling(self._acc_Cf / tau, self._acc_Cw / tau)
-        self._acc_Cf = np.zeros((3, 3))
-        self._acc_Cw = np.zeros((3, 3))
-        ins = np.r_[0:N_INS_STATES, self.SA.start : self.MG.stop]  # INS and scale states
+        ins = np.r_[0:N_INS_STATES, self.SA.start : self.n]  # INS, scale and bias states
         F = np.zeros((len(ins), len(ins)))
         F[:N_INS_STATES, :N_INS_STATES] = F15
-        F[DV, 15:18] = F_v_sa
-        F[PSI, 18:21] = F_psi_sg
-        if self.n_scale == 12:
-            # psi_dot = -C_b_e dM_g w: element (i, j) of the gyro error matrix enters as -C[:, i] w_j.
-            F[PSI, 21:27] = -self._acc_Cm / tau
-            self._acc_Cm = np.zeros((3, 6))
+        o = N_INS_STATES - self.SA.start  # offset of the states after the INS ones in ``ins``
+
+        def at(sl: slice) -> slice:
+            return slice(sl.start + o, sl.stop + o)
+
+        if self.n_scale:
+            F_v_sa, F_psi_sg = scale_factor_coupling(self._acc_Cf / tau, self._acc_Cw / tau)
+            self._acc_Cf = np.zeros((3, 3))
+            self._acc_Cw = np.zeros((3, 3))
+            F[DV, at(self.SA)] = F_v_sa
+            F[PSI, at(self.SG)] = F_psi_sg
+            if self.n_scale == 12:
+                # psi_dot = -C_b_e dM_g w: element (i, j) of the gyro error matrix enters as -C[:, i] w_j.
+                F[PSI, at(self.MG)] = -self._acc_Cm / tau
+                self._acc_Cm = np.zeros((3, 6))
+        if self.n_gm:
+            C = -F15[DV, BA] if C_b_e is None else C_b_e
+            F[DV, at(self.GA)] = -C
+            F[PSI, at(self.GG)] = -C
+            for sl, _, T in self._gm:
+                if math.isfinite(T) and T > 0.0:
+                    F[at(sl), at(sl)] = -_I3 / T
         Phi = np.eye(self.n)
         Phi[np.ix_(ins, ins)] = transition_matrix(F, tau)
+        for sl, _, T in self._gm:
+            if math.isfinite(T) and T > 0.0:
+                Phi[sl, sl] = math.exp(-tau / T) * _I3  # exact (Groves eq. 14.90)
         return Phi
 
     def add_imu_gap(self, gap: float, noise: NDArray | None = None) -> None:
@@ -752,6 +792,9 @@ class ErrorStateEKF:
         x = self.x
         corrected = correct_nav(nav, x[:N_INS_STATES])
         b_a, b_g = b_a - x[BA], b_g - x[BG]
+        if self.n_gm:  # the bias error is the sum of the two parts
+            b_a, b_g = b_a - x[self.GA], b_g - x[self.GG]
+            self.x[self.GA.start : self.n] = 0.0
         self.x[:N_INS_STATES] = 0.0
         return corrected, b_a, b_g
 
@@ -803,7 +846,7 @@ class ErrorStateEKF:
         """True for the states fed back and reset at each update (INS, scale factors)."""
         m = np.zeros(self.n, bool)
         m[:N_INS_STATES] = True
-        m[self.SA.start : self.MG.stop] = True
+        m[self.SA.start : self.n] = True
         return m
 
 

@@ -240,6 +240,12 @@ class ImuErrorStates:
         (misalignment, non-orthogonality; with ``scale_factors`` only): 27 INS states.
     gyroscope_misalignment_sigma : float
         Their 1-sigma, rad.
+    bias_states : bool
+        Carry the Gauss-Markov bias instability as six states of its own
+        (accelerometer, gyro; Groves section 14.2.7, exact discretisation eq. 14.90),
+        whose variance saturates at ``sigma^2``, instead of as extra random-walk
+        noise of the bias states, which over-bounds it over spans beyond the
+        correlation time (:func:`insgps_ros.nav.ekf.bias_instability_density`).
     """
 
     scale_factors: bool = False
@@ -251,6 +257,13 @@ class ImuErrorStates:
     gyroscope_bias_correlation_time: float = math.inf
     gyro_misalignment: bool = False
     gyroscope_misalignment_sigma: float = 0.0
+    bias_states: bool = False
+
+    @property
+    def n_bias_states(self) -> int:
+        """6 with Gauss-Markov bias states (``bias_states`` and a Gauss-Markov part), else 0."""
+        q_a, q_g = self.gauss_markov_density()
+        return 6 if self.bias_states and (q_a > 0.0 or q_g > 0.0) else 0
 
     @property
     def n_scale_states(self) -> int:
@@ -658,6 +671,7 @@ _ERROR_STATES: dict[str, ImuErrorStates] = {
         accelerometer_bias_correlation_time=100.0,
         gyroscope_bias_correlation_time=100.0,
         gyroscope_misalignment_sigma=5.0 * MRAD,
+        bias_states=True,
     ),
     "industrial": ImuErrorStates(
         scale_factors=False,

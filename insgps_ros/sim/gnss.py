@@ -56,6 +56,11 @@ class GnssErrorModel:
         Probability that an epoch outside the outages is a NO_FIX epoch.
     latency : float
         Receiver latency, s. Reserved: not applied by :func:`simulate_gnss`.
+    jumps : tuple of (start, end, east, north, up)
+        Multipath jumps: from ``start`` to ``end`` (s from the start of the run,
+        ``start <= t - t_start < end``) the fixes are offset by ``(east, north,
+        up)`` m on top of the other errors, and the receiver does not know it
+        (the reported covariance stays as it is).
     """
 
     rate_hz: float = 1.0
@@ -67,6 +72,7 @@ class GnssErrorModel:
     outages: tuple[tuple[float, float], ...] = ()
     no_fix_probability: float = 0.0
     latency: float = 0.0
+    jumps: tuple[tuple[float, float, float, float, float], ...] = ()
 
     def validate(self) -> GnssErrorModel:
         """Check the figures; return ``self`` or raise ValueError naming the field."""
@@ -84,6 +90,9 @@ class GnssErrorModel:
         for o in self.outages:
             if len(o) != 2 or not (math.isfinite(o[0]) and math.isfinite(o[1]) and o[0] <= o[1]):
                 raise ValueError(f"GnssErrorModel.outages: need (start, end), start <= end; got {o!r}")
+        for j in self.jumps:
+            if len(j) != 5 or not (all(math.isfinite(x) for x in j) and j[0] <= j[1]):
+                raise ValueError(f"GnssErrorModel.jumps: need (start, end, east, north, up); got {j!r}")
         return self
 
     def cov_enu(self) -> NDArray:
@@ -187,6 +196,8 @@ def simulate_gnss(
 
     valid = u_nofix >= model.no_fix_probability
     rel = t - t_start
+    for start, end, de, dn, du in model.jumps:
+        err = err + np.where(((rel >= start) & (rel < end))[:, None], np.array([de, dn, du]), 0.0)
     for start, end in model.outages:
         valid &= ~((rel > start) & (rel < end))
 

@@ -17,7 +17,8 @@ A scenario file (angles in deg and deg/s, the rest SI)::
     imu: {grade: industrial}       # bias_instability: true adds the grade's Gauss-Markov bias
     gnss: {rate_hz: 1.0, sigma_h: 5.0, sigma_v: 8.0, correlated_sigma_h: 0.0,
            correlated_sigma_v: 0.0, correlation_time: 60.0, outages: [[20, 35]],
-           no_fix_probability: 0.0}
+           no_fix_probability: 0.0,
+           jumps: [[600, 610, 20.0, 15.0, 0.0]]}   # multipath: s, s, m east, north, up
     initial_error: {position: 3.0, velocity: 0.1, tilt: 0.05, heading: 0.5}  # m, m/s, deg, deg
 """
 
@@ -177,6 +178,7 @@ def scenario_from_dict(d: dict[str, Any]) -> Scenario:
     )
     gnss = dict(d.get("gnss", {}))
     gnss["outages"] = tuple(tuple(float(x) for x in o) for o in gnss.get("outages", ()))
+    gnss["jumps"] = tuple(tuple(float(x) for x in j) for j in gnss.get("jumps", ()))
     ie = d.get("initial_error", {})
     initial_error = InitialError(
         position=float(ie.get("position", InitialError.position)),
