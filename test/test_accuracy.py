@@ -154,6 +154,7 @@ def test_closed_loop_estimates_the_gyro_scale_factor_and_smooths(consumer_run, t
         for fix in gps.until(float(t)):
             fc.on_fix(fix)
     assert fc.ekf is not None and fc.ekf.n_scale == 6 and fc.s_g is not None
+    assert fc.ekf.n_gm == 6  # the consumer preset's Gauss-Markov bias states
     assert fc.ins is not None and np.array_equal(fc.ins.s_g, fc.s_g)  # carried to the INS
     # Weakly observable with 5 m fixes (make eval: the gyro z sigma falls by a few per cent over a
     # 20-minute run), but consistent: the estimates within 3 sigma of the truth, the sigmas below the prior.
@@ -166,7 +167,7 @@ def test_closed_loop_estimates_the_gyro_scale_factor_and_smooths(consumer_run, t
         assert np.all(np.abs(s_hat - true) < 3.0 * sigma), (s_hat, true, sigma)
         assert np.all(sigma < prior) and np.any(sigma < 0.999 * prior)
     records = store.records()
-    assert "s_g" in records.dtype.names
+    assert "s_g" in records.dtype.names and "gm_states" in records.dtype.names
     sm = rts_backward(records, store.allocate_smoothed())
     out = list(smoothed_states(records, sm, fc.config, samples))
     assert len(out) > 0.8 * len(samples) and all(np.isfinite(o.nav.r_e).all() for o in out[::500])
@@ -281,3 +282,64 @@ def test_external_ins_with_imu_scale_equals_the_in_process_loop(consumer_run):
     r_ext, scales = drive("external")
     assert scales > 50
     assert np.linalg.norm(r_ext - r_int) < 1e-3
+
+
+def test_gauss_markov_bias_states_saturate_and_feed_back():
+    """filter.bias_states: six states of their own, exact discretisation (Groves eq. 14.90), fed back."""
+    noise = ImuNoise.preset("consumer")
+    sigma, T = 20.0 * DEG_PER_H, 100.0
+    es = ImuErrorStates(
+        gyroscope_bias_instability=sigma,
+        gyroscope_bias_correlation_time=T,
+        accelerometer_bias_instability=1e-3,
+        accelerometer_bias_correlation_time=T,
+        bias_states=True,
+    )
+    assert es.n_bias_states == 6 and replace(es, bias_states=False).n_bias_states == 0
+    gm = ErrorStateEKF(noise, np.full(15, 1e-12), None, None, 0.0, es)
+    assert gm.n == 21 and (gm.GA, gm.GG) == (slice(15, 18), slice(18, 21))
+    assert np.allclose(np.diag(gm.P)[gm.GG], sigma**2)
+    white = ErrorStateEKF(noise, np.full(15, 1e-12), None, None, 0.0, replace(es, bias_states=False))
+    assert white.n == 15
+    f, w = np.array([0.0, 0.0, 9.8]), np.zeros(3)
+    gm.predict(_nav(), f, 1.0, w)
+    assert np.allclose(np.diag(gm.Phi_since)[gm.GG], math.exp(-1.0 / T))
+    # The gyro part couples into psi as the bias does: psi_dot = -C db_g (C = I here).
+    assert np.allclose(gm.Phi_since[PSI, gm.GG], gm.Phi_since[PSI, 12:15], rtol=0.01)
+    for _ in range(999):
+        gm.predict(_nav(), f, 1.0, w)
+        white.predict(_nav(), f, 1.0, w)
+    # After 10 correlation times the instability's variance is still sigma^2 (it saturates) ...
+    assert np.allclose(np.diag(gm.P)[gm.GG], sigma**2, rtol=0.01)
+    # ... whereas as driving noise of the bias it has grown to 2 sigma^2 t / T = 20 sigma^2.
+    total_gm = gm.P[12, 12] + gm.P[18, 18] + 2 * gm.P[12, 18]
+    assert white.P[12, 12] > 15.0 * sigma**2 > 3.0 * total_gm
+    # Feedback: the bias error is x[BA] + x[GA]; both reset.
+    gm.x[9] = 1e-4
+    gm.x[gm.GA] = [2e-4, 0.0, 0.0]
+    _, b_a, _ = gm.correct(_nav(), np.zeros(3), np.zeros(3))
+    assert b_a[0] == pytest.approx(-3e-4) and not gm.x.any()
+
+
+def test_parameters_choose_the_bias_states_per_preset():
+    assert imu_error_states(parse({"imu.grade": "consumer"})).n_bias_states == 6
+    assert imu_error_states(parse({"imu.grade": "industrial"})).n_bias_states == 0
+    off = parse({"imu.grade": "consumer", "filter.bias_states": False})
+    assert imu_error_states(off).n_bias_states == 0
+
+
+def test_multipath_jump_offsets_the_fixes_inside_its_interval_only():
+    from insgps_ros.sim.gnss import GnssErrorModel, simulate_gnss
+
+    t = np.arange(0.0, 20.0)
+    r = np.tile([6378137.0, 0.0, 0.0], (len(t), 1))
+    plain = GnssErrorModel(sigma_h=1.0, sigma_v=2.0)
+    jumped = replace(plain, jumps=((5.0, 8.0, 20.0, 15.0, 0.0),))
+    a = simulate_gnss(t, r, plain, np.random.default_rng(3))
+    b = simulate_gnss(t, r, jumped, np.random.default_rng(3))
+    d = b.error_enu - a.error_enu
+    inside = (t >= 5.0) & (t < 8.0)
+    assert np.allclose(d[inside], [20.0, 15.0, 0.0]) and np.allclose(d[~inside], 0.0)
+    assert np.array_equal(a.cov_enu, b.cov_enu)  # the receiver does not know
+    with pytest.raises(ValueError, match="jumps"):
+        replace(plain, jumps=((5.0, 1.0, 0.0, 0.0, 0.0),)).validate()
