@@ -464,6 +464,7 @@ def budget_markdown(table: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20, help="seeds 0..N-1 (default 20)")
+    ap.add_argument("--first-seed", type=int, default=0, help="start at this seed (resume a run)")
     ap.add_argument("--grades", nargs="+", default=list(GRADES), choices=GRADES)
     ap.add_argument("--configs", nargs="+", default=["15", "21"], choices=list(CONFIGS))
     ap.add_argument("--budget", action="store_true", help="also the error budget at the end of the outage")
@@ -501,7 +502,7 @@ def main(argv: list[str] | None = None) -> int:
     duration = a.duration if a.duration is not None else SCENARIOS[a.scenario][1]
     jobs = [
         (g, s, c, not a.no_smooth, a.budget, duration, a.scenario)
-        for s in range(a.seeds)
+        for s in range(a.first_seed, a.seeds)
         for g in a.grades
         for c in a.configs
     ]
@@ -524,7 +525,7 @@ def main(argv: list[str] | None = None) -> int:
             log.close()
     table = summarise(rows)
     print(
-        f"{SCENARIO}, outage {OUTAGE[0]:.0f}-{OUTAGE[1]:.0f} s, seeds 0-{a.seeds - 1}, "
+        f"{SCENARIO}, outage {OUTAGE[0]:.0f}-{OUTAGE[1]:.0f} s, seeds {a.first_seed}-{a.seeds - 1}, "
         f"{time.perf_counter() - t:.0f} s"
     )
     print(markdown(table, a.label))
