@@ -65,6 +65,23 @@ SCENARIOS: dict[str, tuple[tuple[float, float] | None, float | None]] = {
     "sea_trial_60n": (None, None),
 }
 GRADES = ("tactical", "industrial", "consumer")
+#: Sensors of the evaluation that are not presets: name -> (the filter's imu.grade, ImuErrorModel fields
+#: of the simulated sensor, their SI values). ``consumer_issue11`` is the consumer IMU of issue 11's
+#: table (100 deg/h, 5 mg, 1000 ppm, 1 mrad): the filter is told its datasheet figures (imu.*).
+SENSORS: dict[str, tuple[str, dict[str, float]]] = {
+    "consumer_issue11": (
+        "consumer",
+        {
+            "gyroscope_bias_sigma": 100.0 * math.pi / 180.0 / 3600.0,
+            "accelerometer_bias_sigma": 5e-3 * 9.80665,
+            "accelerometer_scale_factor_sigma": 1000e-6,
+            "gyroscope_scale_factor_sigma": 1000e-6,
+            "accelerometer_misalignment_sigma": 1e-3,
+            "gyroscope_misalignment_sigma": 1e-3,
+            "accelerometer_cross_axis_sigma": 1000e-6,
+        },
+    ),
+}
 AFTER = 30.0  # statistics over t >= AFTER, s
 DURATION = 760.0  # s simulated by default (the 20-minute scenario's first 760 s: outage at 635-695 s)
 DECIMATE = 10  # every 10th IMU sample (10 Hz)
@@ -108,11 +125,10 @@ def configure(name: str) -> None:
 
 def scenario(grade: str, outage: tuple[float, float] | None = None, duration: float | None = None) -> Any:
     """:data:`SCENARIO` with the ``grade`` IMU (and, for ``harbour_patrol``, the extra outage)."""
-    from insgps_ros.nav.imu_model import ImuErrorModel
 
     outage = EXTRA_OUTAGE if outage is None else outage
     sc = load_scenario(SCENARIO)
-    model = ImuErrorModel.preset(grade)
+    model = sensor_model(grade)
     if INSTABILITY and "bias_instability" in {f.name for f in fields(model)}:
         model = replace(model, bias_instability=True)
     sc = replace(sc, imu=model)
@@ -123,17 +139,36 @@ def scenario(grade: str, outage: tuple[float, float] | None = None, duration: fl
     return sc
 
 
+def sensor_model(grade: str) -> Any:
+    """The simulated IMU of ``grade``: a preset, or one of :data:`SENSORS`."""
+    from insgps_ros.nav.imu_model import ImuErrorModel
+
+    if grade not in SENSORS:
+        return ImuErrorModel.preset(grade)
+    preset, figures = SENSORS[grade]
+    model = ImuErrorModel.preset(preset)
+    noise = {k: v for k, v in figures.items() if k in {f.name for f in fields(model.noise)}}
+    rest = {k: v for k, v in figures.items() if k not in noise}
+    return replace(model, noise=replace(model.noise, **noise), **rest)
+
+
 def fusion_values(run: SimulatedRun, grade: str, overrides: dict[str, Any]) -> dict:
     """The parameters ``insgps simulate`` writes for the run, in-process INS, plus ``overrides``."""
     p = matching_parameters(run)
-    p["imu.grade"] = grade
+    p["imu.grade"] = SENSORS[grade][0] if grade in SENSORS else grade
+    if grade in SENSORS:  # the datasheet figures of the sensor (ppm, mrad as the parameters take them)
+        m = sensor_model(grade)
+        p["imu.gyroscope_bias_sigma"] = m.noise.gyroscope_bias_sigma
+        p["imu.accelerometer_bias_sigma"] = m.noise.accelerometer_bias_sigma
+        p["imu.gyroscope_scale_sigma"] = m.gyroscope_scale_factor_sigma * 1e6
+        p["imu.accelerometer_scale_sigma"] = m.accelerometer_scale_factor_sigma * 1e6
+        p["imu.gyroscope_misalignment_sigma"] = m.gyroscope_misalignment_sigma * 1e3
     p["ins.mode"] = "internal"
     known = {q.name for q in params_mod.PARAMETERS}
     if overrides.get("filter.scale_factors"):
         # 21 states on every grade: the simulated sensor's scale-factor sigmas as the prior.
-        from insgps_ros.nav.imu_model import ImuErrorModel
 
-        m = ImuErrorModel.preset(grade)
+        m = sensor_model(grade)
         overrides = {
             **overrides,
             "imu.gyroscope_scale_sigma": m.gyroscope_scale_factor_sigma * 1e6,
@@ -465,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20, help="seeds 0..N-1 (default 20)")
     ap.add_argument("--first-seed", type=int, default=0, help="start at this seed (resume a run)")
-    ap.add_argument("--grades", nargs="+", default=list(GRADES), choices=GRADES)
+    ap.add_argument("--grades", nargs="+", default=list(GRADES), choices=[*GRADES, *SENSORS])
     ap.add_argument("--configs", nargs="+", default=["15", "21"], choices=list(CONFIGS))
     ap.add_argument("--budget", action="store_true", help="also the error budget at the end of the outage")
     ap.add_argument("--no-smooth", action="store_true")
