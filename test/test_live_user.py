@@ -257,8 +257,11 @@ def test_set_pose_datum_service_and_odometry_gps_live(domain_id, planar, tmp_pat
     fused = [m for _, m in ls.messages("/odometry/filtered")]
     x = np.array([m.pose.pose.position.x for m in fused])
     y = np.array([m.pose.pose.position.y for m in fused])
-    steps_x = np.diff(x[mark - 5 :])
-    assert np.any(np.abs(steps_x - 50.0) < 1.0), "no 50 m step after set_pose"
+    # The output after set_pose is at the pose set (plus one sample of motion); the step to it is 50 m
+    # less the motion between the last output seen and the set_pose taken (the node's latency).
+    jumps = np.flatnonzero(np.diff(x[mark - 5 :]) > 40.0)
+    assert jumps.size, "no step east after set_pose"
+    assert abs(x[mark - 5 + jumps[0] + 1] - (last.x + 50.0)) < 0.5, "not at the pose set"
     steps_y = np.diff(y[mark_datum - 5 :])
     assert np.any(np.abs(steps_y + 111.2) < 1.5), "no -111 m step after the datum moved north"
     gps = [m for _, m in ls.messages("/odometry/gps")]
