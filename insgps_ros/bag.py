@@ -56,7 +56,8 @@ from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
-from insgps_ros.graph.msgs import MSG_TO_CDR, MsgTypes
+from insgps_ros.graph.cdr import MSG_TO_CDR
+from insgps_ros.graph.msgs import MsgTypes
 
 __all__ = [
     "QOS_LATCHED",
@@ -559,7 +560,7 @@ class BagWriter:
         self._append(topic, conn, int(stamp_ns), data)
 
     def write_cdr(self, topic: str, data: bytes | memoryview, stamp_ns: int) -> None:
-        """Append one message given as its CDR bytes (e.g. :func:`~insgps_ros.graph.msgs.odom_to_cdr`).
+        """Append one message given as its CDR bytes (e.g. :func:`~insgps_ros.graph.cdr.odom_to_cdr`).
 
         Parameters
         ----------

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter, RecordBlock
 from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
+from insgps_ros.graph.cdr import fix_to_cdr, imu_from_cdr, imu_to_cdr, odom_to_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import EpochRecord, FusedState, FusionComponent, FusionOutput
 from insgps_ros.graph.gps_sim import GpsSimComponent
@@ -41,13 +42,9 @@ from insgps_ros.graph.msgs import (
     Odom,
     diagnostics_to_msg,
     fix_from_msg,
-    fix_to_cdr,
     fix_to_msg,
-    imu_from_cdr,
     imu_from_msg,
-    imu_to_cdr,
     imu_to_msg,
-    odom_to_cdr,
     odom_to_msg,
     pose_from_msg,
     t_to_ns,

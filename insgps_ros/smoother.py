@@ -866,9 +866,10 @@ def smooth_into_bag(
         Smoothed states written (0 if the filter never aligned).
     """
     from insgps_ros.bag import BagReader
+    from insgps_ros.graph.cdr import fix_to_cdr, odom_to_cdr
     from insgps_ros.graph.frames import nav_to_fix
     from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
-    from insgps_ros.graph.msgs import fix_to_cdr, imu_from_msg, odom_to_cdr, t_to_ns
+    from insgps_ros.graph.msgs import imu_from_msg, t_to_ns
 
     if len(store) == 0:
         return 0

@@ -15,19 +15,11 @@ import numpy as np
 import pytest
 
 from insgps_ros.bag import BagReader
+from insgps_ros.graph.cdr import imu_from_cdr, imu_to_cdr
 from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.inputs import ImuGate, StampSkew
 from insgps_ros.graph.ins import InsComponent
-from insgps_ros.graph.msgs import (
-    STAMPS,
-    ImuSample,
-    fix_from_msg,
-    imu_from_cdr,
-    imu_from_msg,
-    imu_to_cdr,
-    ns_to_t,
-    t_to_ns,
-)
+from insgps_ros.graph.msgs import STAMPS, ImuSample, fix_from_msg, imu_from_msg, ns_to_t, t_to_ns
 from insgps_ros.graph.params import FUSION, INS, load_params
 from insgps_ros.replay import SIM_PARAMS_FILE, simulate_bag
 

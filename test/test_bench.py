@@ -19,6 +19,7 @@ import pytest
 
 from insgps_ros import bag as bagmod
 from insgps_ros.bag import BagMessage, BagReader, BagWriter, decoded, msg_types, typestore
+from insgps_ros.graph import cdr
 from insgps_ros.graph import msgs as m
 from insgps_ros.graph.frames import MapFrame, nav_to_fix, nav_to_odom, odom_to_nav
 from insgps_ros.nav import earth
@@ -219,8 +220,8 @@ def test_cdr_encoders_and_decoders_equal_rosbags(frame_id):
         o = m.Odom(t, frame_id, frame_id[::-1] + "c", *(RNG.standard_normal(n) for n in (3, 4, 3, 3)),
                    RNG.standard_normal((6, 6)), RNG.standard_normal((6, 6)))  # fmt: skip
         ref = bytes(ts.serialize_cdr(m.odom_to_msg(T, o), m.MSGTYPE_ODOMETRY))
-        assert m.odom_to_cdr(o) == ref and m.MSG_TO_CDR[m.MSGTYPE_ODOMETRY](m.odom_to_msg(T, o)) == ref
-        _same_plain(m.odom_from_cdr(ref), m.odom_from_msg(ts.deserialize_cdr(ref, m.MSGTYPE_ODOMETRY)))
+        assert cdr.odom_to_cdr(o) == ref and cdr.MSG_TO_CDR[m.MSGTYPE_ODOMETRY](m.odom_to_msg(T, o)) == ref
+        _same_plain(cdr.odom_from_cdr(ref), m.odom_from_msg(ts.deserialize_cdr(ref, m.MSGTYPE_ODOMETRY)))
         for q in (None, RNG.standard_normal(4), np.zeros(4)):
             s = m.ImuSample(t, RNG.standard_normal(3), RNG.standard_normal(3), q, frame_id)
             for covs in (
@@ -229,16 +230,16 @@ def test_cdr_encoders_and_decoders_equal_rosbags(frame_id):
             ):
                 msg = m.imu_to_msg(T, s, **covs)
                 ref = bytes(ts.serialize_cdr(msg, m.MSGTYPE_IMU))
-                assert m.imu_to_cdr(s, **covs) == ref and m.MSG_TO_CDR[m.MSGTYPE_IMU](msg) == ref
-                _same_plain(m.imu_from_cdr(ref), m.imu_from_msg(ts.deserialize_cdr(ref, m.MSGTYPE_IMU)))
+                assert cdr.imu_to_cdr(s, **covs) == ref and cdr.MSG_TO_CDR[m.MSGTYPE_IMU](msg) == ref
+                _same_plain(cdr.imu_from_cdr(ref), m.imu_from_msg(ts.deserialize_cdr(ref, m.MSGTYPE_IMU)))
         for status, service, cov_type in ((-2, 0, 0), (-1, 1, 1), (0, 15, 2), (2, 65535, 3)):
             f = m.GnssFix(
                 t, 1.04, 0.18, 12.5, RNG.standard_normal((3, 3)), cov_type, status, service, frame_id
             )
             msg = m.fix_to_msg(T, f)
             ref = bytes(ts.serialize_cdr(msg, m.MSGTYPE_NAVSATFIX))
-            assert m.fix_to_cdr(f) == ref and m.MSG_TO_CDR[m.MSGTYPE_NAVSATFIX](msg) == ref
-            _same_plain(m.fix_from_cdr(ref), m.fix_from_msg(ts.deserialize_cdr(ref, m.MSGTYPE_NAVSATFIX)))
+            assert cdr.fix_to_cdr(f) == ref and cdr.MSG_TO_CDR[m.MSGTYPE_NAVSATFIX](msg) == ref
+            _same_plain(cdr.fix_from_cdr(ref), m.fix_from_msg(ts.deserialize_cdr(ref, m.MSGTYPE_NAVSATFIX)))
 
 
 def _same_plain(a, b):
@@ -252,11 +253,11 @@ def _same_plain(a, b):
 
 
 def test_cdr_decoders_reject_big_endian_and_short_data():
-    ref = m.odom_to_cdr(m.Odom(1.0, "map", "b", *(np.zeros(n) for n in (3, 4, 3, 3)), np.eye(6), np.eye(6)))
+    ref = cdr.odom_to_cdr(m.Odom(1.0, "map", "b", *(np.zeros(n) for n in (3, 4, 3, 3)), np.eye(6), np.eye(6)))
     with pytest.raises(ValueError):
-        m.odom_from_cdr(b"\x00\x00" + ref[2:])  # big-endian encapsulation
+        cdr.odom_from_cdr(b"\x00\x00" + ref[2:])  # big-endian encapsulation
     with pytest.raises((ValueError, Exception)):
-        m.imu_from_cdr(ref[:20])
+        cdr.imu_from_cdr(ref[:20])
 
 
 # --------------------------------------------------------------------------- lazy messages and raw copies
@@ -272,7 +273,7 @@ def _write(path: Path, n: int = 50) -> None:
             w.write("/imu/data", m.imu_to_msg(T, m.ImuSample(t, np.full(3, k), np.ones(3))), m.t_to_ns(t))
             o = m.Odom(t, "map", "base_link", np.full(3, k), np.array([0, 0, 0, 1.0]), *np.zeros((2, 3)),
                        np.eye(6), np.eye(6))  # fmt: skip
-            w.write_cdr("/odom", m.odom_to_cdr(o), m.t_to_ns(t))
+            w.write_cdr("/odom", cdr.odom_to_cdr(o), m.t_to_ns(t))
 
 
 def test_bag_messages_are_lazy_and_copied_raw(tmp_path):

@@ -26,17 +26,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from insgps_ros.graph.msgs import (
-    COVARIANCE_TYPE_KNOWN,
-    STAMPS,
-    STATUS_FIX,
-    GnssFix,
-    ImuSample,
-    Odom,
-    fix_to_cdr,
-    imu_from_cdr,
-    odom_to_cdr,
-)
+from insgps_ros.graph.cdr import fix_to_cdr, imu_from_cdr, odom_to_cdr
+from insgps_ros.graph.msgs import COVARIANCE_TYPE_KNOWN, STAMPS, STATUS_FIX, GnssFix, ImuSample, Odom
 from insgps_ros.nav.earth import OMEGA_IE, C_e_n, ecef_to_geodetic
 from insgps_ros.nav.rotation import dcm_to_quat
 from insgps_ros.nav.strapdown import NavState
@@ -108,7 +99,7 @@ def imu_block_from_cdr(
 def imu_samples_from_cdr(records: Sequence[bytes | memoryview]) -> list[ImuSample]:
     """``sensor_msgs/Imu`` CDR records to samples: one numpy decode (:func:`imu_block_from_cdr`) where it can.
 
-    The same samples as :func:`~insgps_ros.graph.msgs.imu_from_cdr` of each
+    The same samples as :func:`~insgps_ros.graph.cdr.imu_from_cdr` of each
     record (the stamps remembered in :data:`~insgps_ros.graph.msgs.STAMPS`).
     """
     decoded = imu_block_from_cdr(records)

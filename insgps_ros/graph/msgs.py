@@ -17,10 +17,9 @@ with keyword arguments for *every* field: rclpy classes accept that (their
 constructors have defaults for every field) and rosbags classes require it.
 Each message type is built in exactly one function of this module.
 
-For the offline runner, the IMU, NavSatFix and Odometry conversions also
-exist straight to and from CDR bytes (``*_to_cdr``, ``*_from_cdr``, several
-times faster than building message objects and serialising them); the
-``*_from_msg`` functions use them for messages read from a bag
+The IMU, NavSatFix and Odometry conversions also exist straight to and from
+CDR bytes, in :mod:`insgps_ros.graph.cdr` (the codecs; this module is the field
+mapping); the ``*_from_msg`` functions use them for messages read from a bag
 (:class:`insgps_ros.bag.BagMessage`), which carry their bytes.
 
 Time
@@ -48,11 +47,9 @@ over (x, y, z, rotX, rotY, rotZ). Quaternions are stored as ``(x, y, z, w)``.
 
 from __future__ import annotations
 
-import functools
 import math
 import struct
-import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -75,7 +72,6 @@ __all__ = [
     "MSGTYPE_ODOMETRY",
     "MSGTYPE_POSE_COV_STAMPED",
     "MSGTYPE_TF",
-    "MSG_TO_CDR",
     "SERVICE_COMPASS",
     "SERVICE_GALILEO",
     "SERVICE_GLONASS",
@@ -97,19 +93,13 @@ __all__ = [
     "Transform",
     "diagnostics_from_msg",
     "diagnostics_to_msg",
-    "fix_from_cdr",
     "fix_from_msg",
-    "fix_to_cdr",
     "fix_to_msg",
-    "imu_from_cdr",
     "imu_from_msg",
-    "imu_to_cdr",
     "imu_to_msg",
     "ns_to_stamp",
     "ns_to_t",
-    "odom_from_cdr",
     "odom_from_msg",
-    "odom_to_cdr",
     "odom_to_msg",
     "pose_from_msg",
     "pose_to_msg",
@@ -507,6 +497,14 @@ def _orientation(q: NDArray, cov: Any) -> NDArray | None:
     return q
 
 
+def _cdr_of(msg: Any) -> bytes | memoryview | None:
+    """The CDR bytes behind a message read from a bag, if it carries them (``__cdr__``)."""
+    try:
+        return msg.__cdr__
+    except AttributeError:
+        return None
+
+
 def imu_from_msg(msg: Any) -> ImuSample:
     """``sensor_msgs/Imu`` to :class:`ImuSample`.
 
@@ -523,6 +521,8 @@ def imu_from_msg(msg: Any) -> ImuSample:
     -------
     ImuSample
     """
+    from insgps_ros.graph.cdr import imu_from_cdr  # (the codecs import this module)
+
     cdr = _cdr_of(msg)
     if cdr is not None:
         try:
@@ -648,6 +648,8 @@ def fix_from_msg(msg: Any) -> GnssFix:
     -------
     GnssFix
     """
+    from insgps_ros.graph.cdr import fix_from_cdr  # (the codecs import this module)
+
     cdr = _cdr_of(msg)
     if cdr is not None:
         try:
@@ -747,6 +749,8 @@ def odom_from_msg(msg: Any) -> Odom:
     -------
     Odom
     """
+    from insgps_ros.graph.cdr import odom_from_cdr  # (the codecs import this module)
+
     cdr = _cdr_of(msg)
     if cdr is not None:
         try:
@@ -901,280 +905,6 @@ FROM_MSG = {
     MSGTYPE_ODOMETRY: odom_from_msg,
     MSGTYPE_DIAGNOSTIC_ARRAY: diagnostics_from_msg,
 }
-
-
-# --------------------------------------------------------------------------- CDR fast path
-#
-# The offline runner handles ~10^5 messages per minute of 100 Hz data. For the
-# four types it reads and writes at IMU rate, these functions go straight
-# between the plain data (or a rosbags message object) and CDR bytes (ROS 2
-# serialisation: 4-byte encapsulation header, little endian, each primitive
-# aligned to its size counted from the end of the header), skipping the
-# generic rosbags (de)serialiser and the message objects. The bytes are
-# identical to ``typestore.serialize_cdr(xxx_to_msg(types, ...), msgtype)``
-# (checked by the tests). Decoders accept little-endian CDR and raise
-# ValueError for anything else; the ``*_from_msg`` functions then fall back
-# to attribute access.
-
-_CDR_LE = b"\x00\x01\x00\x00"
-_LITTLE_ENDIAN = sys.byteorder == "little"
-_HEADER = struct.Struct("<iII")  # stamp.sec, stamp.nanosec, len(frame_id) + 1
-_STAMP = struct.Struct("<iI")
-_U32 = struct.Struct("<I")
-_D3 = struct.Struct("<3d")
-_D4 = struct.Struct("<4d")
-_D7 = struct.Struct("<7d")
-_IMU_BODY = struct.Struct("<37d")
-_FIX_BODY = struct.Struct("<12d")
-_ODOM_BODY = struct.Struct("<85d")
-_PAD = (b"", b"\0", b"\0\0", b"\0\0\0", b"\0\0\0\0", b"\0\0\0\0\0", b"\0\0\0\0\0\0", b"\0\0\0\0\0\0\0")
-_ZEROS9 = bytes(72)
-_ZEROS36 = bytes(288)
-_NO_ORIENTATION_COV = struct.pack("<9d", -1.0, *([0.0] * 8))
-
-
-def _cdr_header(
-    sec: int, nanosec: int, frame_id: str, child_frame_id: str | None = None
-) -> tuple[list[bytes], int]:
-    """Encapsulation + ``std_msgs/Header`` (+ ``child_frame_id``): byte pieces, payload position after."""
-    strings, pos = _cdr_strings(frame_id, child_frame_id)
-    return [_CDR_LE, _STAMP.pack(sec, nanosec), strings], pos
-
-
-@functools.lru_cache(maxsize=256)
-def _cdr_strings(frame_id: str, child_frame_id: str | None) -> tuple[bytes, int]:
-    """The frame id string(s) after the stamp, and the payload position after them (a few frames recur)."""
-    frame = frame_id.encode()
-    parts, pos = [_U32.pack(len(frame) + 1), frame, b"\0"], 13 + len(frame)
-    if child_frame_id is not None:
-        child = child_frame_id.encode()
-        pad = -pos % 4
-        parts += (_PAD[pad], _U32.pack(len(child) + 1), child, b"\0")
-        pos += pad + 5 + len(child)
-    return b"".join(parts), pos
-
-
-def _cdr_cov(a: Any, n: int) -> bytes:
-    """A float64[n] field as little-endian bytes (a plain-data covariance: any shape with n elements)."""
-    if a is None:
-        return _ZEROS36 if n == 36 else _ZEROS9
-    if _LITTLE_ENDIAN and type(a) is np.ndarray and a.dtype.char == "d" and a.size == n:
-        return a.tobytes()  # row-major whatever the memory layout
-    return np.asarray(a, dtype="<f8").reshape(n).tobytes()
-
-
-def _cdr_array(a: Any, n: int) -> bytes:
-    """A float64[n] field of a message object: exactly n elements (else rosbags' serialiser decides)."""
-    if type(a) is np.ndarray and a.shape == (n,):
-        return a.tobytes() if _LITTLE_ENDIAN and a.dtype.char == "d" else a.astype("<f8").tobytes()
-    if len(a) != n:
-        raise ValueError(f"float64[{n}] field with {len(a)} elements")
-    return struct.pack(f"<{n}d", *a)
-
-
-def _stamp(t: float) -> tuple[int, int]:
-    return divmod(t_to_ns(t), _NS_PER_S)
-
-
-def imu_to_cdr(
-    s: ImuSample,
-    *,
-    accel_cov: ArrayLike | None = None,
-    gyro_cov: ArrayLike | None = None,
-    orientation_cov: ArrayLike | None = None,
-) -> bytes:
-    """:func:`imu_to_msg` straight to CDR bytes (``sensor_msgs/Imu``); same arguments."""
-    parts, pos = _cdr_header(*_stamp(s.t), str(s.frame_id))
-    if s.orientation_xyzw is None:
-        q, ocov = _IDENTITY_XYZW, _NO_ORIENTATION_COV
-    else:
-        q, ocov = _floats(s.orientation_xyzw), _cdr_cov(orientation_cov, 9)
-    parts += (
-        _PAD[-pos % 8],
-        _D4.pack(*q),
-        ocov,
-        _D3.pack(*_floats(s.w_ib_b)),
-        _cdr_cov(gyro_cov, 9),
-        _D3.pack(*_floats(s.f_ib_b)),
-        _cdr_cov(accel_cov, 9),
-    )
-    return b"".join(parts)
-
-
-def fix_to_cdr(fix: GnssFix) -> bytes:
-    """:func:`fix_to_msg` straight to CDR bytes (``sensor_msgs/NavSatFix``)."""
-    parts, pos = _cdr_header(*_stamp(fix.t), str(fix.frame_id))
-    pad2 = (pos + 1) % 2
-    pos += 1 + pad2 + 2
-    parts += (
-        struct.pack("<b", int(fix.status)),
-        _PAD[pad2],
-        struct.pack("<H", int(fix.service)),
-        _PAD[-pos % 8],
-        _D3.pack(float(fix.lat_rad) * _RAD2DEG, float(fix.lon_rad) * _RAD2DEG, float(fix.alt_m)),
-        _cdr_cov(fix.cov_enu, 9),
-        struct.pack("<B", int(fix.cov_type)),
-    )
-    return b"".join(parts)
-
-
-def odom_to_cdr(o: Odom) -> bytes:
-    """:func:`odom_to_msg` straight to CDR bytes (``nav_msgs/Odometry``)."""
-    parts, pos = _cdr_header(*_stamp(o.t), str(o.frame_id), str(o.child_frame_id))
-    parts += (
-        _PAD[-pos % 8],
-        _D7.pack(*_floats(o.position), *_floats(o.orientation_xyzw)),
-        _cdr_cov(o.pose_cov, 36),
-        _D3.pack(*_floats(o.linear)),
-        _D3.pack(*_floats(o.angular)),
-        _cdr_cov(o.twist_cov, 36),
-    )
-    return b"".join(parts)
-
-
-def _imu_msg_cdr(m: Any) -> bytes:
-    h = m.header
-    parts, pos = _cdr_header(h.stamp.sec, h.stamp.nanosec, h.frame_id)
-    q, w, f = m.orientation, m.angular_velocity, m.linear_acceleration
-    parts += (
-        _PAD[-pos % 8],
-        _D4.pack(q.x, q.y, q.z, q.w),
-        _cdr_array(m.orientation_covariance, 9),
-        _D3.pack(w.x, w.y, w.z),
-        _cdr_array(m.angular_velocity_covariance, 9),
-        _D3.pack(f.x, f.y, f.z),
-        _cdr_array(m.linear_acceleration_covariance, 9),
-    )
-    return b"".join(parts)
-
-
-def _fix_msg_cdr(m: Any) -> bytes:
-    h = m.header
-    parts, pos = _cdr_header(h.stamp.sec, h.stamp.nanosec, h.frame_id)
-    pad2 = (pos + 1) % 2
-    pos += 1 + pad2 + 2
-    parts += (
-        struct.pack("<b", m.status.status),
-        _PAD[pad2],
-        struct.pack("<H", m.status.service),
-        _PAD[-pos % 8],
-        _D3.pack(m.latitude, m.longitude, m.altitude),
-        _cdr_array(m.position_covariance, 9),
-        struct.pack("<B", m.position_covariance_type),
-    )
-    return b"".join(parts)
-
-
-def _odom_msg_cdr(m: Any) -> bytes:
-    h = m.header
-    parts, pos = _cdr_header(h.stamp.sec, h.stamp.nanosec, h.frame_id, m.child_frame_id)
-    pose, twist = m.pose.pose, m.twist.twist
-    p, q, lin, ang = pose.position, pose.orientation, twist.linear, twist.angular
-    parts += (
-        _PAD[-pos % 8],
-        _D7.pack(p.x, p.y, p.z, q.x, q.y, q.z, q.w),
-        _cdr_array(m.pose.covariance, 36),
-        _D3.pack(lin.x, lin.y, lin.z),
-        _D3.pack(ang.x, ang.y, ang.z),
-        _cdr_array(m.twist.covariance, 36),
-    )
-    return b"".join(parts)
-
-
-#: ROS type name -> CDR encoder of a message object (attribute access), for the bag writer.
-MSG_TO_CDR: dict[str, Callable[[Any], bytes]] = {
-    MSGTYPE_IMU: _imu_msg_cdr,
-    MSGTYPE_NAVSATFIX: _fix_msg_cdr,
-    MSGTYPE_ODOMETRY: _odom_msg_cdr,
-}
-
-
-def _cdr_begin(data: bytes | memoryview) -> tuple[int, str, int]:
-    """Check the encapsulation; returns the stamp (ns), frame_id and the payload position after it."""
-    if len(data) < 16 or data[0] != 0 or data[1] != 1:
-        raise ValueError("not little-endian CDR")
-    sec, nanosec, n = _HEADER.unpack_from(data, 4)
-    if n < 1:
-        raise ValueError("bad CDR string")
-    frame_id = bytes(data[16 : 15 + n]).decode()
-    return sec * _NS_PER_S + nanosec, frame_id, 12 + n
-
-
-def imu_from_cdr(data: bytes | memoryview) -> ImuSample:
-    """CDR bytes of a ``sensor_msgs/Imu`` to :class:`ImuSample` (as :func:`imu_from_msg`).
-
-    Raises
-    ------
-    ValueError, struct.error
-        Not little-endian CDR, or too short.
-    """
-    ns, frame_id, pos = _cdr_begin(data)
-    v = _IMU_BODY.unpack_from(data, 4 + pos + (-pos % 8))
-    q = None
-    if v[4] != -1.0:
-        q = _orientation(np.array(v[0:4]), v[4:13])
-    return ImuSample(
-        t=STAMPS.remember(ns),
-        f_ib_b=np.array(v[25:28]),
-        w_ib_b=np.array(v[13:16]),
-        orientation_xyzw=q,
-        frame_id=frame_id,
-    )
-
-
-def fix_from_cdr(data: bytes | memoryview) -> GnssFix:
-    """CDR bytes of a ``sensor_msgs/NavSatFix`` to :class:`GnssFix` (as :func:`fix_from_msg`)."""
-    ns, frame_id, pos = _cdr_begin(data)
-    (status,) = struct.unpack_from("<b", data, 4 + pos)
-    pos += 1 + (pos + 1) % 2
-    (service,) = struct.unpack_from("<H", data, 4 + pos)
-    pos += 2
-    pos += -pos % 8
-    v = _FIX_BODY.unpack_from(data, 4 + pos)
-    (cov_type,) = struct.unpack_from("<B", data, 4 + pos + 96)
-    return GnssFix(
-        t=STAMPS.remember(ns),
-        lat_rad=v[0] / _RAD2DEG,
-        lon_rad=v[1] / _RAD2DEG,
-        alt_m=v[2],
-        cov_enu=np.array(v[3:12]).reshape(3, 3),
-        cov_type=cov_type,
-        status=status,
-        service=service,
-        frame_id=frame_id,
-    )
-
-
-def odom_from_cdr(data: bytes | memoryview) -> Odom:
-    """CDR bytes of a ``nav_msgs/Odometry`` to :class:`Odom` (as :func:`odom_from_msg`)."""
-    ns, frame_id, pos = _cdr_begin(data)
-    pos += -pos % 4
-    (n,) = _U32.unpack_from(data, 4 + pos)
-    if n < 1:
-        raise ValueError("bad CDR string")
-    child = bytes(data[8 + pos : 7 + pos + n]).decode()
-    pos += 4 + n
-    pos += -pos % 8
-    v = _ODOM_BODY.unpack_from(data, 4 + pos)
-    return Odom(
-        t=STAMPS.remember(ns),
-        frame_id=frame_id,
-        child_frame_id=child,
-        position=np.array(v[0:3]),
-        orientation_xyzw=np.array(v[3:7]),
-        linear=np.array(v[43:46]),
-        angular=np.array(v[46:49]),
-        pose_cov=np.array(v[7:43]).reshape(6, 6),
-        twist_cov=np.array(v[49:85]).reshape(6, 6),
-    )
-
-
-def _cdr_of(msg: Any) -> bytes | memoryview | None:
-    """The CDR bytes behind a message read from a bag, if it carries them (``__cdr__``)."""
-    try:
-        return msg.__cdr__
-    except AttributeError:
-        return None
 
 
 # --------------------------------------------------------------------------- GNSS velocity

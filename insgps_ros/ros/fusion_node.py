@@ -41,20 +41,10 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from sensor_msgs.msg import Imu, NavSatFix
 
     from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
+    from insgps_ros.graph.cdr import fix_from_cdr, fix_to_cdr, imu_to_cdr, odom_from_cdr, odom_to_cdr
     from insgps_ros.graph.fusion import FusionComponent, FusionOutput
     from insgps_ros.graph.inputs import StampSkew
-    from insgps_ros.graph.msgs import (
-        diagnostics_to_msg,
-        fix_from_cdr,
-        fix_to_cdr,
-        imu_to_cdr,
-        ns_to_t,
-        odom_from_cdr,
-        odom_to_cdr,
-        pose_from_msg,
-        tf_to_msg,
-        velocity_from_msg,
-    )
+    from insgps_ros.graph.msgs import diagnostics_to_msg, ns_to_t, pose_from_msg, tf_to_msg, velocity_from_msg
     from insgps_ros.graph.params import FUSION, ParameterError, check_value
     from insgps_ros.ros import schema
     from insgps_ros.ros.common import (
@@ -120,7 +110,7 @@ class FusionNode(ComponentNode):
             if self.types.TFMessage is None:
                 raise self.fail(NO_TF2_MSGS)
             self.pub_tf = self.output(self.types.TFMessage, "/tf", TF_QOS)
-        # The IMU-rate traffic is raw CDR both ways (msgs' codecs): no rclpy message objects.
+        # The IMU-rate traffic is raw CDR both ways (graph.cdr's codecs): no rclpy message objects.
         self.create_subscription(Imu, imu_topic, self._on_imu, SENSOR_QOS, raw=True)
         self.create_subscription(NavSatFix, gnss_topic, self._on_fix, SENSOR_QOS, raw=True)
         vel_topic = self.str_param("gnss_velocity_topic")

@@ -28,8 +28,9 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from builtin_interfaces.msg import Time
     from sensor_msgs.msg import NavSatFix
 
+    from insgps_ros.graph.cdr import fix_to_cdr
     from insgps_ros.graph.gps_sim import GpsSimComponent
-    from insgps_ros.graph.msgs import fix_to_cdr, stamp_to_t
+    from insgps_ros.graph.msgs import stamp_to_t
     from insgps_ros.graph.params import GPS_SIM, ParameterError
     from insgps_ros.ros.common import (
         SENSOR_QOS,

@@ -41,8 +41,9 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from rosgraph_msgs.msg import Clock as ClockMsg
     from sensor_msgs.msg import Imu
 
+    from insgps_ros.graph.cdr import imu_to_cdr, odom_to_cdr
     from insgps_ros.graph.imu_sim import ImuSimComponent
-    from insgps_ros.graph.msgs import imu_to_cdr, ns_to_t, odom_to_cdr, t_to_ns
+    from insgps_ros.graph.msgs import ns_to_t, t_to_ns
     from insgps_ros.graph.params import IMU_SIM, ParameterError
     from insgps_ros.ros.common import (
         CLOCK_QOS,

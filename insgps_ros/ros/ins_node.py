@@ -30,9 +30,9 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from sensor_msgs.msg import Imu
 
     from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
+    from insgps_ros.graph.cdr import imu_from_cdr, odom_from_cdr, odom_to_cdr
     from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, nav_to_odom
     from insgps_ros.graph.ins import InsComponent
-    from insgps_ros.graph.msgs import imu_from_cdr, odom_from_cdr, odom_to_cdr
     from insgps_ros.graph.params import INS
     from insgps_ros.nav.strapdown import NavState
     from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
@@ -67,7 +67,7 @@ class InsNode(ComponentNode):
         self.ins = InsComponent.from_params(self.values)
         odom_topic = FREE_ODOM_TOPIC if self.free else "ins/odom"
         self.pub_odom = self.output(Odometry, odom_topic, OUTPUT_QOS)
-        # Raw CDR in and out (msgs' codecs): no rclpy message objects at the IMU rate.
+        # Raw CDR in and out (graph.cdr's codecs): no rclpy message objects at the IMU rate.
         self.create_subscription(Imu, self.str_param("imu_topic"), self._on_imu, SENSOR_QOS, raw=True)
         reset_topic = FREE_RESET_TOPIC if self.free else "ins/reset"
         self.internal_input(Odometry, reset_topic, self._on_reset, CORRECTION_QOS)
