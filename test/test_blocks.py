@@ -17,6 +17,7 @@ import pytest
 
 from insgps_ros import replay as replay_mod
 from insgps_ros.bag import BagReader, BagWriter
+from insgps_ros.graph import cdr
 from insgps_ros.graph import msgs as m
 from insgps_ros.graph.blocks import FixTemplate, OdomTemplate, fused_arrays, imu_block_from_cdr, nav_arrays
 from insgps_ros.graph.frames import MapFrame, nav_to_odom
@@ -83,17 +84,17 @@ def test_ins_step_block_equals_step():
 def test_imu_block_decoder_equals_the_message_decoder():
     t, f, w = _samples(50, t0=1.7e9)
     records = [
-        m.imu_to_cdr(m.ImuSample(float(tk), fk, wk, None, "imu_link"))
+        cdr.imu_to_cdr(m.ImuSample(float(tk), fk, wk, None, "imu_link"))
         for tk, fk, wk in zip(t, f, w, strict=True)
     ]
     ns, fb, wb, frame = imu_block_from_cdr(records)
     for k, rec in enumerate(records):
-        s = m.imu_from_cdr(rec)
+        s = cdr.imu_from_cdr(rec)
         assert m.t_to_ns(s.t) == ns[k] and frame == s.frame_id == "imu_link"
         assert np.array_equal(fb[k], s.f_ib_b) and np.array_equal(wb[k], s.w_ib_b)
-    other = m.imu_to_cdr(m.ImuSample(1.0, f[0], w[0], None, "imu_lonk"))
+    other = cdr.imu_to_cdr(m.ImuSample(1.0, f[0], w[0], None, "imu_lonk"))
     assert imu_block_from_cdr([records[0], other]) is None  # two frame ids: per message
-    oriented = m.imu_to_cdr(m.ImuSample(1.0, f[0], w[0], np.array([0.0, 0.0, 0.0, 1.0]), "imu_link"))
+    oriented = cdr.imu_to_cdr(m.ImuSample(1.0, f[0], w[0], np.array([0.0, 0.0, 0.0, 1.0]), "imu_link"))
     assert imu_block_from_cdr([records[0], oriented]) is None
 
 
@@ -110,8 +111,9 @@ def test_templates_and_arrays_equal_the_message_encoders():
     fix_rows = FixTemplate("base_link", m.STATUS_FIX, 5).encode(ns, fix)
     for k, s in enumerate(states):
         ref_o, ref_f = s.odom(), s.fix()
-        got_o, got_f = m.odom_from_cdr(odom_rows[k].tobytes()), m.fix_from_cdr(fix_rows[k].tobytes())
-        assert len(odom_rows[k]) == len(m.odom_to_cdr(ref_o)) and len(fix_rows[k]) == len(m.fix_to_cdr(ref_f))
+        got_o, got_f = cdr.odom_from_cdr(odom_rows[k].tobytes()), cdr.fix_from_cdr(fix_rows[k].tobytes())
+        assert len(odom_rows[k]) == len(cdr.odom_to_cdr(ref_o))
+        assert len(fix_rows[k]) == len(cdr.fix_to_cdr(ref_f))
         assert m.t_to_ns(got_o.t) == m.t_to_ns(ref_o.t) and got_o.frame_id == "map"
         for name in ("position", "orientation_xyzw", "linear", "angular", "pose_cov", "twist_cov"):
             np.testing.assert_allclose(getattr(got_o, name), getattr(ref_o, name), rtol=1e-12, atol=1e-12)
@@ -121,7 +123,7 @@ def test_templates_and_arrays_equal_the_message_encoders():
     ins = nav_arrays([s.nav for s in states], np.array([s.w_ib_b for s in states]))
     rows = OdomTemplate("earth", "base_link").encode(ns, ins)
     for k, s in enumerate(states):
-        a, b = m.odom_from_cdr(rows[k].tobytes()), nav_to_odom(s.nav, s.w_ib_b)
+        a, b = cdr.odom_from_cdr(rows[k].tobytes()), nav_to_odom(s.nav, s.w_ib_b)
         np.testing.assert_allclose(a.position, b.position, rtol=0, atol=0)
         np.testing.assert_allclose(a.linear, b.linear, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(a.orientation_xyzw, b.orientation_xyzw, rtol=0, atol=1e-15)
@@ -130,7 +132,7 @@ def test_templates_and_arrays_equal_the_message_encoders():
 @pytest.mark.parametrize("n", [2000, 5000])
 def test_write_block_writes_what_write_cdr_writes(tmp_path, n):
     t, f, w = _samples(n, t0=100.0)
-    records = [m.imu_to_cdr(m.ImuSample(float(tk), fk, wk)) for tk, fk, wk in zip(t, f, w, strict=True)]
+    records = [cdr.imu_to_cdr(m.ImuSample(float(tk), fk, wk)) for tk, fk, wk in zip(t, f, w, strict=True)]
     ns = [m.t_to_ns(float(tk)) for tk in t]
     for name, block in (("one", False), ("block", True)):
         with BagWriter(tmp_path / name / "bag") as bw:
@@ -241,7 +243,7 @@ def test_record_blocks_are_the_raw_messages(bag, tmp_path):
     out = tmp_path / "overlap"
     with BagWriter(out) as w:
         w.add_topic("/a", m.MSGTYPE_IMU, "sensor")
-        rec = m.imu_to_cdr(m.ImuSample(1.0, np.zeros(3), np.zeros(3)))
+        rec = cdr.imu_to_cdr(m.ImuSample(1.0, np.zeros(3), np.zeros(3)))
         big = 4000  # > 1 MiB of records: a chunk per call, the second one's stamps between the first's
         rows = np.frombuffer(rec * big, np.uint8).reshape(big, -1)
         w.write_block("/a", np.arange(big) * 2, rows)
