@@ -30,7 +30,7 @@ import struct
 import threading
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
-from contextlib import suppress
+from contextlib import contextmanager, suppress
 from functools import cache, partial
 from io import BytesIO
 from itertools import pairwise
@@ -915,13 +915,9 @@ class BagReader:
         it = self.messages(topics)
         if not isinstance(it, _Messages):
             return
-        try:
+        with self._corrupt_data():
             for conn, stamp_ns, data in it.reader.messages(connections=it.conns):
                 yield conn.topic, stamp_ns, data
-        except BagError:
-            raise
-        except Exception as exc:
-            raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
 
     def record_blocks(self, topics: Iterable[str] | None = None) -> Iterator[RecordBlock]:
         """:meth:`raw_messages` a block of consecutive messages at a time (:class:`RecordBlock`).
@@ -944,8 +940,14 @@ class BagReader:
         if storage is None:
             yield from _grouped_blocks(self.raw_messages(topics))
             return
-        try:
+        with self._corrupt_data():
             yield from _chunk_blocks(storage, {c.topic for c in it.conns})
+
+    @contextmanager
+    def _corrupt_data(self) -> Iterator[None]:
+        """Any error reading the messages (but a BagError) as one BagError line: corrupt bag data."""
+        try:
+            yield
         except BagError:
             raise
         except Exception as exc:
@@ -953,13 +955,9 @@ class BagReader:
 
     def _iter(self, reader: Reader, conns: list[Connection]) -> Iterator[tuple[str, int, BagMessage]]:
         ts, path = self.typestore, self.path
-        try:
+        with self._corrupt_data():
             for conn, stamp_ns, data in reader.messages(connections=conns):
                 yield conn.topic, stamp_ns, BagMessage(conn.msgtype, data, ts, path)
-        except BagError:
-            raise
-        except Exception as exc:
-            raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
 
 
 # --------------------------------------------------------------------------- record blocks
