@@ -19,7 +19,7 @@ from insgps_ros.graph.cdr import imu_from_cdr, imu_to_cdr
 from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.inputs import ImuGate, StampSkew
 from insgps_ros.graph.ins import InsComponent
-from insgps_ros.graph.msgs import STAMPS, ImuSample, fix_from_msg, imu_from_msg, ns_to_t, t_to_ns
+from insgps_ros.graph.msgs import DIAG_ERROR, STAMPS, ImuSample, fix_from_msg, imu_from_msg, ns_to_t, t_to_ns
 from insgps_ros.graph.params import FUSION, INS, load_params
 from insgps_ros.replay import SIM_PARAMS_FILE, simulate_bag
 
@@ -162,6 +162,32 @@ def test_lost_samples_show_in_the_diagnostics(planar):
     warned = [s for s in reports if "IMU samples missing" in s.message]
     assert warned and all(s.level == 1 for s in warned)
     assert reports[-1].level == 0  # and back to OK once the loss has been reported
+
+
+def test_the_first_ins_state_after_alignment_is_awaited_for_ins_timeout(planar):
+    """External INS: its first /ins/odom can only follow the reset sent at alignment (a round trip).
+
+    The live timer's check before it arrives (``ins_silence`` None) is no ERROR for ``ins.timeout``
+    of sensor time after the alignment; after that, with still nothing, it names the missing node.
+    """
+    msgs, params = planar
+    values = load_params(params, FUSION)
+    values["ins.mode"] = "external"
+    fusion = FusionComponent(values)
+    aligned_at = None
+    levels: list[tuple[float, int, str]] = []
+    for kind, m in msgs:
+        fusion.on_fix(m) if kind == "fix" else fusion.on_imu(m)
+        if kind == "imu" and fusion.aligned:
+            aligned_at = m.t if aligned_at is None else aligned_at
+            if round(m.t * 100) % 50 == 0:
+                (_, statuses), *_ = fusion.check_inputs(m.t, 0.0, None).diagnostics
+                levels.append((m.t - aligned_at, statuses[0].level, statuses[0].message))
+    timeout = float(values["ins.timeout"])
+    assert aligned_at is not None and levels[-1][0] > timeout + 1.0
+    assert all(level < DIAG_ERROR for since, level, _ in levels if since <= timeout), levels
+    late = [(level, message) for since, level, message in levels if since > timeout + 0.05]
+    assert late and all(level == DIAG_ERROR and "no /ins/odom received" in message for level, message in late)
 
 
 def test_stamps_survive_float_seconds_to_the_nanosecond():

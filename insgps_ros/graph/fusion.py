@@ -1294,8 +1294,10 @@ class FusionComponent:
             return DIAG_ERROR, f"no {imu_topic} for {imu_silence:.1f} s"
         if not self.aligned:
             return DIAG_WARN, self.waiting_for()
-        if not self.internal and not (ins_silence is not None and ins_silence <= timeout):
-            never = ins_silence is None or math.isinf(ins_silence)
+        never = ins_silence is None or math.isinf(ins_silence)
+        if ins_silence is None:  # none arrived yet: the INS starts at the reset sent at alignment
+            ins_silence = self._stream_silence()[1]
+        if not self.internal and not ins_silence <= timeout:
             silent = "received" if never else f"for {ins_silence:.1f} s"
             return DIAG_ERROR, (
                 f"no /ins/odom {silent}: start 'ros2 run insgps_ros ins_node' or set ins.mode: internal"
