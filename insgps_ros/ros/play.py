@@ -54,8 +54,9 @@ NODE_NAME = "insgps_play"
 #: With ``--wait-for-subscribers``: once every publisher has matched a subscription, this long
 #: more before the first message, s. The subscription's side of the match (its reader accepting
 #: the writer) completes a moment after the publisher's; a best-effort message sent before it is
-#: dropped by the reader.
-DISCOVERY_SETTLE = 0.3
+#: dropped by the reader. 0.3 s lost the first best-effort fix about once in 20 CI runs on a
+#: loaded 2-core machine; a second once at start costs a user nothing.
+DISCOVERY_SETTLE = 1.0
 #: At the end, seconds for the reliable publishers' messages to be acknowledged.
 ACK_TIMEOUT = 5.0
 #: rmw's infinite duration (``RMW_DURATION_INFINITE``), ns.
