@@ -49,6 +49,7 @@ demo: $(STAMP)
 # prints the table, writes bench/results.json.
 bench: $(STAMP)
 	$(BIN)/python bench/bench.py
+	$(BIN)/python bench/wakeup.py
 
 # `make faults`: the fault and alignment evaluations (not part of `make test`; about 10 min):
 # IMU gaps, a loss in an outage, a GNSS offset, a frozen receiver; alignment at 0.4 and 5 m/s.

@@ -95,6 +95,16 @@ def test_bench_functions_and_table(tiny, tmp_path, monkeypatch):
     assert "spin_period 0.02 s (default): 4.5 % (target <= 5 %: met); zero loss: met" in table
 
 
+def test_wakeup_bench_measures_cold_and_warm_calls(capsys):
+    import wakeup
+
+    cold, warm = wakeup.cold_warm(lambda: sum(range(1000)), 0.001, 5)
+    assert cold > 0.0 and warm > 0.0
+    assert wakeup.main(["--sleep", "0.001", "--repeats", "3", "--no-ros"]) == 0
+    rows = capsys.readouterr().out.splitlines()[2:]
+    assert len(rows) == len(wakeup.live_path_calls(ros=False)) and all(len(r.split()) >= 4 for r in rows)
+
+
 def test_child_replay_entry_point(tmp_path):
     """``bench.py --child-replay``: what each measured replay runs in its fresh process."""
     bag = bench.simulated_bag(tmp_path, 8.0)

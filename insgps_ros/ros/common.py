@@ -378,7 +378,7 @@ def _spin(executor: LeanExecutor) -> None:
     import cProfile
     import time
 
-    profile = cProfile.Profile(time.process_time)  # CPU time: the wait for messages is not the cost
+    profile = cProfile.Profile(time.thread_time)  # CPU of the spinning thread: not the wait, not DDS threads
     try:
         profile.runcall(executor.spin)
     finally:
