@@ -19,7 +19,15 @@ from insgps_ros import replay as replay_mod
 from insgps_ros.bag import BagReader, BagWriter
 from insgps_ros.graph import cdr
 from insgps_ros.graph import msgs as m
-from insgps_ros.graph.blocks import FixTemplate, OdomTemplate, fused_arrays, imu_block_from_cdr, nav_arrays
+from insgps_ros.graph.blocks import (
+    BLOCK_DECODE,
+    FixTemplate,
+    OdomTemplate,
+    fused_arrays,
+    imu_block_from_cdr,
+    imu_samples_from_cdr,
+    nav_arrays,
+)
 from insgps_ros.graph.frames import MapFrame, nav_to_odom
 from insgps_ros.graph.fusion import FusedState
 from insgps_ros.graph.ins import InsComponent
@@ -96,6 +104,22 @@ def test_imu_block_decoder_equals_the_message_decoder():
     assert imu_block_from_cdr([records[0], other]) is None  # two frame ids: per message
     oriented = cdr.imu_to_cdr(m.ImuSample(1.0, f[0], w[0], np.array([0.0, 0.0, 0.0, 1.0]), "imu_link"))
     assert imu_block_from_cdr([records[0], oriented]) is None
+
+
+@pytest.mark.parametrize("n", [1, BLOCK_DECODE - 1, BLOCK_DECODE, 50])
+def test_imu_samples_from_cdr_are_the_message_decoders_samples(n):
+    """A few records one by one, many as a block: the same samples either way."""
+    t, f, w = _samples(n, t0=1.7e9)
+    records = [
+        cdr.imu_to_cdr(m.ImuSample(float(tk), fk, wk, None, "imu_link"))
+        for tk, fk, wk in zip(t, f, w, strict=True)
+    ]
+    got = imu_samples_from_cdr(records)
+    want = [cdr.imu_from_cdr(r) for r in records]
+    assert len(got) == n
+    for a, b in zip(got, want, strict=True):
+        assert m.t_to_ns(a.t) == m.t_to_ns(b.t) and a.frame_id == b.frame_id == "imu_link"
+        assert np.array_equal(a.f_ib_b, b.f_ib_b) and np.array_equal(a.w_ib_b, b.w_ib_b)
 
 
 def test_templates_and_arrays_equal_the_message_encoders():

@@ -37,6 +37,8 @@ if TYPE_CHECKING:
 
 _NS_PER_S = 1_000_000_000
 _RAD2DEG = 180.0 / np.pi
+#: From this many IMU records on, :func:`imu_samples_from_cdr` decodes them as one numpy block.
+BLOCK_DECODE = 8
 
 
 # --------------------------------------------------------------------------------------- decoding
@@ -101,7 +103,11 @@ def imu_samples_from_cdr(records: Sequence[bytes | memoryview]) -> list[ImuSampl
 
     The same samples as :func:`~insgps_ros.graph.cdr.imu_from_cdr` of each
     record (the stamps remembered in :data:`~insgps_ros.graph.msgs.STAMPS`).
+    Fewer than :data:`BLOCK_DECODE` records are decoded one by one: cheaper, warm
+    or cold (``bench/wakeup.py``: 2 records 13 / 287 us one by one, 51 / 491 us as a block).
     """
+    if len(records) < BLOCK_DECODE:
+        return [imu_from_cdr(r) for r in records]
     decoded = imu_block_from_cdr(records)
     if decoded is None:
         return [imu_from_cdr(r) for r in records]
