@@ -147,7 +147,7 @@ def test_clock_covers_the_bag_time_and_is_monotonic(bag, domain_id):
     assert len(set(stamps)) > 10  # it moves with the bag, not just its ends
     published = int(summary(proc).split("/clock ")[1].split(")")[0].split(";")[0])
     assert 0.95 * published <= len(stamps) <= published
-    assert len(fixes) == 9
+    assert len(fixes) == 9, [ns for _, ns in fixes]  # (which one is missing, if one is)
 
 
 @pytest.mark.parametrize("spelling", ["separate", "equals"])
