@@ -74,6 +74,7 @@ LIVE_RUNS: tuple[tuple[float, str, float | None], ...] = (
     (100.0, "internal", None),
     (100.0, "internal", 0.0),
     (100.0, "internal", 0.05),
+    (100.0, "internal", 0.2),  # the longest wait: where the 5 % of a core is met, and at what latency
     (400.0, "internal", None),
     (400.0, "external", None),
     (1000.0, "internal", None),
@@ -658,6 +659,15 @@ def format_table(res: dict[str, Any]) -> str:
                 f"{cpu100:.1f} % (target <= {goal:g} %: {_verdict(cpu100 <= goal)}); "
                 f"zero loss: {_verdict(all(r['lost'] <= 0 for r in live))}"
             )
+            at_100 = [r for r in live if r["imu_rate_hz"] < 150 and r["mode"] == "internal"]
+            within = [r for r in at_100 if r["cpu_percent"]["fusion_node"] <= goal]
+            if within:
+                r = min(within, key=lambda r: r["latency_ms"]["median"])
+                cpu, latency = r["cpu_percent"]["fusion_node"], r["latency_ms"]["median"]
+                lines.append(
+                    f"    <= {goal:g} % at 100 Hz with spin_period {r.get('spin_period_s', 0.0):g} s: "
+                    f"{cpu:.1f} %, latency median {latency:.0f} ms"
+                )
     acc = res["accuracy"]
     lines += ["", f"accuracy: {acc['status']}"]
     if "max_dp_m" in acc:
