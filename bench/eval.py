@@ -95,6 +95,22 @@ CONFIGS: dict[str, dict[str, Any]] = {
 }
 # Experiment variants: INSGPS_EVAL_CONFIGS='{"name": {...params...}}' adds configs.
 CONFIGS.update(json.loads(os.environ.get("INSGPS_EVAL_CONFIGS", "{}")))
+#: ``--sim-without``: error sources taken out of the simulation, to see what limits the filter (the
+#: filter is left as it is). Sensor terms: the ImuErrorModel sigmas zeroed in the simulated IMU (the
+#: other draws of a seed stay as they are). ``gyro_instability`` / ``accel_instability``: the
+#: Gauss-Markov bias instability out of the simulation *and* the filter (told there is none).
+ABLATIONS: dict[str, tuple[str, ...]] = {
+    "gyro_misalignment": ("gyroscope_misalignment_sigma",),
+    "accel_misalignment": ("accelerometer_misalignment_sigma", "accelerometer_cross_axis_sigma"),
+    "g_sensitivity": ("gyroscope_g_sensitivity_sigma",),
+    "scale_factors": ("accelerometer_scale_factor_sigma", "gyroscope_scale_factor_sigma"),
+    "gyro_instability": (),
+    "accel_instability": (),
+}
+#: The ablation of this process (:func:`ablate`): terms of :data:`ABLATIONS` and the factor on the
+#: simulated white GNSS error (``--gnss-white-scale``).
+WITHOUT: tuple[str, ...] = ()
+GNSS_WHITE_SCALE = 1.0
 BUDGET_TERMS = (
     "position",
     "velocity",
@@ -123,12 +139,37 @@ def configure(name: str) -> None:
     OUTAGE = extra if extra is not None else tuple(load_scenario(name).gnss.outages[0])
 
 
+def ablate(without: tuple[str, ...] = (), gnss_white_scale: float = 1.0) -> str:
+    """Take the error sources ``without`` (:data:`ABLATIONS`) out of this process's runs; a label suffix.
+
+    The instability terms patch the grade presets (:meth:`ImuErrorStates.preset`, which the simulator
+    and the filter both read) for the rest of the process: call it in a worker, once.
+    """
+    global WITHOUT, GNSS_WHITE_SCALE
+    from insgps_ros.nav import imu_model
+
+    unknown = set(without) - set(ABLATIONS)
+    if unknown:
+        raise ValueError(f"unknown --sim-without term(s): {sorted(unknown)}")
+    WITHOUT, GNSS_WHITE_SCALE = tuple(without), float(gnss_white_scale)
+    terms = {
+        "gyroscope_bias_instability": "gyro_instability",
+        "accelerometer_bias_instability": "accel_instability",
+    }
+    off = {k: 0.0 for k, term in terms.items() if term in WITHOUT}
+    if off:
+        for g, es in imu_model._ERROR_STATES.items():
+            imu_model._ERROR_STATES[g] = replace(es, **off)
+    suffix = "".join(f" -{t}" for t in WITHOUT)
+    return suffix + (f" gnss x{GNSS_WHITE_SCALE:g}" if GNSS_WHITE_SCALE != 1.0 else "")
+
+
 def scenario(grade: str, outage: tuple[float, float] | None = None, duration: float | None = None) -> Any:
     """:data:`SCENARIO` with the ``grade`` IMU (and, for ``harbour_patrol``, the extra outage)."""
 
     outage = EXTRA_OUTAGE if outage is None else outage
     sc = load_scenario(SCENARIO)
-    model = sensor_model(grade)
+    model = sensor_model(grade, ablated=True)
     if INSTABILITY and "bias_instability" in {f.name for f in fields(model)}:
         model = replace(model, bias_instability=True)
     sc = replace(sc, imu=model)
@@ -136,20 +177,28 @@ def scenario(grade: str, outage: tuple[float, float] | None = None, duration: fl
         sc = replace(sc, gnss=replace(sc.gnss, outages=(*sc.gnss.outages, tuple(outage))))
     if duration is not None:
         sc = replace(sc, profile=replace(sc.profile, duration=float(duration)))
+    if GNSS_WHITE_SCALE != 1.0:
+        g = sc.gnss
+        k = GNSS_WHITE_SCALE
+        sc = replace(sc, gnss=replace(g, sigma_h=g.sigma_h * k, sigma_v=g.sigma_v * k))
     return sc
 
 
-def sensor_model(grade: str) -> Any:
-    """The simulated IMU of ``grade``: a preset, or one of :data:`SENSORS`."""
+def sensor_model(grade: str, ablated: bool = False) -> Any:
+    """The simulated IMU of ``grade`` (a preset or one of :data:`SENSORS`; ``ablated``: less WITHOUT)."""
     from insgps_ros.nav.imu_model import ImuErrorModel
 
     if grade not in SENSORS:
-        return ImuErrorModel.preset(grade)
-    preset, figures = SENSORS[grade]
-    model = ImuErrorModel.preset(preset)
-    noise = {k: v for k, v in figures.items() if k in {f.name for f in fields(model.noise)}}
-    rest = {k: v for k, v in figures.items() if k not in noise}
-    return replace(model, noise=replace(model.noise, **noise), **rest)
+        model = ImuErrorModel.preset(grade)
+    else:
+        preset, figures = SENSORS[grade]
+        model = ImuErrorModel.preset(preset)
+        noise = {k: v for k, v in figures.items() if k in {f.name for f in fields(model.noise)}}
+        rest = {k: v for k, v in figures.items() if k not in noise}
+        model = replace(model, noise=replace(model.noise, **noise), **rest)
+    if ablated:
+        model = replace(model, **{f: 0.0 for t in WITHOUT for f in ABLATIONS[t]})
+    return model
 
 
 def fusion_values(run: SimulatedRun, grade: str, overrides: dict[str, Any]) -> dict:
@@ -422,9 +471,14 @@ def _job(args: tuple) -> dict[str, Any]:
         os.nice(5)
     except OSError:
         pass
-    configure(args[-1])
-    row = run_one(*args[:-1])
-    row["scenario"] = args[-1]
+    *job, (without, gnss_white_scale), name = args
+    configure(name)
+    suffix = ablate(without, gnss_white_scale)
+    row = run_one(*job)
+    row["scenario"] = name
+    if suffix:
+        row["config"] += suffix
+        row["sim_without"], row["gnss_white_scale"] = list(without), gnss_white_scale
     return row
 
 
@@ -450,6 +504,10 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         for key in keys:
             vals = [r[key] for r in rs if key in r]
             row[key] = float(np.mean(vals)) if vals else math.nan
+            # Standard error of the mean over the runs: inside the outage each run is about one
+            # correlated draw, so its NEES mean over 20 seeds is uncertain by several tenths.
+            se = float(np.std(vals, ddof=1) / math.sqrt(len(vals))) if len(vals) > 1 else math.nan
+            row[key + "_se"] = se
         if all("budget" in r for r in rs):
             row["budget"] = {
                 k: float(np.mean([np.hypot(*r["budget"][k]) for r in rs])) for k in rs[0]["budget"]
@@ -465,15 +523,21 @@ def markdown(table: list[dict[str, Any]], label: str = "") -> str:
     lines = [
         "| IMU | filter | states | runs | end of outage: mean / median / p90 (m) "
         "| smoothed max in outage (m) "
-        "| RMS fwd / smo (m) | NEES_h fwd / smo |",
-        "|---|---|---|---|---|---|---|---|",
+        "| RMS fwd / smo (m) | NEES_h fwd / smo | NEES_h in the outage fwd / smo (+- s.e.) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def nees(r: dict[str, Any], key: str) -> str:
+        se = r.get(key + "_se", math.nan)
+        return f"{r[key]:.2f}" + ("" if math.isnan(se) else f" +- {se:.2f}")
+
     for r in table:
         lines.append(
             f"| {r['grade']} | {label or r['config']} | {r['states']} | {r['runs']} "
             f"| {r['end_mean']:.2f} / {r['end_median']:.2f} / {r['end_p90']:.2f} "
             f"| {r['smo_outage_max_h']:.2f} | {r['fwd_rms_h']:.2f} / {r['smo_rms_h']:.2f} "
-            f"| {r['fwd_nees_h']:.2f} / {r['smo_nees_h']:.2f} |"
+            f"| {r['fwd_nees_h']:.2f} / {r['smo_nees_h']:.2f} "
+            f"| {nees(r, 'fwd_nees_outage')} / {nees(r, 'smo_nees_outage')} |"
         )
     return "\n".join(lines)
 
@@ -522,6 +586,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rows", default=None, help="append each run's row to this JSON-lines file as it ends")
     ap.add_argument("--from-rows", default=None, help="only summarise the rows of this JSON-lines file")
     ap.add_argument("--label", default="", help="name of the filter column (e.g. main)")
+    ap.add_argument(
+        "--sim-without",
+        nargs="+",
+        default=[],
+        choices=list(ABLATIONS),
+        help="take these error sources out of the simulation (the instabilities out of the filter too): "
+        "what limits the filter",
+    )
+    ap.add_argument(
+        "--gnss-white-scale", type=float, default=1.0, help="factor on the simulated white GNSS error"
+    )
     a = ap.parse_args(argv)
     if a.from_rows:
         with open(a.from_rows) as fh:
@@ -536,7 +611,7 @@ def main(argv: list[str] | None = None) -> int:
     configure(a.scenario)
     duration = a.duration if a.duration is not None else SCENARIOS[a.scenario][1]
     jobs = [
-        (g, s, c, not a.no_smooth, a.budget, duration, a.scenario)
+        (g, s, c, not a.no_smooth, a.budget, duration, (tuple(a.sim_without), a.gnss_white_scale), a.scenario)
         for s in range(a.first_seed, a.seeds)
         for g in a.grades
         for c in a.configs

@@ -343,3 +343,30 @@ def test_multipath_jump_offsets_the_fixes_inside_its_interval_only():
     assert np.array_equal(a.cov_enu, b.cov_enu)  # the receiver does not know
     with pytest.raises(ValueError, match="jumps"):
         replace(plain, jumps=((5.0, 1.0, 0.0, 0.0, 0.0),)).validate()
+
+
+def test_eval_ablation_takes_error_sources_out_of_the_simulation_only(monkeypatch):
+    """bench/eval.py --sim-without: the named sensor terms zeroed in the simulated IMU (the filter's
+    priors kept), the instabilities out of both, the white GNSS error scaled."""
+    sys.path.insert(0, str(BENCH))
+    import eval as ev
+
+    from insgps_ros.nav import imu_model
+
+    monkeypatch.setattr(imu_model, "_ERROR_STATES", dict(imu_model._ERROR_STATES))
+    monkeypatch.setattr(ev, "WITHOUT", ())
+    monkeypatch.setattr(ev, "GNSS_WHITE_SCALE", 1.0)
+    full = ev.sensor_model("consumer", ablated=True)
+    sigma_h = ev.scenario("consumer").gnss.sigma_h
+    suffix = ev.ablate(("gyro_misalignment", "accel_misalignment", "gyro_instability"), 0.5)
+    assert suffix == " -gyro_misalignment -accel_misalignment -gyro_instability gnss x0.5"
+    sim = ev.sensor_model("consumer", ablated=True)
+    assert sim.gyroscope_misalignment_sigma == 0.0 and full.gyroscope_misalignment_sigma > 0.0
+    assert sim.accelerometer_misalignment_sigma == sim.accelerometer_cross_axis_sigma == 0.0
+    assert sim.gyroscope_g_sensitivity_sigma == full.gyroscope_g_sensitivity_sigma > 0.0
+    assert ev.sensor_model("consumer") == full  # the filter's priors are of the real sensor
+    es = ImuErrorStates.preset("consumer")
+    assert es.gyroscope_bias_instability == 0.0 and es.accelerometer_bias_instability > 0.0
+    assert ev.scenario("consumer").gnss.sigma_h == pytest.approx(0.5 * sigma_h)
+    with pytest.raises(ValueError, match="unknown"):
+        ev.ablate(("heading",))
