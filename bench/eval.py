@@ -129,6 +129,8 @@ BUDGET_TERMS = (
 )
 #: Window before the outage over which the motion is averaged for the "at the start" terms, s.
 BUDGET_REFERENCE = 15.0
+#: Fixes this long before and after the outage go into :func:`gnss_draw_chi2`, s.
+GNSS_DRAW_WINDOW = 35.0
 
 
 def configure(name: str) -> None:
@@ -290,6 +292,7 @@ def run_one(
     sel = (t_f > t0) & (t_f <= t1)
     out["outage_max_h"] = float(np.max(np.hypot(err_f[sel, 0], err_f[sel, 1])))
     out["forward_time"] = forward_time
+    out["gnss_draw_chi2"] = gnss_draw_chi2(run, t0, t1)
     if store is not None:
         out.update(_smoothed(run, fc, store, samples, C))
         store.close()
@@ -297,6 +300,27 @@ def run_one(
         out["budget"] = error_budget(run, start_state, t0, t1)
         out["budget_filter_end"] = [float(e_end[0]), float(e_end[1])]
     return out
+
+
+def gnss_draw_chi2(run: SimulatedRun, t0: float, t1: float, window: float = GNSS_DRAW_WINDOW) -> float:
+    """How unusual the run's GNSS errors around the outage are: chi-square (2 dof) of their mean.
+
+    The mean horizontal error (East, North; fix minus truth, m) of the valid fixes in the
+    ``window`` s before ``t0`` and after ``t1``, normalised by its variance under the simulated
+    error model (white ``sigma_h^2 / N`` plus the Gauss-Markov part, ``sigma_c^2`` times the mean
+    of ``exp(-|t_i - t_j| / tau)`` over the pairs). Its mean over the seeds is 2 for the model;
+    the smoothed position inside the outage leans on these fixes, so the smoother's NEES there
+    follows it seed by seed.
+    """
+    g, model = run.gnss, run.scenario.gnss
+    sel = g.valid & (((g.t >= t0 - window) & (g.t < t0)) | ((g.t > t1) & (g.t <= t1 + window)))
+    t = g.t[sel]
+    if len(t) == 0:
+        return math.nan
+    m = g.error_enu[sel, :2].mean(axis=0)
+    corr = np.exp(-np.abs(t[:, None] - t[None, :]) / model.correlation_time).mean()
+    var = model.sigma_h**2 / len(t) + model.correlated_sigma_h**2 * corr
+    return float(m @ m / var)
 
 
 def _scale_estimates(fc: FusionComponent) -> tuple[np.ndarray, ...]:
@@ -500,7 +524,7 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "end_p90": float(np.percentile(end, 90)),
         }
         keys = ("fwd_rms_h", "smo_rms_h", "fwd_nees_h", "smo_nees_h", "smo_outage_max_h")
-        keys += ("fwd_nees_outage", "smo_nees_outage", "fwd_nees_fixes", "smo_nees_fixes")
+        keys += ("fwd_nees_outage", "smo_nees_outage", "fwd_nees_fixes", "smo_nees_fixes", "gnss_draw_chi2")
         for key in keys:
             vals = [r[key] for r in rs if key in r]
             row[key] = float(np.mean(vals)) if vals else math.nan
@@ -523,8 +547,9 @@ def markdown(table: list[dict[str, Any]], label: str = "") -> str:
     lines = [
         "| IMU | filter | states | runs | end of outage: mean / median / p90 (m) "
         "| smoothed max in outage (m) "
-        "| RMS fwd / smo (m) | NEES_h fwd / smo | NEES_h in the outage fwd / smo (+- s.e.) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| RMS fwd / smo (m) | NEES_h fwd / smo | NEES_h in the outage fwd / smo (+- s.e.) "
+        "| GNSS draws around the outage, chi2 (2 for the model) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def nees(r: dict[str, Any], key: str) -> str:
@@ -537,7 +562,7 @@ def markdown(table: list[dict[str, Any]], label: str = "") -> str:
             f"| {r['end_mean']:.2f} / {r['end_median']:.2f} / {r['end_p90']:.2f} "
             f"| {r['smo_outage_max_h']:.2f} | {r['fwd_rms_h']:.2f} / {r['smo_rms_h']:.2f} "
             f"| {r['fwd_nees_h']:.2f} / {r['smo_nees_h']:.2f} "
-            f"| {nees(r, 'fwd_nees_outage')} / {nees(r, 'smo_nees_outage')} |"
+            f"| {nees(r, 'fwd_nees_outage')} / {nees(r, 'smo_nees_outage')} | {nees(r, 'gnss_draw_chi2')} |"
         )
     return "\n".join(lines)
 

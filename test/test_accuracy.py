@@ -370,3 +370,27 @@ def test_eval_ablation_takes_error_sources_out_of_the_simulation_only(monkeypatc
     assert ev.scenario("consumer").gnss.sigma_h == pytest.approx(0.5 * sigma_h)
     with pytest.raises(ValueError, match="unknown"):
         ev.ablate(("heading",))
+
+
+def test_gnss_draw_chi2_normalises_the_mean_error_around_the_outage():
+    """bench/eval.py: the mean error of the fixes either side of the outage over its model variance."""
+    from types import SimpleNamespace
+
+    sys.path.insert(0, str(BENCH))
+    import eval as ev
+
+    t = np.arange(0.0, 200.0, 1.0)
+    err = np.zeros((len(t), 3))
+    model = SimpleNamespace(sigma_h=4.0, correlated_sigma_h=1.0, correlation_time=60.0)
+    gnss = SimpleNamespace(t=t, valid=np.ones(len(t), bool), error_enu=err)
+    run = SimpleNamespace(gnss=gnss, scenario=SimpleNamespace(gnss=model))
+    assert ev.gnss_draw_chi2(run, 100.0, 140.0, window=20.0) == 0.0
+    sel = ((t >= 80) & (t < 100)) | ((t > 140) & (t <= 160))
+    n = int(sel.sum())
+    ts = t[sel]
+    var = 16.0 / n + np.exp(-np.abs(ts[:, None] - ts[None]) / 60.0).mean()
+    err[sel, 0] = 2.0 * math.sqrt(var)  # 2 sigma east inside the windows; outside ignored
+    err[~sel, 1] = 100.0
+    assert ev.gnss_draw_chi2(run, 100.0, 140.0, window=20.0) == pytest.approx(4.0)
+    gnss.valid[sel] = False
+    assert math.isnan(ev.gnss_draw_chi2(run, 100.0, 140.0, window=20.0))
