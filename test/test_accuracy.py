@@ -326,6 +326,11 @@ def test_parameters_choose_the_bias_states_per_preset():
     assert imu_error_states(parse({"imu.grade": "industrial"})).n_bias_states == 0
     off = parse({"imu.grade": "consumer", "filter.bias_states": False})
     assert imu_error_states(off).n_bias_states == 0
+    # a datasheet's instability given for a preset that does not carry the states switches them on
+    given = {"imu.grade": "industrial", "imu.gyroscope_bias_instability": 5e-6}
+    on = imu_error_states(parse(given))
+    assert on.n_bias_states == 6 and on.gyroscope_bias_instability == 5e-6
+    assert imu_error_states(parse({**given, "filter.bias_states": False})).n_bias_states == 0
 
 
 def test_multipath_jump_offsets_the_fixes_inside_its_interval_only():

@@ -214,7 +214,8 @@ PARAMETERS: tuple[Param, ...] = (
         "filter.bias_states",
         True,
         "carry the Gauss-Markov bias instability as six states of their own (exact discretisation) "
-        "where the imu.grade preset says so (consumer); false: as extra random-walk noise of the biases",
+        "where the imu.grade preset says so (consumer) or imu.*_bias_instability is given > 0; false: "
+        "as extra random-walk noise of the biases",
         (FUSION,),
     ),
     Param(
@@ -539,7 +540,9 @@ def imu_error_states(values: Mapping[str, Value]) -> ImuErrorStates:
     """Scale-factor states and bias instability: the ``imu.grade`` preset, overridden by ``imu.*`` values.
 
     Scale factors are estimated when ``filter.scale_factors`` is true and either
-    the preset says so or an ``imu.*_scale_sigma`` is given (> 0).
+    the preset says so or an ``imu.*_scale_sigma`` is given (> 0). Likewise the
+    Gauss-Markov bias states, with ``filter.bias_states`` and an
+    ``imu.*_bias_instability`` given (> 0).
     """
     preset = ImuErrorStates.preset(str(values["imu.grade"]))
 
@@ -549,8 +552,8 @@ def imu_error_states(values: Mapping[str, Value]) -> ImuErrorStates:
 
     sa, sa_given = pick("accelerometer_scale_sigma", preset.accelerometer_scale_sigma, PPM)
     sg, sg_given = pick("gyroscope_scale_sigma", preset.gyroscope_scale_sigma, PPM)
-    ba, _ = pick("accelerometer_bias_instability", preset.accelerometer_bias_instability)
-    bg, _ = pick("gyroscope_bias_instability", preset.gyroscope_bias_instability)
+    ba, ba_given = pick("accelerometer_bias_instability", preset.accelerometer_bias_instability)
+    bg, bg_given = pick("gyroscope_bias_instability", preset.gyroscope_bias_instability)
     ta, _ = pick("accelerometer_bias_correlation_time", preset.accelerometer_bias_correlation_time)
     tg, _ = pick("gyroscope_bias_correlation_time", preset.gyroscope_bias_correlation_time)
     mg, _ = pick("gyroscope_misalignment_sigma", preset.gyroscope_misalignment_sigma, 1e-3)
@@ -566,7 +569,8 @@ def imu_error_states(values: Mapping[str, Value]) -> ImuErrorStates:
         gyroscope_bias_correlation_time=tg if tg > 0.0 else math.inf,
         gyro_misalignment=bool(values.get("filter.gyro_misalignment", False)) or preset.gyro_misalignment,
         gyroscope_misalignment_sigma=mg,
-        bias_states=bool(values.get("filter.bias_states", True)) and preset.bias_states,
+        bias_states=bool(values.get("filter.bias_states", True))
+        and (preset.bias_states or (ba_given and ba > 0.0) or (bg_given and bg > 0.0)),
     )
 
 
