@@ -359,8 +359,10 @@ def _acceptance(tmp_path: Path, duration: float | None, nees: tuple[float, float
     summary = _replay(bag, tmp_path / "out", smooth=True)
     forward_time = summary.wall_time - summary.smoothing_time
     cmp, cons = _stats(tmp_path / "out", [-1.0, 0.0, 2.5])
-    print(f"\nharbour_patrol ({duration or 1200:g} s): forward {forward_time:.1f} s, smoother "
-          f"{summary.smoothing_time:.1f} s; {json.dumps(cmp)}; smoothed {json.dumps(cons)}")
+    print(
+        f"\nharbour_patrol ({duration or 1200:g} s): forward {forward_time:.1f} s, smoother "
+        f"{summary.smoothing_time:.1f} s; {json.dumps(cmp)}; smoothed {json.dumps(cons)}"
+    )
     # No timing assertion (numbers come from make bench): the forward pass got 1.5x faster in
     # issue 12 and the smoother now takes about 2x its time.
     assert cmp["outages"], "no outage"

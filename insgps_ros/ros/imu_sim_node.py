@@ -140,7 +140,6 @@ class ImuSimNode(ComponentNode):
             self.get_logger().info("scenario finished: no more IMU samples")
             self.timer.cancel()
 
-
     def _ready(self) -> bool:
         """True once the scenario may start (see the module docstring)."""
         wall = time.monotonic()
