@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from insgps_ros.nav.earth import OMEGA_IE, OMEGA_IE_E, gravity_ecef, gravity_ecef_xyz
+from insgps_ros.nav.earth import _J2_TERM, MU, OMEGA_IE, OMEGA_IE_E, gravity_ecef
 from insgps_ros.nav.rotation import dcm_to_rotvec, skew
 
 _OMEGA_IE_SKEW = skew(OMEGA_IE_E)
@@ -134,38 +134,19 @@ def _floats3(a: ArrayLike) -> list[float]:
     return np.asarray(a, dtype=float).reshape(3).tolist()
 
 
-def _step(
-    tau: float,
-    fx: float,
-    fy: float,
-    fz: float,
-    wx: float,
-    wy: float,
-    wz: float,
-    rx: float,
-    ry: float,
-    rz: float,
-    vx: float,
-    vy: float,
-    vz: float,
-    c00: float,
-    c01: float,
-    c02: float,
-    c10: float,
-    c11: float,
-    c12: float,
-    c20: float,
-    c21: float,
-    c22: float,
-) -> tuple[float, ...]:
-    """One mechanisation step in plain floats: ``(r_e, v_e, C_b_e row-major)`` after ``tau`` s.
+def _increment(tau: float, f: list[float], w: list[float]) -> tuple[float, ...]:
+    """The terms of one step that depend on the sample alone (:func:`_advance`), in plain floats.
 
-    The equations of :func:`body_rotation` and the 3x3 products written out in
-    scalar arithmetic: a few us per step against 25 us with numpy products (the
-    per-sample hot loop of the INS); the results agree to rounding.
-    """  # fmt: skip
-    # Attitude increment alpha = w tau and the Rodrigues coefficients (Groves eq. 5.73, 5.86).
-    ax, ay, az = wx * tau, wy * tau, wz * tau
+    ``(tau, fx, fy, fz, gx, gy, gz, ax, ay, az, a2, s1, s2, ce, se)``: the
+    interval (s), the specific force ``f_ib_b`` (m/s^2), the averaged specific
+    force ``C_b_bbar f_ib_b`` (Groves eq. 5.86), the attitude increment
+    ``alpha = w_ib_b tau`` (rad) with ``|alpha|^2`` and its Rodrigues
+    coefficients ``sin(a)/a``, ``(1-cos a)/a^2``, and ``cos``, ``sin`` of the
+    Earth rotation ``w_ie tau``. :func:`_increments` computes the same for many
+    samples with numpy, bit-identical (the same operations in the same order).
+    """
+    fx, fy, fz = f
+    ax, ay, az = w[0] * tau, w[1] * tau, w[2] * tau
     a2 = ax * ax + ay * ay + az * az
     s1, s2, s3 = _rodrigues_scalar(a2)
     # C_avg f = f + s2 (alpha x f) + s3 (alpha (alpha . f) - a2 f), since [a x]^2 = a a^T - a2 I.
@@ -173,48 +154,107 @@ def _step(
     gx = fx + s2 * (ay * fz - az * fy) + s3 * (ax * af - a2 * fx)
     gy = fy + s2 * (az * fx - ax * fz) + s3 * (ay * af - a2 * fy)
     gz = fz + s2 * (ax * fy - ay * fx) + s3 * (az * af - a2 * fz)
-    # Groves eq. 5.84-5.85: f_ib_e = C_old C_avg f - tau/2 Omega_ie C_old f.
-    half_w_tau = 0.5 * OMEGA_IE * tau
-    ox = c00 * fx + c01 * fy + c02 * fz
-    oy = c10 * fx + c11 * fy + c12 * fz
-    fex = c00 * gx + c01 * gy + c02 * gz + half_w_tau * oy
-    fey = c10 * gx + c11 * gy + c12 * gz - half_w_tau * ox
-    fez = c20 * gx + c21 * gy + c22 * gz
-    # Groves eq. 5.36: velocity with gravity and Coriolis (centrifugal is inside g).
-    gvx, gvy, gvz = gravity_ecef_xyz(rx, ry, rz)
-    two_w = 2.0 * OMEGA_IE
-    nvx = vx + (fex + gvx + two_w * vy) * tau
-    nvy = vy + (fey + gvy - two_w * vx) * tau
-    nvz = vz + (fez + gvz) * tau
-    # Groves eq. 5.38: trapezoidal position.
-    h = 0.5 * tau
-    nrx, nry, nrz = rx + h * (vx + nvx), ry + h * (vy + nvy), rz + h * (vz + nvz)
-    # Groves eq. 5.73: C_new = Rz(w_ie tau)^T C_old exp([alpha x]); row i of C_old exp([alpha x])
-    # is c_i + s1 (c_i x alpha) + s2 ((c_i . alpha) alpha - a2 c_i).
-    d = c00 * ax + c01 * ay + c02 * az
-    m00 = c00 + s1 * (c01 * az - c02 * ay) + s2 * (d * ax - a2 * c00)
-    m01 = c01 + s1 * (c02 * ax - c00 * az) + s2 * (d * ay - a2 * c01)
-    m02 = c02 + s1 * (c00 * ay - c01 * ax) + s2 * (d * az - a2 * c02)
-    d = c10 * ax + c11 * ay + c12 * az
-    m10 = c10 + s1 * (c11 * az - c12 * ay) + s2 * (d * ax - a2 * c10)
-    m11 = c11 + s1 * (c12 * ax - c10 * az) + s2 * (d * ay - a2 * c11)
-    m12 = c12 + s1 * (c10 * ay - c11 * ax) + s2 * (d * az - a2 * c12)
-    d = c20 * ax + c21 * ay + c22 * az
-    m20 = c20 + s1 * (c21 * az - c22 * ay) + s2 * (d * ax - a2 * c20)
-    m21 = c21 + s1 * (c22 * ax - c20 * az) + s2 * (d * ay - a2 * c21)
-    m22 = c22 + s1 * (c20 * ay - c21 * ax) + s2 * (d * az - a2 * c22)
     e = OMEGA_IE * tau
-    ce, se = math.cos(e), math.sin(e)
-    return (
-        nrx, nry, nrz, nvx, nvy, nvz,
-        ce * m00 + se * m10, ce * m01 + se * m11, ce * m02 + se * m12,
-        ce * m10 - se * m00, ce * m11 - se * m01, ce * m12 - se * m02,
-        m20, m21, m22,
-    )  # fmt: skip
+    return tau, fx, fy, fz, gx, gy, gz, ax, ay, az, a2, s1, s2, math.cos(e), math.sin(e)
+
+
+def _increments(tau: NDArray, f: NDArray, w: NDArray) -> list[tuple[float, ...]]:
+    """:func:`_increment` of ``N`` samples: intervals (N,) s, ``f_ib_b`` and ``w_ib_b`` (N, 3).
+
+    Elementwise numpy arithmetic in :func:`_increment`'s order (IEEE, hence
+    the same floats); the sines and cosines by :mod:`math`, as there.
+    """
+    fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+    ax, ay, az = w[:, 0] * tau, w[:, 1] * tau, w[:, 2] * tau
+    a2 = ax * ax + ay * ay + az * az
+    small = a2 < 1e-8
+    safe_a2 = np.where(small, 1.0, a2)
+    a = np.sqrt(safe_a2)
+    sin_a = np.array([math.sin(x) for x in a.tolist()])
+    sin_half = np.array([math.sin(x) for x in (0.5 * a).tolist()])
+    s1_big = sin_a / a
+    s1 = np.where(small, 1.0 - a2 / 6.0, s1_big)
+    s2 = np.where(small, 0.5 - a2 / 24.0, 2.0 * sin_half**2 / safe_a2)
+    s3 = np.where(small, 1.0 / 6.0 - a2 / 120.0, (1.0 - s1_big) / safe_a2)
+    af = ax * fx + ay * fy + az * fz
+    gx = fx + s2 * (ay * fz - az * fy) + s3 * (ax * af - a2 * fx)
+    gy = fy + s2 * (az * fx - ax * fz) + s3 * (ay * af - a2 * fy)
+    gz = fz + s2 * (ax * fy - ay * fx) + s3 * (az * af - a2 * fz)
+    e = (OMEGA_IE * tau).tolist()
+    ce, se = [math.cos(x) for x in e], [math.sin(x) for x in e]
+    cols = (tau, fx, fy, fz, gx, gy, gz, ax, ay, az, a2, s1, s2)
+    return list(zip(*(c.tolist() for c in cols), ce, se, strict=True))
+
+
+def _advance(increments: list[tuple[float, ...]], x: tuple[float, ...]) -> list[tuple[float, ...]]:
+    """The mechanisation steps (the per-sample hot loop) from state ``x``, in plain floats.
+
+    Parameters
+    ----------
+    increments : list of tuple
+        Per sample, what :func:`_increment` gives.
+    x : tuple of 15 floats
+        ``(r_e, v_e, C_b_e row-major)`` before the first sample (m, m/s).
+
+    Returns
+    -------
+    list of tuple
+        ``x`` after each sample.
+
+    The equations of :func:`body_rotation` and the 3x3 products written out in
+    scalar arithmetic (gravity, :func:`~insgps_ros.nav.earth.gravity_ecef_xyz`,
+    inline): a few us per step against 25 us with numpy products; the results
+    agree with those to rounding.
+    """  # fmt: skip
+    rx, ry, rz, vx, vy, vz, c00, c01, c02, c10, c11, c12, c20, c21, c22 = x
+    mu, j2, w2, two_w, half_w = MU, _J2_TERM, OMEGA_IE * OMEGA_IE, 2.0 * OMEGA_IE, 0.5 * OMEGA_IE
+    out = []
+    for tau, fx, fy, fz, gx, gy, gz, ax, ay, az, a2, s1, s2, ce, se in increments:
+        # Groves eq. 5.84-5.85: f_ib_e = C_old C_avg f - tau/2 Omega_ie C_old f.
+        half_w_tau = half_w * tau
+        ox = c00 * fx + c01 * fy + c02 * fz
+        oy = c10 * fx + c11 * fy + c12 * fz
+        fex = c00 * gx + c01 * gy + c02 * gz + half_w_tau * oy
+        fey = c10 * gx + c11 * gy + c12 * gz - half_w_tau * ox
+        fez = c20 * gx + c21 * gy + c22 * gz
+        # Gravity: J2 gravitation plus centrifugal (Groves eq. 2.142, 2.133).
+        r2 = rx * rx + ry * ry + rz * rz
+        k = j2 / r2
+        zr2 = rz * rz / r2
+        c = -mu / (r2 * math.sqrt(r2))
+        s_xy = c * (1.0 + k * (1.0 - 5.0 * zr2))
+        gvx, gvy, gvz = s_xy * rx + w2 * rx, s_xy * ry + w2 * ry, c * (1.0 + k * (3.0 - 5.0 * zr2)) * rz
+        # Groves eq. 5.36: velocity with gravity and Coriolis (centrifugal is inside g).
+        nvx = vx + (fex + gvx + two_w * vy) * tau
+        nvy = vy + (fey + gvy - two_w * vx) * tau
+        nvz = vz + (fez + gvz) * tau
+        # Groves eq. 5.38: trapezoidal position.
+        h = 0.5 * tau
+        rx, ry, rz = rx + h * (vx + nvx), ry + h * (vy + nvy), rz + h * (vz + nvz)
+        vx, vy, vz = nvx, nvy, nvz
+        # Groves eq. 5.73: C_new = Rz(w_ie tau)^T C_old exp([alpha x]); row i of C_old exp([alpha x])
+        # is c_i + s1 (c_i x alpha) + s2 ((c_i . alpha) alpha - a2 c_i).
+        d = c00 * ax + c01 * ay + c02 * az
+        m00 = c00 + s1 * (c01 * az - c02 * ay) + s2 * (d * ax - a2 * c00)
+        m01 = c01 + s1 * (c02 * ax - c00 * az) + s2 * (d * ay - a2 * c01)
+        m02 = c02 + s1 * (c00 * ay - c01 * ax) + s2 * (d * az - a2 * c02)
+        d = c10 * ax + c11 * ay + c12 * az
+        m10 = c10 + s1 * (c11 * az - c12 * ay) + s2 * (d * ax - a2 * c10)
+        m11 = c11 + s1 * (c12 * ax - c10 * az) + s2 * (d * ay - a2 * c11)
+        m12 = c12 + s1 * (c10 * ay - c11 * ax) + s2 * (d * az - a2 * c12)
+        d = c20 * ax + c21 * ay + c22 * az
+        m20 = c20 + s1 * (c21 * az - c22 * ay) + s2 * (d * ax - a2 * c20)
+        m21 = c21 + s1 * (c22 * ax - c20 * az) + s2 * (d * ay - a2 * c21)
+        m22 = c22 + s1 * (c20 * ay - c21 * ax) + s2 * (d * az - a2 * c22)
+        c20, c21, c22 = m20, m21, m22
+        c00, c01, c02 = ce * m00 + se * m10, ce * m01 + se * m11, ce * m02 + se * m12
+        c10, c11, c12 = ce * m10 - se * m00, ce * m11 - se * m01, ce * m12 - se * m02
+        out.append((rx, ry, rz, vx, vy, vz, c00, c01, c02, c10, c11, c12, c20, c21, c22))
+    return out
 
 
 def mechanise(state: NavState, f_ib_b: ArrayLike, w_ib_b: ArrayLike, t: float) -> NavState:
-    """Advance the navigation state to time ``t`` with one IMU sample (:func:`_step`).
+    """Advance the navigation state to time ``t`` with one IMU sample (:func:`_advance`).
 
     Parameters
     ----------
@@ -232,10 +272,8 @@ def mechanise(state: NavState, f_ib_b: ArrayLike, w_ib_b: ArrayLike, t: float) -
     NavState
         Solution at ``t``.
     """
-    x = _step(
-        float(t - state.t), *_floats3(f_ib_b), *_floats3(w_ib_b),
-        *state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist(),
-    )  # fmt: skip
+    x0 = (*state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist())
+    x = _advance([_increment(float(t - state.t), _floats3(f_ib_b), _floats3(w_ib_b))], x0)[0]
     return NavState(t, np.array(x[0:3]), np.array(x[3:6]), np.array(x[6:15]).reshape(3, 3))
 
 
@@ -262,17 +300,14 @@ def integrate(
     C_b_e : ndarray, shape (N, 3, 3)
         Attitude after each sample.
     """
-    ts = np.asarray(t, float).reshape(-1).tolist()
-    fs = np.asarray(f_ib_b, float).reshape(-1, 3).tolist()
-    ws = np.asarray(w_ib_b, float).reshape(-1, 3).tolist()
+    ts = np.asarray(t, float).reshape(-1)
+    if len(ts) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3))
+    fs = np.asarray(f_ib_b, float).reshape(-1, 3)
+    ws = np.asarray(w_ib_b, float).reshape(-1, 3)
+    tau = np.diff(ts, prepend=float(state.t))  # (the same floats as tk - t_prev)
     x = (*state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist())
-    t_prev = float(state.t)
-    out = []
-    for tk, f, w in zip(ts, fs, ws, strict=True):
-        x = _step(tk - t_prev, *f, *w, *x)
-        t_prev = tk
-        out.append(x)
-    a = np.array(out).reshape(len(ts), 15)
+    a = np.array(_advance(_increments(tau, fs, ws), x)).reshape(len(ts), 15)
     return a[:, 0:3].copy(), a[:, 3:6].copy(), a[:, 6:15].reshape(-1, 3, 3).copy()
 
 
