@@ -35,6 +35,7 @@ J2 = 1.082627e-3
 #: Earth-rate vector in ECEF, rad/s.
 OMEGA_IE_E = np.array([0.0, 0.0, OMEGA_IE])
 _XY = np.array([1.0, 1.0, 0.0])
+_I3 = np.eye(3)
 
 # Somigliana normal-gravity constants (WGS-84, TR8350.2 eq. 4-1).
 _GAMMA_EQUATOR = 9.7803253359
@@ -249,7 +250,7 @@ def gravity_gradient_ecef(r_e: ArrayLike) -> NDArray:
     r_e = np.asarray(r_e, dtype=float)
     r = np.linalg.norm(r_e)
     u = r_e / r
-    G = -MU / r**3 * (np.eye(3) - 3.0 * np.outer(u, u))
+    G = -MU / r**3 * (_I3 - 3.0 * (u[:, None] * u))
     G[0, 0] += OMEGA_IE**2
     G[1, 1] += OMEGA_IE**2
     return G

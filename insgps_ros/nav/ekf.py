@@ -77,6 +77,11 @@ def gyro_compensation(s_g: NDArray, m_g: NDArray | None) -> NDArray:
 
 _OMEGA_IE_SKEW = skew(OMEGA_IE_E)
 _I3 = np.eye(3)
+#: The constant blocks of the INS system matrix (:func:`system_matrix_e`, Groves eq. 14.48-14.49).
+_F_CONSTANT = np.zeros((N_INS_STATES, N_INS_STATES))
+_F_CONSTANT[DR, DV] = _I3
+_F_CONSTANT[DV, DV] = -2.0 * _OMEGA_IE_SKEW
+_F_CONSTANT[PSI, PSI] = -_OMEGA_IE_SKEW
 
 
 @dataclass(frozen=True)
@@ -208,14 +213,11 @@ def system_matrix(C_b_e: NDArray, f_ib_b: NDArray, r_e: NDArray) -> NDArray:
 
 def system_matrix_e(C_b_e: NDArray, f_ib_e: NDArray, r_e: NDArray) -> NDArray:
     """:func:`system_matrix` with the specific force already resolved in ECEF (m/s^2)."""
-    F = np.zeros((N_INS_STATES, N_INS_STATES))
-    F[DR, DV] = _I3
+    F = _F_CONSTANT.copy()
     F[DV, DR] = gravity_gradient_ecef(r_e)
-    F[DV, DV] = -2.0 * _OMEGA_IE_SKEW
-    F[DV, PSI] = -skew(f_ib_e)
-    F[DV, BA] = -C_b_e
-    F[PSI, PSI] = -_OMEGA_IE_SKEW
-    F[PSI, BG] = -C_b_e
+    fx, fy, fz = np.asarray(f_ib_e, float).tolist()
+    F[DV, PSI] = ((0.0, fz, -fy), (-fz, 0.0, fx), (fy, -fx, 0.0))  # -[f x]
+    F[DV, BA] = F[PSI, BG] = -C_b_e
     return F
 
 
