@@ -34,7 +34,7 @@ import statistics
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from itertools import pairwise
+from itertools import pairwise, repeat
 
 import numpy as np
 from numpy.typing import NDArray
@@ -457,8 +457,13 @@ class FusionComponent:
         tau_a = np.diff(t, prepend=prev.t)
         if not (tau_a.min() > STAMP_TOLERANCE and tau_a.max() <= 1.5 * self.gate.interval):
             return False  # a state not newer, or an interval _on_ins_state bridges as a gap
-        C_prev = np.array([prev.C_b_e, *(x.C_b_e for x in states[:-1])])
-        r_prev = np.array([prev.r_e, *(x.r_e for x in states[:-1])])
+        if len(block.integrated) == 1 and block.integrated[0][:2] == (0, n):  # (the arrays at hand)
+            _, _, r_a, _, C_a = block.integrated[0]
+            C_prev = np.concatenate([prev.C_b_e[None], C_a[:-1]])
+            r_prev = np.concatenate([prev.r_e[None], r_a[:-1]])
+        else:
+            C_prev = np.array([prev.C_b_e, *(x.C_b_e for x in states[:-1])])
+            r_prev = np.array([prev.r_e, *(x.r_e for x in states[:-1])])
         P9 = self.ekf.P[:9, :9].copy()
         propagated = self.ekf.predict_many(
             C_prev, r_prev, compensate(sub.f, self.b_a, self.s_a), tau_a.tolist()
@@ -472,33 +477,35 @@ class FusionComponent:
             str(v["map_frame"]),
             self.map,
         )
+        # The covariance of each output: the one after the last propagation at or before it.
+        Ps: list[NDArray] = []
+        for j, P in propagated:
+            Ps.extend([P9] * (j - len(Ps)))
+            P9 = P[:9, :9].copy()
+        Ps.extend([P9] * (n - len(Ps)))
+        if self.share_ins:
+            out.ins.extend(zip(states, block.w_ib_b, strict=True))
+        same = (gyro_sigma, frame, service, base, map_frame)
+        out.fused.extend(map(FusedState, states, w, Ps, *(repeat(x, n) for x in same)))
+        # The samples and states in runs up to each diagnostics stamp (they read the newest sample).
         window, keep = self._imu_window(), float(v["ins.buffer_length"])
         period = float(v["diagnostics_period"])
-        imu, navs, fused = self._imu, self._navs, out.fused
-        share = self.share_ins
-        p = 0
-        next_p = propagated[0][0] if propagated else -1
-        for j in range(n):
-            s = run[j]
-            nav = states[j]
-            imu.append(s)
-            while imu[0].t < s.t - window:
+        imu, navs = self._imu, self._navs
+        start, last = 0, self._last_diag_t
+        for j, tj in enumerate(t.tolist()):
+            if tj - last < period and j < n - 1:
+                continue
+            imu.extend(run[start : j + 1])
+            while imu[0].t < tj - window:
                 imu.popleft()
-            if share:
-                out.ins.append((nav, block.w_ib_b[j]))
-            if j == next_p:
-                P9 = propagated[p][1][:9, :9].copy()
-                p += 1
-                next_p = propagated[p][0] if p < len(propagated) else -1
-            navs.append(nav)
-            while navs[0].t < nav.t - keep:
+            navs.extend(states[start : j + 1])
+            while navs[0].t < tj - keep:
                 navs.popleft()
-            fused.append(FusedState(nav, w[j], P9, gyro_sigma, frame, service, base, map_frame))
-            if nav.t - self._last_diag_t >= period:
-                self.nav, self._last_ins_t = nav, nav.t
-                out.extend(self._diagnostics(nav.t, force=False))
-        if n:
-            self.nav, self._last_ins_t = states[-1], states[-1].t
+            start = j + 1
+            self.nav, self._last_ins_t = states[j], tj
+            if tj - last >= period:
+                out.extend(self._diagnostics(tj, force=False))
+                last = self._last_diag_t
         return True
 
     def _imu_window(self) -> float:

@@ -46,6 +46,9 @@ class StateBlock:
     runs : list
         States kept as arrays only (a free INS keeps no state objects):
         ``(index, t, r_e, v_e, C_b_e, w_ib_b)``, see :meth:`arrays`.
+    integrated : list
+        ``(a, b, r_e, v_e, C_b_e)``: the states of samples ``a`` to ``b - 1``
+        came from one integration and are rows of these arrays (m, m/s).
     """
 
     index: list[int]
@@ -54,6 +57,9 @@ class StateBlock:
     runs: list[tuple[list[int], list[float], NDArray, NDArray, NDArray, NDArray]] = field(
         default_factory=list
     )
+    #: The runs integrated in one call that made state objects: ``(a, b, r_e, v_e, C_b_e)``, the
+    #: states of samples ``a`` to ``b - 1`` as the arrays they are views of.
+    integrated: list[tuple[int, int, NDArray, NDArray, NDArray]] = field(default_factory=list)
 
     def add(self, i: int, state: NavState, w_ib_b: NDArray) -> None:
         """Append the state at sample ``i``."""
@@ -260,12 +266,15 @@ class InsComponent:
         if self.free:  # no corrections to re-integrate for: arrays only
             block.runs.append((run, ts, r, v, C, w_hat))
             state = NavState(ts[-1], r[-1], v[-1], C[-1])
-        else:
-            for j, k in enumerate(run):
-                state = NavState(ts[j], r[j], v[j], C[j])
-                block.add(k, state, w_hat[j])
-                self._samples.append((ts[j], f[j], w[j]))
-                self._states.append(state)
+        else:  # (rows of the arrays as views, a run at a time)
+            states = list(map(NavState, ts, r, v, C))
+            block.index.extend(run)
+            block.states.extend(states)
+            block.w_ib_b.extend(w_hat)
+            block.integrated.append((a, b, r, v, C))
+            self._samples.extend(zip(ts, f, w, strict=True))
+            self._states.extend(states)
+            state = states[-1]
         self.nav = state
         self.w_ib_b = w_hat[-1]
         t_last = ts[-1]
