@@ -24,7 +24,9 @@ back onto that trajectory. The simulator uses it to make the ideal IMU.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -33,6 +35,7 @@ from insgps_ros.nav.earth import _J2_TERM, MU, OMEGA_IE, OMEGA_IE_E, gravity_ece
 from insgps_ros.nav.rotation import dcm_to_rotvec, skew
 
 _OMEGA_IE_SKEW = skew(OMEGA_IE_E)
+_F = TypeVar("_F", float, NDArray)
 _I3 = np.eye(3)
 
 
@@ -134,55 +137,70 @@ def _floats3(a: ArrayLike) -> list[float]:
     return np.asarray(a, dtype=float).reshape(3).tolist()
 
 
-def _increment(tau: float, f: list[float], w: list[float]) -> tuple[float, ...]:
-    """The terms of one step that depend on the sample alone (:func:`_advance`), in plain floats.
+def _terms(tau: _F, f: tuple[_F, _F, _F], w: tuple[_F, _F, _F], rodrigues: Callable) -> tuple[_F, ...]:
+    """The terms of a step that depend on the sample alone, of floats or elementwise of arrays.
 
-    ``(tau, fx, fy, fz, gx, gy, gz, ax, ay, az, a2, s1, s2, ce, se)``: the
-    interval (s), the specific force ``f_ib_b`` (m/s^2), the averaged specific
-    force ``C_b_bbar f_ib_b`` (Groves eq. 5.86), the attitude increment
-    ``alpha = w_ib_b tau`` (rad) with ``|alpha|^2`` and its Rodrigues
-    coefficients ``sin(a)/a``, ``(1-cos a)/a^2``, and ``cos``, ``sin`` of the
-    Earth rotation ``w_ie tau``. :func:`_increments` computes the same for many
-    samples with numpy, bit-identical (the same operations in the same order).
+    The same expressions for one sample in floats (:func:`_increment`) and for
+    a block with numpy (:func:`_increments`): IEEE arithmetic, so the same
+    floats. ``rodrigues`` gives ``sin(a)/a``, ``(1-cos a)/a^2`` and
+    ``(1 - sin(a)/a)/a^2`` of ``a^2``.
+
+    Returns ``(tau, fx, fy, fz, gx, gy, gz, E00, ..., E22)``: the interval (s),
+    the specific force ``f_ib_b`` (m/s^2), the averaged specific force
+    ``C_b_bbar f_ib_b`` (Groves eq. 5.86) and the attitude increment
+    ``E = exp([alpha x]) = I + s1 A + s2 A^2``, ``A = [alpha x]``,
+    ``alpha = w_ib_b tau`` (eq. 5.73), row-major.
     """
     fx, fy, fz = f
     ax, ay, az = w[0] * tau, w[1] * tau, w[2] * tau
     a2 = ax * ax + ay * ay + az * az
-    s1, s2, s3 = _rodrigues_scalar(a2)
+    s1, s2, s3 = rodrigues(a2)
     # C_avg f = f + s2 (alpha x f) + s3 (alpha (alpha . f) - a2 f), since [a x]^2 = a a^T - a2 I.
     af = ax * fx + ay * fy + az * fz
     gx = fx + s2 * (ay * fz - az * fy) + s3 * (ax * af - a2 * fx)
     gy = fy + s2 * (az * fx - ax * fz) + s3 * (ay * af - a2 * fy)
     gz = fz + s2 * (ax * fy - ay * fx) + s3 * (az * af - a2 * fz)
+    return (
+        tau, fx, fy, fz, gx, gy, gz,
+        1.0 + s2 * (ax * ax - a2), s2 * (ax * ay) - s1 * az, s2 * (ax * az) + s1 * ay,
+        s2 * (ay * ax) + s1 * az, 1.0 + s2 * (ay * ay - a2), s2 * (ay * az) - s1 * ax,
+        s2 * (az * ax) - s1 * ay, s2 * (az * ay) + s1 * ax, 1.0 + s2 * (az * az - a2),
+    )  # fmt: skip
+
+
+def _increment(tau: float, f: list[float], w: list[float]) -> tuple[float, ...]:
+    """What :func:`_advance` takes for one sample: :func:`_terms` and ``cos``, ``sin`` of ``w_ie tau``."""
     e = OMEGA_IE * tau
-    return tau, fx, fy, fz, gx, gy, gz, ax, ay, az, a2, s1, s2, math.cos(e), math.sin(e)
+    return (*_terms(tau, (f[0], f[1], f[2]), (w[0], w[1], w[2]), _rodrigues_scalar), math.cos(e), math.sin(e))
 
 
-def _increments(tau: NDArray, f: NDArray, w: NDArray) -> list[tuple[float, ...]]:
-    """:func:`_increment` of ``N`` samples: intervals (N,) s, ``f_ib_b`` and ``w_ib_b`` (N, 3).
-
-    Elementwise numpy arithmetic in :func:`_increment`'s order (IEEE, hence
-    the same floats); the sines and cosines by :mod:`math`, as there.
-    """
-    fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-    ax, ay, az = w[:, 0] * tau, w[:, 1] * tau, w[:, 2] * tau
-    a2 = ax * ax + ay * ay + az * az
+def _rodrigues_math(a2: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """:func:`_rodrigues_scalar` elementwise: numpy arithmetic, the sines by :mod:`math` (the same floats)."""
     small = a2 < 1e-8
     safe_a2 = np.where(small, 1.0, a2)
     a = np.sqrt(safe_a2)
-    sin_a = np.array([math.sin(x) for x in a.tolist()])
+    s1 = np.array([math.sin(x) for x in a.tolist()]) / a
     sin_half = np.array([math.sin(x) for x in (0.5 * a).tolist()])
-    s1_big = sin_a / a
-    s1 = np.where(small, 1.0 - a2 / 6.0, s1_big)
-    s2 = np.where(small, 0.5 - a2 / 24.0, 2.0 * sin_half**2 / safe_a2)
-    s3 = np.where(small, 1.0 / 6.0 - a2 / 120.0, (1.0 - s1_big) / safe_a2)
-    af = ax * fx + ay * fy + az * fz
-    gx = fx + s2 * (ay * fz - az * fy) + s3 * (ax * af - a2 * fx)
-    gy = fy + s2 * (az * fx - ax * fz) + s3 * (ay * af - a2 * fy)
-    gz = fz + s2 * (ax * fy - ay * fx) + s3 * (az * af - a2 * fz)
+    return (
+        np.where(small, 1.0 - a2 / 6.0, s1),
+        np.where(small, 0.5 - a2 / 24.0, 2.0 * sin_half**2 / safe_a2),
+        np.where(small, 1.0 / 6.0 - a2 / 120.0, (1.0 - s1) / safe_a2),
+    )
+
+
+def _increments(tau: NDArray, f: NDArray, w: NDArray) -> list[tuple[float, ...]]:
+    """:func:`_increment` of ``N`` samples, the same floats.
+
+    Parameters
+    ----------
+    tau : ndarray, shape (N,)
+        Intervals, s.
+    f, w : ndarray, shape (N, 3)
+        Bias-corrected specific force (m/s^2) and angular rate (rad/s), body frame.
+    """
+    cols = _terms(tau, (f[:, 0], f[:, 1], f[:, 2]), (w[:, 0], w[:, 1], w[:, 2]), _rodrigues_math)
     e = (OMEGA_IE * tau).tolist()
     ce, se = [math.cos(x) for x in e], [math.sin(x) for x in e]
-    cols = (tau, fx, fy, fz, gx, gy, gz, ax, ay, az, a2, s1, s2)
     return list(zip(*(c.tolist() for c in cols), ce, se, strict=True))
 
 
@@ -201,15 +219,15 @@ def _advance(increments: list[tuple[float, ...]], x: tuple[float, ...]) -> list[
     list of tuple
         ``x`` after each sample.
 
-    The equations of :func:`body_rotation` and the 3x3 products written out in
-    scalar arithmetic (gravity, :func:`~insgps_ros.nav.earth.gravity_ecef_xyz`,
-    inline): a few us per step against 25 us with numpy products; the results
-    agree with those to rounding.
+    The recursion of the step in scalar arithmetic (the 3x3 products written
+    out, gravity, :func:`~insgps_ros.nav.earth.gravity_ecef_xyz`, inline): about
+    3 us per step against 25 us with numpy products; the results agree with
+    those to rounding.
     """  # fmt: skip
     rx, ry, rz, vx, vy, vz, c00, c01, c02, c10, c11, c12, c20, c21, c22 = x
     mu, j2, w2, two_w, half_w = MU, _J2_TERM, OMEGA_IE * OMEGA_IE, 2.0 * OMEGA_IE, 0.5 * OMEGA_IE
-    out = []
-    for tau, fx, fy, fz, gx, gy, gz, ax, ay, az, a2, s1, s2, ce, se in increments:
+    out: list[tuple[float, ...]] = []
+    for tau, fx, fy, fz, gx, gy, gz, e00, e01, e02, e10, e11, e12, e20, e21, e22, ce, se in increments:
         # Groves eq. 5.84-5.85: f_ib_e = C_old C_avg f - tau/2 Omega_ie C_old f.
         half_w_tau = half_w * tau
         ox = c00 * fx + c01 * fy + c02 * fz
@@ -232,21 +250,18 @@ def _advance(increments: list[tuple[float, ...]], x: tuple[float, ...]) -> list[
         h = 0.5 * tau
         rx, ry, rz = rx + h * (vx + nvx), ry + h * (vy + nvy), rz + h * (vz + nvz)
         vx, vy, vz = nvx, nvy, nvz
-        # Groves eq. 5.73: C_new = Rz(w_ie tau)^T C_old exp([alpha x]); row i of C_old exp([alpha x])
-        # is c_i + s1 (c_i x alpha) + s2 ((c_i . alpha) alpha - a2 c_i).
-        d = c00 * ax + c01 * ay + c02 * az
-        m00 = c00 + s1 * (c01 * az - c02 * ay) + s2 * (d * ax - a2 * c00)
-        m01 = c01 + s1 * (c02 * ax - c00 * az) + s2 * (d * ay - a2 * c01)
-        m02 = c02 + s1 * (c00 * ay - c01 * ax) + s2 * (d * az - a2 * c02)
-        d = c10 * ax + c11 * ay + c12 * az
-        m10 = c10 + s1 * (c11 * az - c12 * ay) + s2 * (d * ax - a2 * c10)
-        m11 = c11 + s1 * (c12 * ax - c10 * az) + s2 * (d * ay - a2 * c11)
-        m12 = c12 + s1 * (c10 * ay - c11 * ax) + s2 * (d * az - a2 * c12)
-        d = c20 * ax + c21 * ay + c22 * az
-        m20 = c20 + s1 * (c21 * az - c22 * ay) + s2 * (d * ax - a2 * c20)
-        m21 = c21 + s1 * (c22 * ax - c20 * az) + s2 * (d * ay - a2 * c21)
-        m22 = c22 + s1 * (c20 * ay - c21 * ax) + s2 * (d * az - a2 * c22)
-        c20, c21, c22 = m20, m21, m22
+        # Groves eq. 5.73: C_new = Rz(w_ie tau)^T C_old exp([alpha x]).
+        m00 = c00 * e00 + c01 * e10 + c02 * e20
+        m01 = c00 * e01 + c01 * e11 + c02 * e21
+        m02 = c00 * e02 + c01 * e12 + c02 * e22
+        m10 = c10 * e00 + c11 * e10 + c12 * e20
+        m11 = c10 * e01 + c11 * e11 + c12 * e21
+        m12 = c10 * e02 + c11 * e12 + c12 * e22
+        c20, c21, c22 = (
+            c20 * e00 + c21 * e10 + c22 * e20,
+            c20 * e01 + c21 * e11 + c22 * e21,
+            c20 * e02 + c21 * e12 + c22 * e22,
+        )
         c00, c01, c02 = ce * m00 + se * m10, ce * m01 + se * m11, ce * m02 + se * m12
         c10, c11, c12 = ce * m10 - se * m00, ce * m11 - se * m01, ce * m12 - se * m02
         out.append((rx, ry, rz, vx, vy, vz, c00, c01, c02, c10, c11, c12, c20, c21, c22))
