@@ -26,7 +26,7 @@ from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter, RecordBlo
 from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
 from insgps_ros.graph.cdr import fix_to_cdr, imu_from_cdr, imu_to_cdr, odom_to_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
-from insgps_ros.graph.fusion import EpochRecord, FusedState, FusionComponent, FusionOutput
+from insgps_ros.graph.fusion import EpochRecord, FusedRun, FusedState, FusionComponent, FusionOutput, InsRun
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
 from insgps_ros.graph.ins import InsComponent, SampleArrays
@@ -427,7 +427,7 @@ class _BlockGraph:
     def __init__(self, values: dict, ins_values: dict, summary: ReplaySummary) -> None:
         from insgps_ros.bag import typestore
 
-        self.fusion = FusionComponent(values, share_ins=values["ins.mode"] != "internal")
+        self.fusion = FusionComponent(values, share_ins=values["ins.mode"] != "internal", runs=True)
         self.publish_ins = self.fusion.share_ins
         self.ins_free = InsComponent.from_params(ins_values, free=True)
         self.summary = summary
@@ -441,8 +441,8 @@ class _BlockGraph:
         self._copies: dict[str, list[tuple[NDArray, NDArray | list[bytes]]]] = {}
         self.encoder = Encoder()
         # IMU-rate outputs waiting to be written: fused states, INS states and rates, free-INS arrays.
-        self._fused: list[FusedState] = []
-        self._ins: list[tuple[NavState, NDArray]] = []
+        self._fused: list[FusedState | FusedRun] = []
+        self._ins: list[tuple[NavState, NDArray] | InsRun] = []
         self._free: list[tuple[list[float], NDArray, NDArray, NDArray, NDArray]] = []
         self._unwritten = 0  # IMU samples processed since the last write
 
@@ -539,12 +539,15 @@ class _BlockGraph:
         fused, ins, free = self._fused, self._ins, self._free
         self._fused, self._ins, self._free = [], [], []
         if ins and self.publish_ins:
-            rates = np.array([r for _, r in ins])
-            w.write_block("/ins/odom", *enc.ins([n for n, _ in ins], rates, *INS_FRAMES))
+            runs = [
+                (x.t, x.r_e, x.v_e, x.C_b_e, x.w_ib_b)
+                if isinstance(x, InsRun)
+                else ([x[0].t], x[0].r_e[None], x[0].v_e[None], x[0].C_b_e[None], x[1][None])
+                for x in ins
+            ]
+            w.write_block("/ins/odom", *enc.ins_arrays(*_joined(runs), *INS_FRAMES))
         if free:
-            t = [x for f in free for x in f[0]]
-            arrays = tuple(np.concatenate([f[k] for f in free]) for k in range(1, 5))
-            w.write_block("/ins_free/odom", *enc.ins_arrays(t, arrays, *INS_FRAMES))  # type: ignore[arg-type]
+            w.write_block("/ins_free/odom", *enc.ins_arrays(*_joined(free), *INS_FRAMES))
         for ns, odom, fix in enc.fused(fused):
             w.write_block("/odometry/filtered", ns, odom)
             w.write_block("/gps/filtered", ns, fix)
@@ -578,6 +581,14 @@ class _BlockGraph:
                 self.summary.aligned_at = reset.t
             self.ins_free.on_reset(reset)  # (the hosted INS has applied it)
         self.log.extend(out.log)
+
+
+def _joined(
+    runs: list[tuple[list[float], NDArray, NDArray, NDArray, NDArray]],
+) -> tuple[list[float], tuple[NDArray, NDArray, NDArray, NDArray]]:
+    """Runs of INS states ``(t, r_e, v_e, C_b_e, w_ib_b)`` as one: the stamps and the four arrays."""
+    t = [x for run in runs for x in run[0]]
+    return t, tuple(np.concatenate([run[k] for run in runs]) for k in range(1, 5))  # type: ignore[return-value]
 
 
 class _Graph:

@@ -19,9 +19,16 @@ from insgps_ros import replay as replay_mod
 from insgps_ros.bag import BagReader, BagWriter
 from insgps_ros.graph import cdr
 from insgps_ros.graph import msgs as m
-from insgps_ros.graph.blocks import FixTemplate, OdomTemplate, fused_arrays, imu_block_from_cdr, nav_arrays
+from insgps_ros.graph.blocks import (
+    Encoder,
+    FixTemplate,
+    OdomTemplate,
+    fused_arrays,
+    imu_block_from_cdr,
+    nav_arrays,
+)
 from insgps_ros.graph.frames import MapFrame, nav_to_odom
-from insgps_ros.graph.fusion import FusedState
+from insgps_ros.graph.fusion import FusedRun, FusedState, InsRun
 from insgps_ros.graph.ins import InsComponent
 from insgps_ros.nav.earth import geodetic_to_ecef
 from insgps_ros.nav.rotation import euler_to_dcm
@@ -127,6 +134,33 @@ def test_templates_and_arrays_equal_the_message_encoders():
         np.testing.assert_allclose(a.position, b.position, rtol=0, atol=0)
         np.testing.assert_allclose(a.linear, b.linear, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(a.orientation_xyzw, b.orientation_xyzw, rtol=0, atol=1e-15)
+
+
+def test_fused_runs_encode_as_their_states():
+    """A FusedRun (the block path's arrays) gives the records of its states, mixed with single states."""
+    frame = MapFrame.at(1.04, 0.18, 5.0)
+    n = 30
+    t = [1.7e9 + 0.01 * k for k in range(1, n + 1)]
+    m.STAMPS.remember_many(np.array([m.t_to_ns(x) for x in t]))
+    navs = [_state(x) for x in t]
+    P = [A @ A.T for A in RNG.standard_normal((3, 9, 9))]
+    index = np.repeat([0, 1, 2], 10)
+    w = RNG.standard_normal((n, 3))
+    r, v, C = (np.array([getattr(x, k) for x in navs]) for k in ("r_e", "v_e", "C_b_e"))
+    run = FusedRun(t[5:], r[5:], v[5:], C[5:], w[5:], P, index[5:], 1e-3, frame, 5, "base_link", "map")
+    singles = [
+        FusedState(x, wk, P[k], 1e-3, frame, 5, "base_link", "map")
+        for x, wk, k in zip(navs, w, index, strict=True)
+    ]
+    assert [(s.t, s.P is p.P) for s, p in zip(run.states(), singles[5:], strict=True)] == [
+        (x, True) for x in t[5:]
+    ]
+    enc = Encoder()
+    ((ns_a, odom_a, fix_a),) = enc.fused(singles)
+    ((ns_b, odom_b, fix_b),) = enc.fused([*singles[:5], run])
+    assert np.array_equal(ns_a, ns_b) and np.array_equal(odom_a, odom_b) and np.array_equal(fix_a, fix_b)
+    ins = InsRun(t, r, v, C, w)
+    assert len(ins) == len(run) + 5 == n
 
 
 @pytest.mark.parametrize("n", [2000, 5000])

@@ -33,7 +33,8 @@ from insgps_ros.nav.rotation import dcm_to_quat
 from insgps_ros.nav.strapdown import NavState
 
 if TYPE_CHECKING:
-    from insgps_ros.graph.fusion import FusedState
+    from insgps_ros.graph.frames import MapFrame
+    from insgps_ros.graph.fusion import FusedRun, FusedState
 
 _NS_PER_S = 1_000_000_000
 _RAD2DEG = 180.0 / np.pi
@@ -251,31 +252,77 @@ def fused_arrays(states: Sequence[FusedState]) -> tuple[NDArray, NDArray]:
     The same as :meth:`FusedState.odom` and :meth:`FusedState.fix`, for many
     states of one map frame in a few numpy calls.
     """
-    frame = states[0].map
-    r, v, C = _stack([s.nav for s in states])
-    # States between two covariance propagations share one P: its products are made once.
-    first: dict[int, int] = {}
-    unique: list[NDArray] = []
-    index = []
-    for s in states:
-        k = first.get(id(s.P))
-        if k is None:
-            k = first[id(s.P)] = len(unique)
-            unique.append(s.P)
-        index.append(k)
-    P_u = np.array(unique, float).reshape(-1, 9, 9)
-    w = np.array([s.w_ib_b for s in states], float).reshape(-1, 3)
-    g2 = np.array([s.gyro_sigma for s in states], float) ** 2
+    return _fused_values(states[0].map, _FusedColumns.of_states(states))
+
+
+class _FusedColumns:
+    """Fused outputs of one map frame as arrays: what :func:`_fused_values` encodes.
+
+    ``t`` (s), ``r``, ``v``, ``C``, ``w`` (rad/s) per output; the distinct
+    covariances ``P_u`` (K, 9, 9), ``index`` (N,) into them, and the gyro
+    variances ``g2`` (N,).
+    """
+
+    __slots__ = ("C", "P_u", "g2", "index", "r", "t", "v", "w")
+
+    def __init__(self, t: list[float], r: NDArray, v: NDArray, C: NDArray, w: NDArray,
+                 P_u: NDArray, index: NDArray, g2: NDArray) -> None:  # fmt: skip
+        self.t, self.r, self.v, self.C, self.w = t, r, v, C, w
+        self.P_u, self.index, self.g2 = P_u, index, g2
+
+    @classmethod
+    def of_states(cls, states: Sequence[FusedState]) -> _FusedColumns:
+        r, v, C = _stack([s.nav for s in states])
+        # States between two covariance propagations share one P: its products are made once.
+        first: dict[int, int] = {}
+        unique: list[NDArray] = []
+        index = []
+        for s in states:
+            k = first.get(id(s.P))
+            if k is None:
+                k = first[id(s.P)] = len(unique)
+                unique.append(s.P)
+            index.append(k)
+        return cls(
+            [s.nav.t for s in states], r, v, C,
+            np.array([s.w_ib_b for s in states], float).reshape(-1, 3),
+            np.array(unique, float).reshape(-1, 9, 9),
+            np.array(index, np.intp),
+            np.array([s.gyro_sigma for s in states], float) ** 2,
+        )  # fmt: skip
+
+    @classmethod
+    def of_run(cls, run: FusedRun) -> _FusedColumns:
+        n = len(run.t)
+        g2 = np.full(n, run.gyro_sigma) ** 2
+        return cls(run.t, run.r_e, run.v_e, run.C_b_e, run.w_ib_b, np.array(run.P), run.index, g2)
+
+    @classmethod
+    def concatenate(cls, parts: list[_FusedColumns]) -> _FusedColumns:
+        if len(parts) == 1:
+            return parts[0]
+        offsets = np.cumsum([0] + [len(p.P_u) for p in parts[:-1]])
+        return cls(
+            [x for p in parts for x in p.t],
+            *(np.concatenate([getattr(p, k) for p in parts]) for k in ("r", "v", "C", "w", "P_u")),
+            np.concatenate([p.index + o for p, o in zip(parts, offsets.tolist(), strict=True)]),
+            np.concatenate([p.g2 for p in parts]),
+        )  # fmt: skip
+
+
+def _fused_values(frame: MapFrame, c: _FusedColumns) -> tuple[NDArray, NDArray]:
+    """:func:`fused_arrays` of outputs given as columns."""
+    r, v, C, P_u, index = c.r, c.v, c.C, c.P_u, c.index
     C_map = frame.C_e_map
     R = frame._R_pose
-    n = len(states)
+    n = len(r)
     pose_u = R @ P_u @ R.T
     pose_cov = (0.5 * (pose_u + np.swapaxes(pose_u, 1, 2)))[index]
     P = P_u[index]
     twist_cov = np.zeros((n, 6, 6))
     twist_cov[:, 0:3, 0:3] = np.swapaxes(C, 1, 2) @ P[:, 3:6, 3:6] @ C
-    twist_cov[:, 3, 3] = twist_cov[:, 4, 4] = twist_cov[:, 5, 5] = g2
-    odom = _odom_values((r - frame.r0_e) @ C_map.T, dcm_to_quat(C_map @ C), v, C, w, pose_cov, twist_cov)
+    twist_cov[:, 3, 3] = twist_cov[:, 4, 4] = twist_cov[:, 5, 5] = c.g2
+    odom = _odom_values((r - frame.r0_e) @ C_map.T, dcm_to_quat(C_map @ C), v, C, c.w, pose_cov, twist_cov)
     lat, lon, alt = ecef_to_geodetic(r)
     Cn = C_e_n(lat, lon)
     fix = np.empty((n, 12))
@@ -311,25 +358,47 @@ class Encoder:
             t = self._templates[key] = FixTemplate(frame_id, STATUS_FIX, service)
         return t  # type: ignore[return-value]
 
-    def fused(self, states: Sequence[FusedState]) -> list[tuple[NDArray, NDArray, NDArray]]:
-        """``(stamps_ns, odometry_rows, fix_rows)`` per run of states of one map frame, service, frames."""
+    def fused(self, states: Sequence[FusedState | FusedRun]) -> list[tuple[NDArray, NDArray, NDArray]]:
+        """``(stamps_ns, odometry_rows, fix_rows)`` per run of states of one map frame, service, frames.
+
+        ``states``: :class:`~insgps_ros.graph.fusion.FusedState` and
+        :class:`~insgps_ros.graph.fusion.FusedRun` items in stamp order.
+        """
+        from insgps_ros.graph.fusion import FusedRun
         from insgps_ros.graph.msgs import ts_to_ns
 
-        out = []
+        # Pieces of one map frame, service and frame ids: runs as they are, states a sequence at a time.
+        groups: list[tuple[tuple, FusedState | FusedRun, list[_FusedColumns]]] = []
         start = 0
         while start < len(states):
             f0 = states[start]
+            key = (id(f0.map), f0.service, f0.base_frame, f0.map_frame)
             end = start + 1
-            while end < len(states) and (
-                states[end].map is f0.map
-                and states[end].service == f0.service
-                and states[end].base_frame == f0.base_frame
-                and states[end].map_frame == f0.map_frame
-            ):
-                end += 1
-            run = states[start:end]
-            odom, fix = fused_arrays(run)
-            ns = ts_to_ns([s.nav.t for s in run])
+            if isinstance(f0, FusedRun):
+                part = _FusedColumns.of_run(f0)
+            else:
+                while (
+                    end < len(states)
+                    and not isinstance(s := states[end], FusedRun)
+                    and (
+                        s.map is f0.map
+                        and s.service == f0.service
+                        and s.base_frame == f0.base_frame
+                        and s.map_frame == f0.map_frame
+                    )
+                ):
+                    end += 1
+                part = _FusedColumns.of_states(states[start:end])  # type: ignore[arg-type]
+            if groups and groups[-1][0] == key:
+                groups[-1][2].append(part)
+            else:
+                groups.append((key, f0, [part]))
+            start = end
+        out = []
+        for _, f0, parts in groups:
+            cols = _FusedColumns.concatenate(parts)
+            odom, fix = _fused_values(f0.map, cols)
+            ns = ts_to_ns(cols.t)
             out.append(
                 (
                     ns,
@@ -337,7 +406,6 @@ class Encoder:
                     self._fix(f0.base_frame, f0.service).encode(ns, fix),
                 )
             )
-            start = end
         return out
 
     def ins(

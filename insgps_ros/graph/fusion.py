@@ -136,6 +136,82 @@ class FusedState:
         return nav_to_fix(self.nav, self.P[DR, DR], self.base_frame, self.service)
 
 
+@dataclass(slots=True)
+class FusedRun:
+    """Consecutive IMU-rate outputs of the fusion as arrays: :class:`FusedState` of many samples.
+
+    Made by the block path for a host that asks for them (``FusionComponent(runs=True)``,
+    the offline host: :mod:`insgps_ros.graph.blocks` encodes them without a
+    state object per sample); the same outputs as :meth:`states`.
+
+    Attributes
+    ----------
+    t : list of float
+        Stamps, s.
+    r_e, v_e : ndarray, shape (N, 3)
+        Corrected INS positions (m) and velocities (m/s), ECEF.
+    C_b_e : ndarray, shape (N, 3, 3)
+        Attitudes, body to ECEF.
+    w_ib_b : ndarray, shape (N, 3)
+        Bias-corrected angular rates, rad/s.
+    P : list of ndarray, shape (9, 9)
+        The covariances of ``[dr_e, dv_e, psi_e]`` (m, m/s, rad) over the run.
+    index : ndarray of int, shape (N,)
+        The element of ``P`` of each output.
+    gyro_sigma, map, service, base_frame, map_frame
+        As in :class:`FusedState`, common to the run.
+    """
+
+    t: list[float]
+    r_e: NDArray
+    v_e: NDArray
+    C_b_e: NDArray
+    w_ib_b: NDArray
+    P: list[NDArray]
+    index: NDArray
+    gyro_sigma: float
+    map: MapFrame
+    service: int
+    base_frame: str
+    map_frame: str
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def states(self) -> list[FusedState]:
+        """The outputs as :class:`FusedState` objects."""
+        navs = map(NavState, self.t, self.r_e, self.v_e, self.C_b_e)
+        P = [self.P[k] for k in self.index.tolist()]
+        same = (self.gyro_sigma, self.map, self.service, self.base_frame, self.map_frame)
+        return list(map(FusedState, navs, self.w_ib_b, P, *(repeat(x, len(self.t)) for x in same)))
+
+
+@dataclass(slots=True)
+class InsRun:
+    """Consecutive states of the hosted INS as arrays (``/ins/odom``; see :class:`FusedRun`).
+
+    Attributes
+    ----------
+    t : list of float
+        Stamps, s.
+    r_e, v_e : ndarray, shape (N, 3)
+        ECEF position (m) and velocity (m/s).
+    C_b_e : ndarray, shape (N, 3, 3)
+        Attitude, body to ECEF.
+    w_ib_b : ndarray, shape (N, 3)
+        Bias-corrected angular rates, rad/s.
+    """
+
+    t: list[float]
+    r_e: NDArray
+    v_e: NDArray
+    C_b_e: NDArray
+    w_ib_b: NDArray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
 _OUTPUT_LISTS = ("fused", "reset", "bias", "scale", "diagnostics", "log", "gps_odom", "datum", "tf", "ins")
 
 
@@ -143,7 +219,8 @@ _OUTPUT_LISTS = ("fused", "reset", "bias", "scale", "diagnostics", "log", "gps_o
 class FusionOutput:
     """Messages to publish, as plain data, per topic."""
 
-    fused: list[FusedState] = field(default_factory=list)  # /odometry/filtered and /gps/filtered
+    #: /odometry/filtered and /gps/filtered (:class:`FusedRun` items only for a host that asks for them).
+    fused: list[FusedState | FusedRun] = field(default_factory=list)
     reset: list[Odom] = field(default_factory=list)  # /ins/reset
     bias: list[ImuSample] = field(default_factory=list)  # /ins/imu_bias
     #: /ins/imu_scale: scale-factor estimates (only with the scale-factor states), one per correction.
@@ -153,18 +230,23 @@ class FusionOutput:
     gps_odom: list[Odom] = field(default_factory=list)  # /odometry/gps
     datum: list[GnssFix] = field(default_factory=list)  # /datum (latched)
     tf: list[Transform] = field(default_factory=list)  # /tf (publish_tf)
-    #: States of the hosted INS (``share_ins``: the host publishes them as ``/ins/odom``) and its rates.
-    ins: list[tuple[NavState, NDArray]] = field(default_factory=list)
+    #: States of the hosted INS (``share_ins``: the host publishes them as ``/ins/odom``) and its rates
+    #: (:class:`InsRun` items as :attr:`fused` has :class:`FusedRun` ones).
+    ins: list[tuple[NavState, NDArray] | InsRun] = field(default_factory=list)
+
+    def fused_states(self) -> list[FusedState]:
+        """:attr:`fused` with every :class:`FusedRun` as its states."""
+        return [x for f in self.fused for x in (f.states() if isinstance(f, FusedRun) else (f,))]
 
     @property
     def odom(self) -> list[Odom]:
         """``/odometry/filtered`` messages (made from :attr:`fused` on each access)."""
-        return [f.odom() for f in self.fused]
+        return [f.odom() for f in self.fused_states()]
 
     @property
     def fix(self) -> list[GnssFix]:
         """``/gps/filtered`` messages (made from :attr:`fused` on each access)."""
-        return [f.fix() for f in self.fused]
+        return [f.fix() for f in self.fused_states()]
 
     def extend(self, other: FusionOutput) -> None:
         """Append another output's messages."""
@@ -281,12 +363,17 @@ class FusionComponent:
         with zero latency, where an external INS would compute the very same
         states): the INS logic of ``ins.mode: internal``, its states in
         :attr:`FusionOutput.ins`; ``ins.mode`` is still what diagnostics report.
+    runs : bool
+        The block path gives its outputs as :class:`FusedRun` and :class:`InsRun`
+        items (arrays, no state object per output), for a host that encodes
+        them a block at a time (the offline host).
     """
 
-    def __init__(self, values: dict[str, Value], share_ins: bool = False) -> None:
+    def __init__(self, values: dict[str, Value], share_ins: bool = False, runs: bool = False) -> None:
         self.values = values
         self.loops = 0
         self.share_ins = share_ins
+        self.runs = runs
         self.internal = values["ins.mode"] == "internal" or share_ins
         if values.get("filter.gyro_misalignment") and not self.internal:
             raise ParameterError("filter.gyro_misalignment needs ins.mode: internal (ins_node gets no M_g)")
@@ -457,8 +544,9 @@ class FusionComponent:
         tau_a = np.diff(t, prepend=prev.t)
         if not (tau_a.min() > STAMP_TOLERANCE and tau_a.max() <= 1.5 * self.gate.interval):
             return False  # a state not newer, or an interval _on_ins_state bridges as a gap
+        arrays = None
         if len(block.integrated) == 1 and block.integrated[0][:2] == (0, n):  # (the arrays at hand)
-            _, _, r_a, _, C_a = block.integrated[0]
+            _, _, r_a, v_a, C_a, w_a = arrays = block.integrated[0]
             C_prev = np.concatenate([prev.C_b_e[None], C_a[:-1]])
             r_prev = np.concatenate([prev.r_e[None], r_a[:-1]])
         else:
@@ -478,15 +566,25 @@ class FusionComponent:
             self.map,
         )
         # The covariance of each output: the one after the last propagation at or before it.
-        Ps: list[NDArray] = []
-        for j, P in propagated:
-            Ps.extend([P9] * (j - len(Ps)))
-            P9 = P[:9, :9].copy()
-        Ps.extend([P9] * (n - len(Ps)))
-        if self.share_ins:
-            out.ins.extend(zip(states, block.w_ib_b, strict=True))
-        same = (gyro_sigma, frame, service, base, map_frame)
-        out.fused.extend(map(FusedState, states, w, Ps, *(repeat(x, n) for x in same)))
+        if self.runs and arrays is not None:
+            P_u = [P9, *(P[:9, :9].copy() for _, P in propagated)]
+            index = np.searchsorted([j for j, _ in propagated], np.arange(n), side="right")
+            ts = t.tolist()
+            if self.share_ins:
+                out.ins.append(InsRun(ts, r_a, v_a, C_a, w_a))
+            out.fused.append(
+                FusedRun(ts, r_a, v_a, C_a, w, P_u, index, gyro_sigma, frame, service, base, map_frame)
+            )
+        else:
+            Ps: list[NDArray] = []
+            for j, P in propagated:
+                Ps.extend([P9] * (j - len(Ps)))
+                P9 = P[:9, :9].copy()
+            Ps.extend([P9] * (n - len(Ps)))
+            if self.share_ins:
+                out.ins.extend(zip(states, block.w_ib_b, strict=True))
+            same = (gyro_sigma, frame, service, base, map_frame)
+            out.fused.extend(map(FusedState, states, w, Ps, *(repeat(x, n) for x in same)))
         # The samples and states in runs up to each diagnostics stamp (they read the newest sample).
         window, keep = self._imu_window(), float(v["ins.buffer_length"])
         period = float(v["diagnostics_period"])
@@ -669,7 +767,7 @@ class FusionComponent:
     def _restart(self, s: ImuSample) -> FusionOutput:
         """Time jumped back (a looped bag, a restarted driver): start over from this sample."""
         recorder, loops, counters = self.recorder, self.loops + 1, self.counters
-        self.__init__(self.values, self.share_ins)  # type: ignore[misc]
+        self.__init__(self.values, self.share_ins, self.runs)  # type: ignore[misc]
         self.recorder, self.loops, self.counters = recorder, loops, counters
         out = self.on_imu(s)
         out.log.append((DIAG_WARN, f"time jumped back to t={s.t:.3f} s (bag loop?): filter restarted"))

@@ -47,8 +47,9 @@ class StateBlock:
         States kept as arrays only (a free INS keeps no state objects):
         ``(index, t, r_e, v_e, C_b_e, w_ib_b)``, see :meth:`arrays`.
     integrated : list
-        ``(a, b, r_e, v_e, C_b_e)``: the states of samples ``a`` to ``b - 1``
-        came from one integration and are rows of these arrays (m, m/s).
+        ``(a, b, r_e, v_e, C_b_e, w_ib_b)``: the states of samples ``a`` to
+        ``b - 1`` came from one integration and are rows of these arrays (m,
+        m/s; rates rad/s).
     """
 
     index: list[int]
@@ -57,9 +58,9 @@ class StateBlock:
     runs: list[tuple[list[int], list[float], NDArray, NDArray, NDArray, NDArray]] = field(
         default_factory=list
     )
-    #: The runs integrated in one call that made state objects: ``(a, b, r_e, v_e, C_b_e)``, the
-    #: states of samples ``a`` to ``b - 1`` as the arrays they are views of.
-    integrated: list[tuple[int, int, NDArray, NDArray, NDArray]] = field(default_factory=list)
+    #: The runs integrated in one call that made state objects: ``(a, b, r_e, v_e, C_b_e, w_ib_b)``,
+    #: the states of samples ``a`` to ``b - 1`` as the arrays they are views of.
+    integrated: list[tuple[int, int, NDArray, NDArray, NDArray, NDArray]] = field(default_factory=list)
 
     def add(self, i: int, state: NavState, w_ib_b: NDArray) -> None:
         """Append the state at sample ``i``."""
@@ -271,7 +272,7 @@ class InsComponent:
             block.index.extend(run)
             block.states.extend(states)
             block.w_ib_b.extend(w_hat)
-            block.integrated.append((a, b, r, v, C))
+            block.integrated.append((a, b, r, v, C, w_hat))
             self._samples.extend(zip(ts, f, w, strict=True))
             self._states.extend(states)
             state = states[-1]
