@@ -240,19 +240,24 @@ def gravity_gradient_ecef(r_e: ArrayLike) -> NDArray:
 
     Parameters
     ----------
-    r_e : array_like, shape (3,)
+    r_e : array_like, shape (..., 3)
         ECEF position, m.
 
     Returns
     -------
-    ndarray, shape (3, 3)
+    ndarray, shape (..., 3, 3)
     """
     r_e = np.asarray(r_e, dtype=float)
-    r = np.linalg.norm(r_e)
-    u = r_e / r
-    G = -MU / r**3 * (_I3 - 3.0 * (u[:, None] * u))
-    G[0, 0] += OMEGA_IE**2
-    G[1, 1] += OMEGA_IE**2
+    if r_e.ndim > 1:  # (..., 3): many positions
+        r = np.linalg.norm(r_e, axis=-1)[..., None]
+        u = r_e / r
+        G = (-MU / r**3)[..., None] * (_I3 - 3.0 * (u[..., :, None] * u[..., None, :]))
+    else:
+        r = np.linalg.norm(r_e)
+        u = r_e / r
+        G = -MU / r**3 * (_I3 - 3.0 * (u[:, None] * u))
+    G[..., 0, 0] += OMEGA_IE**2
+    G[..., 1, 1] += OMEGA_IE**2
     return G
 
 

@@ -662,16 +662,39 @@ class ErrorStateEKF:
         out: list[tuple[int, NDArray]] = []
         interval = self.propagation_interval
         acc = self._acc_tau
-        a = 0
+        ends: list[int] = []  # the samples that close a propagation interval, and its length
+        lengths: list[float] = []
         for j, tj in enumerate(tau):
             acc += tj
             if acc >= interval:
+                ends.append(j)
+                lengths.append(acc)
+                acc = 0.0
+        a = 0
+        if ends and not (self.n_scale or self.n_gm):
+            # The interval means of every closed interval at once (the first one adds what came before).
+            b = ends[-1] + 1
+            starts = [0, *(e + 1 for e in ends[:-1])]
+            tC = np.asarray(tau[:b], float)[:, None, None] * C_b_e[:b]
+            tf = (tC @ f_ib_b[:b, :, None])[:, :, 0]
+            # (sums in sample order, as _accumulate's: np.add.reduceat adds in another)
+            C_sum = np.array([tC[i : j + 1].sum(axis=0) for i, j in zip(starts, ends, strict=True)])
+            f_sum = np.array([tf[i : j + 1].sum(axis=0) for i, j in zip(starts, ends, strict=True)])
+            C_sum[0] = self._acc_C + C_sum[0]
+            f_sum[0] = self._acc_f_e + f_sum[0]
+            C0 = [C_b_e[0] if self._acc_C0 is None else self._acc_C0, *(C_b_e[k] for k in starts[1:])]
+            T = np.array(lengths)
+            Ps = self._propagate(T, C_sum / T[:, None, None], f_sum / T[:, None], r_e[ends], C0)
+            out = list(zip(ends, Ps, strict=True))
+            a = b
+        else:
+            for j, length in zip(ends, lengths, strict=True):
                 self._accumulate(
-                    C_b_e[a : j + 1], r_e[a : j + 1], f_ib_b[a : j + 1], tau[a : j + 1], w_ib_b, a, acc
+                    C_b_e[a : j + 1], r_e[a : j + 1], f_ib_b[a : j + 1], tau[a : j + 1], w_ib_b, a, length
                 )
                 self.flush()
                 out.append((j, self.P))
-                a, acc = j + 1, 0.0
+                a = j + 1
         if a < len(tau):
             self._accumulate(C_b_e[a:], r_e[a:], f_ib_b[a:], tau[a:], w_ib_b, a, acc)
         return out
@@ -702,40 +725,85 @@ class ErrorStateEKF:
         tau = self._acc_tau
         if tau <= 0.0:
             return
-        f_e = self._acc_f_e / tau
-        C_mean = self._acc_C / tau
-        F = system_matrix_e(C_mean, f_e, self._acc_r_e)
-        self.F = F
-        # The previous interval's mean rate, from the attitudes at the starts of the two intervals.
         C0 = self._acc_C0
-        if self._prev_C0 is not None and C0 is not None and self._prev_tau > 0.0:
-            w_e = dcm_to_rotvec(C0 @ self._prev_C0.T) / self._prev_tau
-            self.motion.add(self._prev_tau, self._prev_f_e, w_e)
-        self._prev_C0, self._prev_tau, self._prev_f_e = C0, tau, f_e
+        self._propagate(
+            np.array([tau]), (self._acc_C / tau)[None], (self._acc_f_e / tau)[None], self._acc_r_e[None], [C0]
+        )
+
+    def _propagate(
+        self, tau: NDArray, C_mean: NDArray, f_e: NDArray, r_e: NDArray, C0: list[NDArray | None]
+    ) -> list[NDArray]:
+        """Propagate the covariance over ``K`` consecutive intervals (Groves eq. 14.72, 14.81, 3.14-3.15).
+
+        ``F``, ``Phi`` and ``Q`` of every interval are made at once; ``x``, ``P`` and
+        :attr:`Phi_since` are then carried through them. With the scale-factor or
+        Gauss-Markov bias states, ``K`` is 1 (their ``F`` columns come from the
+        accumulators of the one interval).
+
+        Parameters
+        ----------
+        tau : ndarray, shape (K,)
+            Interval lengths, s.
+        C_mean : ndarray, shape (K, 3, 3)
+            Mean attitude over each interval.
+        f_e : ndarray, shape (K, 3)
+            Mean specific force over each interval, ECEF, m/s^2.
+        r_e : ndarray, shape (K, 3)
+            ECEF position at the end of each interval, m.
+        C0 : list of ndarray
+            Attitude at the start of each interval (motion history).
+
+        Returns
+        -------
+        list of ndarray
+            :attr:`P` after each interval (a new array each).
+        """
+        K, n = len(tau), self.n
+        F = np.repeat(_F_CONSTANT[None], K, axis=0)
+        F[:, DV, DR] = gravity_gradient_ecef(r_e)
+        fx, fy, fz = f_e[:, 0], f_e[:, 1], f_e[:, 2]
+        F[:, 3, 7], F[:, 3, 8], F[:, 4, 8] = fz, -fy, fx  # F[DV, PSI] = -[f x]
+        F[:, 4, 6], F[:, 5, 6], F[:, 5, 7] = -fz, fy, -fx
+        F[:, DV, BA] = F[:, PSI, BG] = -C_mean
+        self.F = F[-1]
+        tau_l = tau.tolist()
+        for k in range(K):
+            # The previous interval's mean rate, from the attitudes at the starts of the two intervals.
+            if self._prev_C0 is not None and C0[k] is not None and self._prev_tau > 0.0:
+                w_e = dcm_to_rotvec(C0[k] @ self._prev_C0.T) / self._prev_tau
+                self.motion.add(self._prev_tau, self._prev_f_e, w_e)
+            self._prev_C0, self._prev_tau, self._prev_f_e = C0[k], tau_l[k], f_e[k]
         self._acc_tau = 0.0
         self._acc_C = np.zeros((3, 3))
         self._acc_f_e = np.zeros(3)
         self._acc_C0 = None
-        n = self.n
-        Phi = np.eye(n)
+        t3 = tau[:, None, None]
         if self.n_scale or self.n_gm:
-            Phi = self._transition_with_scale(F, tau, C_mean)
+            Phi = self._transition_with_scale(F[0], tau_l[0], C_mean[0])[None]
         else:
-            Phi[:N_INS_STATES, :N_INS_STATES] = transition_matrix(F, tau)
-        Q = process_noise(Phi, self._Q_c, tau)
+            Ft = F * t3
+            Phi = np.repeat(np.eye(n)[None], K, axis=0)
+            Phi[:, :N_INS_STATES, :N_INS_STATES] = np.eye(N_INS_STATES) + Ft + 0.5 * (Ft @ Ft)
+        Q = 0.5 * t3 * (Phi @ self._Q_c @ np.swapaxes(Phi, 1, 2) + self._Q_c)  # (process_noise)
         for sl, var, T in self._gm:
             # Exact discretisation of the Gauss-Markov bias states (Groves eq. 14.90).
             if math.isfinite(T) and T > 0.0:
-                Q[sl, sl] = (1.0 - math.exp(-2.0 * tau / T)) * var * _I3
+                Q[:, sl, sl] = (1.0 - np.exp(-2.0 * t3 / T)) * var * _I3
         if self.gnss_process:
             # Exact discretisation of the Gauss-Markov states (Groves eq. 14.90).
-            a = np.exp(-tau / self.gnss_process.correlation_time)
-            Phi[EPS, EPS] = a * _I3
-            Q[EPS, EPS] = (1.0 - a * a) * self._gnss_var_e
-        self.x = Phi @ self.x
-        self.P = Phi @ self.P @ Phi.T + Q
-        self.P = 0.5 * (self.P + self.P.T)
-        self.Phi_since = Phi @ self.Phi_since
+            a = np.exp(-t3 / self.gnss_process.correlation_time)
+            Phi[:, EPS, EPS] = a * _I3
+            Q[:, EPS, EPS] = (1.0 - a * a) * self._gnss_var_e
+        out = []
+        x, P, since = self.x, self.P, self.Phi_since
+        for k in range(K):
+            x = Phi[k] @ x
+            P = Phi[k] @ P @ Phi[k].T + Q[k]
+            P = 0.5 * (P + P.T)
+            since = Phi[k] @ since
+            out.append(P)
+        self.x, self.P, self.Phi_since = x, P, since
+        return out
 
     def _transition_with_scale(self, F15: NDArray, tau: float, C_b_e: NDArray | None = None) -> NDArray:
         """``Phi`` (Groves eq. 14.72) of the INS states with the scale-factor and bias-state columns of ``F``.
