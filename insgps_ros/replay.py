@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter, RecordBlock
 from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
-from insgps_ros.graph.cdr import fix_to_cdr, imu_from_cdr, imu_to_cdr, odom_to_cdr
+from insgps_ros.graph.cdr import diagnostics_to_cdr, fix_to_cdr, imu_from_cdr, imu_to_cdr, odom_to_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import EpochRecord, FusedRun, FusedState, FusionComponent, FusionOutput, InsRun
 from insgps_ros.graph.gps_sim import GpsSimComponent
@@ -40,7 +40,6 @@ from insgps_ros.graph.msgs import (
     STAMPS,
     ImuSample,
     Odom,
-    diagnostics_to_msg,
     fix_from_msg,
     fix_to_msg,
     imu_from_msg,
@@ -561,7 +560,7 @@ class _BlockGraph:
             self._fused.extend(out.fused)
             self._ins.extend(out.ins)
         for t, statuses in out.diagnostics:
-            w.write("/diagnostics", diagnostics_to_msg(types, t, statuses), t_to_ns(t))
+            w.write_cdr("/diagnostics", diagnostics_to_cdr(t, statuses), t_to_ns(t))
         for o in out.gps_odom:
             w.write_cdr("/odometry/gps", odom_to_cdr(o), t_to_ns(o.t))
         for d in out.datum:
@@ -641,7 +640,7 @@ class _Graph:
         for f in out.fix:
             w.write_cdr("/gps/filtered", fix_to_cdr(f), t_to_ns(f.t))
         for t, statuses in out.diagnostics:
-            w.write("/diagnostics", diagnostics_to_msg(types, t, statuses), t_to_ns(t))
+            w.write_cdr("/diagnostics", diagnostics_to_cdr(t, statuses), t_to_ns(t))
         for o in out.gps_odom:
             self._write("/odometry/gps", o)
         for d in out.datum:

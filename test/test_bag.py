@@ -583,3 +583,24 @@ def test_msgtypes_builds_messages_with_rclpy_style_byte_fields():
     assert calls[0]["level"] == b"\x01"
     _, statuses = m.diagnostics_from_msg(msg)
     assert [s.level for s in statuses] == [m.DIAG_WARN, m.DIAG_OK]
+
+
+@pytest.mark.parametrize("n_statuses", [0, 1, 3])
+def test_diagnostics_cdr_encoder_gives_the_serialiser_bytes(n_statuses):
+    from insgps_ros.graph.cdr import diagnostics_to_cdr
+
+    statuses = [
+        m.DiagStatus(
+            f"insgps_ros: fusion{'x' * k}",
+            k % 3,
+            "GNSS outage" * k,
+            "hw" * k,
+            {f"k{j}": "v" * j for j in range(k + 2)},
+        )
+        for k in range(n_statuses)
+    ]
+    ts = bagmod.typestore()
+    ref = ts.serialize_cdr(
+        m.diagnostics_to_msg(msg_types(), 1.7e9 + 0.123456789, statuses), m.MSGTYPE_DIAGNOSTIC_ARRAY
+    )
+    assert diagnostics_to_cdr(1.7e9 + 0.123456789, statuses) == bytes(ref)

@@ -25,6 +25,7 @@ from insgps_ros.graph.msgs import (
     MSGTYPE_NAVSATFIX,
     MSGTYPE_ODOMETRY,
     STAMPS,
+    DiagStatus,
     GnssFix,
     ImuSample,
     Odom,
@@ -35,6 +36,7 @@ from insgps_ros.graph.msgs import (
 
 __all__ = [
     "MSG_TO_CDR",
+    "diagnostics_to_cdr",
     "fix_from_cdr",
     "fix_to_cdr",
     "imu_from_cdr",
@@ -220,6 +222,40 @@ def _odom_msg_cdr(m: Any) -> bytes:
         _cdr_array(m.twist.covariance, 36),
     )
     return b"".join(parts)
+
+
+def diagnostics_to_cdr(t: float, statuses: list[DiagStatus]) -> bytes:
+    """:func:`~insgps_ros.graph.msgs.diagnostics_to_msg` straight to CDR bytes (``DiagnosticArray``).
+
+    Parameters
+    ----------
+    t : float
+        Stamp, s.
+    statuses : list of DiagStatus
+        Statuses, in order.
+    """
+    out = bytearray().join(_cdr_header(*_stamp(t), "")[0])
+
+    def string(text: str) -> None:  # (uint32-aligned length with the NUL, then the bytes)
+        b = text.encode()
+        out.extend(_PAD[-(len(out) - 4) % 4])
+        out.extend(_U32.pack(len(b) + 1))
+        out.extend(b)
+        out.append(0)
+
+    out.extend(_PAD[-(len(out) - 4) % 4])
+    out.extend(_U32.pack(len(statuses)))
+    for st in statuses:
+        out.append(int(st.level))
+        string(str(st.name))
+        string(str(st.message))
+        string(str(st.hardware_id))
+        out.extend(_PAD[-(len(out) - 4) % 4])
+        out.extend(_U32.pack(len(st.values)))
+        for k, v in st.values.items():
+            string(str(k))
+            string(str(v))
+    return bytes(out)
 
 
 #: ROS type name -> CDR encoder of a message object (attribute access), for the bag writer.
