@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -110,29 +111,34 @@ class ImuGate:
         if k == 0:
             return 0
         first = 0 if math.isfinite(self.last_t) else 1
-        for d in dt[first:k].tolist():
-            self._count_missing(d)
+        self._count_missing_many(dt[first:k].tolist())
         self.last_t = float(t[k - 1])
         return k
 
     def _count_missing(self, dt: float) -> None:
-        """Count the samples an interval of ``dt`` s lacks, and track the nominal interval.
+        """:meth:`_count_missing_many` of one interval."""
+        self._count_missing_many((dt,))
+
+    def _count_missing_many(self, dts: Sequence[float]) -> None:
+        """Count the samples intervals of ``dts`` s (in order) lack, and track the nominal interval.
 
         The interval estimate follows intervals within half and one and a half
         of it (driver jitter); a longer one lacks ``round(dt / interval) - 1``
         samples. A rate that changes for good (20 long intervals in a row, or a
         short one) resets the estimate.
         """
-        est = self.interval
-        if not est > 0.0 or dt < 0.5 * est:
-            self.interval, self._late_run = dt, 0
-        elif dt < 1.5 * est:
-            self.interval, self._late_run = est + 0.01 * (dt - est), 0
-        else:
-            self.missing += round(dt / est) - 1
-            self._late_run += 1
-            if self._late_run >= 20:
-                self.interval, self._late_run = dt, 0
+        est, late, missing = self.interval, self._late_run, self.missing
+        for dt in dts:
+            if not est > 0.0 or dt < 0.5 * est:
+                est, late = dt, 0
+            elif dt < 1.5 * est:
+                est, late = est + 0.01 * (dt - est), 0
+            else:
+                missing += round(dt / est) - 1
+                late += 1
+                if late >= 20:
+                    est, late = dt, 0
+        self.interval, self._late_run, self.missing = est, late, missing
 
 
 def fix_problem(fix: GnssFix) -> str | None:

@@ -341,8 +341,7 @@ def t_to_ns(t: float) -> int:
 
 def ts_to_ns(ts: Sequence[float]) -> NDArray:
     """:func:`t_to_ns` of many times: int64 ns, shape (N,) (one dictionary look-up per remembered stamp)."""
-    new = STAMPS._new
-    ns = [new.get(t) for t in ts]
+    ns = list(map(STAMPS._new.get, ts))
     if None in ns:
         ns = [t_to_ns(t) if k is None else k for t, k in zip(ts, ns, strict=True)]
     return np.array(ns, np.int64)

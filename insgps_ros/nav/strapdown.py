@@ -24,7 +24,7 @@ back onto that trajectory. The simulator uses it to make the ideal IMU.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import TypeVar
 
@@ -188,7 +188,7 @@ def _rodrigues_math(a2: NDArray) -> tuple[NDArray, NDArray, NDArray]:
     )
 
 
-def _increments(tau: NDArray, f: NDArray, w: NDArray) -> list[tuple[float, ...]]:
+def _increments(tau: NDArray, f: NDArray, w: NDArray) -> list[list[float]]:
     """:func:`_increment` of ``N`` samples, the same floats.
 
     Parameters
@@ -200,16 +200,19 @@ def _increments(tau: NDArray, f: NDArray, w: NDArray) -> list[tuple[float, ...]]
     """
     cols = _terms(tau, (f[:, 0], f[:, 1], f[:, 2]), (w[:, 0], w[:, 1], w[:, 2]), _rodrigues_math)
     e = (OMEGA_IE * tau).tolist()
-    ce, se = [math.cos(x) for x in e], [math.sin(x) for x in e]
-    return list(zip(*(c.tolist() for c in cols), ce, se, strict=True))
+    rows = np.empty((len(cols) + 2, len(tau)))
+    rows[: len(cols)] = cols
+    rows[-2] = [math.cos(x) for x in e]
+    rows[-1] = [math.sin(x) for x in e]
+    return rows.T.tolist()  # (one list per sample: cheaper than zipping the columns)
 
 
-def _advance(increments: list[tuple[float, ...]], x: tuple[float, ...]) -> list[tuple[float, ...]]:
+def _advance(increments: Sequence[Sequence[float]], x: tuple[float, ...]) -> list[tuple[float, ...]]:
     """The mechanisation steps (the per-sample hot loop) from state ``x``, in plain floats.
 
     Parameters
     ----------
-    increments : list of tuple
+    increments : sequence of sequences of float
         Per sample, what :func:`_increment` gives.
     x : tuple of 15 floats
         ``(r_e, v_e, C_b_e row-major)`` before the first sample (m, m/s).
