@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from itertools import repeat
 from pathlib import Path
 
 import numpy as np
@@ -500,7 +501,7 @@ class _BlockGraph:
                 continue
             ns, fb, wb, frame_id = decoded
             tb = STAMPS.remember_many(ns)
-            out.extend(ImuSample(tk, fk, wk, None, frame_id) for tk, fk, wk in zip(tb, fb, wb, strict=True))
+            out.extend(map(ImuSample, tb, fb, wb, repeat(None, len(tb)), repeat(frame_id, len(tb))))
             t.extend(tb)
             f.append(fb)
             w.append(wb)

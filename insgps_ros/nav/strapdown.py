@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from itertools import chain
 from typing import TypeVar
 
 import numpy as np
@@ -325,7 +326,8 @@ def integrate(
     ws = np.asarray(w_ib_b, float).reshape(-1, 3)
     tau = np.diff(ts, prepend=float(state.t))  # (the same floats as tk - t_prev)
     x = (*state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist())
-    a = np.array(_advance(_increments(tau, fs, ws), x)).reshape(len(ts), 15)
+    steps = _advance(_increments(tau, fs, ws), x)
+    a = np.fromiter(chain.from_iterable(steps), float, 15 * len(ts)).reshape(len(ts), 15)
     return a[:, 0:3].copy(), a[:, 3:6].copy(), a[:, 6:15].reshape(-1, 3, 3).copy()
 
 
