@@ -541,7 +541,9 @@ class FusionComponent:
             return False
         prev = self.nav
         t = sub.t
-        tau_a = np.diff(t, prepend=prev.t)
+        tau_a = np.empty(n)  # (np.diff with prepend, without its overhead)
+        tau_a[0] = t[0] - prev.t
+        np.subtract(t[1:], t[:-1], out=tau_a[1:])
         if not (tau_a.min() > STAMP_TOLERANCE and tau_a.max() <= 1.5 * self.gate.interval):
             return False  # a state not newer, or an interval _on_ins_state bridges as a gap
         arrays = None
