@@ -247,6 +247,7 @@ def replay_bag(
     values = load_params(params, FUSION)
     ins_values = load_params(params, INS)
     loop = loop or Loop()
+    _keep_heap()
     t_start = time.perf_counter()
     summary = ReplaySummary(Path(bag), Path(out))
     with BagReader(bag) as reader:
@@ -318,6 +319,37 @@ def replay_bag(
         for level, line in graph.log:
             log(level, line)
     return summary
+
+
+#: glibc ``mallopt`` parameters of the offline host (see :func:`_keep_heap`).
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_heap_kept = False
+
+
+def _keep_heap() -> None:
+    """Let glibc's malloc keep freed memory for reuse in this process (once; nothing elsewhere).
+
+    The block path allocates and frees arrays of some MB every block (the
+    outputs of 2000 samples). glibc serves blocks above its mmap threshold
+    (128 KiB, growing) with fresh mappings and returns them when freed, so the
+    next block faults its pages in again: about 200 000 page faults and 0.35 s
+    of system time per 20 minutes of 100 Hz data. With a 64 MiB threshold and
+    trimming above 256 MiB they come from the heap and are reused; the peak
+    resident memory stays what the live arrays need.
+    """
+    global _heap_kept
+    if _heap_kept:
+        return
+    _heap_kept = True
+    try:
+        import ctypes
+
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc
+        return
+    mallopt(_M_MMAP_THRESHOLD, 64 << 20)
+    mallopt(_M_TRIM_THRESHOLD, 256 << 20)
+    mallopt(_M_TOP_PAD, 16 << 20)
 
 
 def _blocks(loop: Loop) -> bool:
