@@ -343,6 +343,22 @@ class Encoder:
 
     def __init__(self) -> None:
         self._templates: dict[tuple, OdomTemplate | FixTemplate] = {}
+        self._last_ns: tuple[list[float], NDArray] | None = None
+
+    def _ns(self, t: list[float]) -> NDArray:
+        """:func:`~insgps_ros.graph.msgs.ts_to_ns` of ``t``, the last one's again if ``t`` is the same.
+
+        (A host encodes ``/ins/odom``, ``/ins_free/odom`` and the fused outputs
+        of the same samples one after the other.)
+        """
+        from insgps_ros.graph.msgs import ts_to_ns
+
+        last = self._last_ns
+        if last is not None and last[0] == t:
+            return last[1]
+        ns = ts_to_ns(t)
+        self._last_ns = (list(t), ns)
+        return ns
 
     def _odom(self, frame_id: str, child_frame_id: str) -> OdomTemplate:
         key = ("odom", frame_id, child_frame_id)
@@ -365,7 +381,6 @@ class Encoder:
         :class:`~insgps_ros.graph.fusion.FusedRun` items in stamp order.
         """
         from insgps_ros.graph.fusion import FusedRun
-        from insgps_ros.graph.msgs import ts_to_ns
 
         # Pieces of one map frame, service and frame ids: runs as they are, states a sequence at a time.
         groups: list[tuple[tuple, FusedState | FusedRun, list[_FusedColumns]]] = []
@@ -398,7 +413,7 @@ class Encoder:
         for _, f0, parts in groups:
             cols = _FusedColumns.concatenate(parts)
             odom, fix = _fused_values(f0.map, cols)
-            ns = ts_to_ns(cols.t)
+            ns = self._ns(cols.t)
             out.append(
                 (
                     ns,
@@ -425,7 +440,6 @@ class Encoder:
         child_frame_id: str,
     ) -> tuple[NDArray, NDArray]:
         """:meth:`ins` of states given as arrays ``(r_e, v_e, C_b_e, w_ib_b)`` at times ``t`` (s)."""
-        from insgps_ros.graph.msgs import ts_to_ns
 
-        ns = ts_to_ns(t)
+        ns = self._ns(t)
         return ns, self._odom(frame_id, child_frame_id).encode(ns, nav_arrays_from(*arrays))
