@@ -225,7 +225,7 @@ class FusionNode(ComponentNode):
                     self.pub_odom.publish(odom.tobytes())
                     self.pub_fix.publish(fix.tobytes())
         else:
-            for fused in out.fused:
+            for fused in out.fused_states():  # (FusedState items only: this node asks for no runs)
                 self.pub_odom.publish(odom_to_cdr(fused.odom()))
                 self.pub_fix.publish(fix_to_cdr(fused.fix()))
         if out.tf and self.pub_tf is not None:
