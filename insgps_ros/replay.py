@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from itertools import repeat
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +25,9 @@ from numpy.typing import NDArray
 
 from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter, RecordBlock
 from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
-from insgps_ros.graph.cdr import fix_to_cdr, imu_from_cdr, imu_to_cdr, odom_to_cdr
+from insgps_ros.graph.cdr import diagnostics_to_cdr, fix_to_cdr, imu_from_cdr, imu_to_cdr, odom_to_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
-from insgps_ros.graph.fusion import EpochRecord, FusedState, FusionComponent, FusionOutput
+from insgps_ros.graph.fusion import EpochRecord, FusedRun, FusedState, FusionComponent, FusionOutput, InsRun
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
 from insgps_ros.graph.ins import InsComponent, SampleArrays
@@ -40,7 +41,6 @@ from insgps_ros.graph.msgs import (
     STAMPS,
     ImuSample,
     Odom,
-    diagnostics_to_msg,
     fix_from_msg,
     fix_to_msg,
     imu_from_msg,
@@ -247,6 +247,7 @@ def replay_bag(
     values = load_params(params, FUSION)
     ins_values = load_params(params, INS)
     loop = loop or Loop()
+    _keep_heap()
     t_start = time.perf_counter()
     summary = ReplaySummary(Path(bag), Path(out))
     with BagReader(bag) as reader:
@@ -318,6 +319,37 @@ def replay_bag(
         for level, line in graph.log:
             log(level, line)
     return summary
+
+
+#: glibc ``mallopt`` parameters of the offline host (see :func:`_keep_heap`).
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_heap_kept = False
+
+
+def _keep_heap() -> None:
+    """Let glibc's malloc keep freed memory for reuse in this process (once; nothing elsewhere).
+
+    The block path allocates and frees arrays of some MB every block (the
+    outputs of 2000 samples). glibc serves blocks above its mmap threshold
+    (128 KiB, growing) with fresh mappings and returns them when freed, so the
+    next block faults its pages in again: about 200 000 page faults and 0.35 s
+    of system time per 20 minutes of 100 Hz data. With a 64 MiB threshold and
+    trimming above 256 MiB they come from the heap and are reused; the peak
+    resident memory stays what the live arrays need.
+    """
+    global _heap_kept
+    if _heap_kept:
+        return
+    _heap_kept = True
+    try:
+        import ctypes
+
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc
+        return
+    mallopt(_M_MMAP_THRESHOLD, 64 << 20)
+    mallopt(_M_TRIM_THRESHOLD, 256 << 20)
+    mallopt(_M_TOP_PAD, 16 << 20)
 
 
 def _blocks(loop: Loop) -> bool:
@@ -427,7 +459,7 @@ class _BlockGraph:
     def __init__(self, values: dict, ins_values: dict, summary: ReplaySummary) -> None:
         from insgps_ros.bag import typestore
 
-        self.fusion = FusionComponent(values, share_ins=values["ins.mode"] != "internal")
+        self.fusion = FusionComponent(values, share_ins=values["ins.mode"] != "internal", runs=True)
         self.publish_ins = self.fusion.share_ins
         self.ins_free = InsComponent.from_params(ins_values, free=True)
         self.summary = summary
@@ -441,8 +473,8 @@ class _BlockGraph:
         self._copies: dict[str, list[tuple[NDArray, NDArray | list[bytes]]]] = {}
         self.encoder = Encoder()
         # IMU-rate outputs waiting to be written: fused states, INS states and rates, free-INS arrays.
-        self._fused: list[FusedState] = []
-        self._ins: list[tuple[NavState, NDArray]] = []
+        self._fused: list[FusedState | FusedRun] = []
+        self._ins: list[tuple[NavState, NDArray] | InsRun] = []
         self._free: list[tuple[list[float], NDArray, NDArray, NDArray, NDArray]] = []
         self._unwritten = 0  # IMU samples processed since the last write
 
@@ -501,7 +533,7 @@ class _BlockGraph:
                 continue
             ns, fb, wb, frame_id = decoded
             tb = STAMPS.remember_many(ns)
-            out.extend(ImuSample(tk, fk, wk, None, frame_id) for tk, fk, wk in zip(tb, fb, wb, strict=True))
+            out.extend(map(ImuSample, tb, fb, wb, repeat(None, len(tb)), repeat(frame_id, len(tb))))
             t.extend(tb)
             f.append(fb)
             w.append(wb)
@@ -539,12 +571,15 @@ class _BlockGraph:
         fused, ins, free = self._fused, self._ins, self._free
         self._fused, self._ins, self._free = [], [], []
         if ins and self.publish_ins:
-            rates = np.array([r for _, r in ins])
-            w.write_block("/ins/odom", *enc.ins([n for n, _ in ins], rates, *INS_FRAMES))
+            runs = [
+                (x.t, x.r_e, x.v_e, x.C_b_e, x.w_ib_b)
+                if isinstance(x, InsRun)
+                else ([x[0].t], x[0].r_e[None], x[0].v_e[None], x[0].C_b_e[None], x[1][None])
+                for x in ins
+            ]
+            w.write_block("/ins/odom", *enc.ins_arrays(*_joined(runs), *INS_FRAMES))
         if free:
-            t = [x for f in free for x in f[0]]
-            arrays = tuple(np.concatenate([f[k] for f in free]) for k in range(1, 5))
-            w.write_block("/ins_free/odom", *enc.ins_arrays(t, arrays, *INS_FRAMES))  # type: ignore[arg-type]
+            w.write_block("/ins_free/odom", *enc.ins_arrays(*_joined(free), *INS_FRAMES))
         for ns, odom, fix in enc.fused(fused):
             w.write_block("/odometry/filtered", ns, odom)
             w.write_block("/gps/filtered", ns, fix)
@@ -558,7 +593,7 @@ class _BlockGraph:
             self._fused.extend(out.fused)
             self._ins.extend(out.ins)
         for t, statuses in out.diagnostics:
-            w.write("/diagnostics", diagnostics_to_msg(types, t, statuses), t_to_ns(t))
+            w.write_cdr("/diagnostics", diagnostics_to_cdr(t, statuses), t_to_ns(t))
         for o in out.gps_odom:
             w.write_cdr("/odometry/gps", odom_to_cdr(o), t_to_ns(o.t))
         for d in out.datum:
@@ -578,6 +613,14 @@ class _BlockGraph:
                 self.summary.aligned_at = reset.t
             self.ins_free.on_reset(reset)  # (the hosted INS has applied it)
         self.log.extend(out.log)
+
+
+def _joined(
+    runs: list[tuple[list[float], NDArray, NDArray, NDArray, NDArray]],
+) -> tuple[list[float], tuple[NDArray, NDArray, NDArray, NDArray]]:
+    """Runs of INS states ``(t, r_e, v_e, C_b_e, w_ib_b)`` as one: the stamps and the four arrays."""
+    t = [x for run in runs for x in run[0]]
+    return t, tuple(np.concatenate([run[k] for run in runs]) for k in range(1, 5))  # type: ignore[return-value]
 
 
 class _Graph:
@@ -630,7 +673,7 @@ class _Graph:
         for f in out.fix:
             w.write_cdr("/gps/filtered", fix_to_cdr(f), t_to_ns(f.t))
         for t, statuses in out.diagnostics:
-            w.write("/diagnostics", diagnostics_to_msg(types, t, statuses), t_to_ns(t))
+            w.write_cdr("/diagnostics", diagnostics_to_cdr(t, statuses), t_to_ns(t))
         for o in out.gps_odom:
             self._write("/odometry/gps", o)
         for d in out.datum:

@@ -24,15 +24,19 @@ back onto that trajectory. The simulator uses it to make the ideal IMU.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from itertools import chain
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from insgps_ros.nav.earth import OMEGA_IE, OMEGA_IE_E, gravity_ecef, gravity_ecef_xyz
+from insgps_ros.nav.earth import _J2_TERM, MU, OMEGA_IE, OMEGA_IE_E, gravity_ecef
 from insgps_ros.nav.rotation import dcm_to_rotvec, skew
 
 _OMEGA_IE_SKEW = skew(OMEGA_IE_E)
+_F = TypeVar("_F", float, NDArray)
 _I3 = np.eye(3)
 
 
@@ -134,87 +138,142 @@ def _floats3(a: ArrayLike) -> list[float]:
     return np.asarray(a, dtype=float).reshape(3).tolist()
 
 
-def _step(
-    tau: float,
-    fx: float,
-    fy: float,
-    fz: float,
-    wx: float,
-    wy: float,
-    wz: float,
-    rx: float,
-    ry: float,
-    rz: float,
-    vx: float,
-    vy: float,
-    vz: float,
-    c00: float,
-    c01: float,
-    c02: float,
-    c10: float,
-    c11: float,
-    c12: float,
-    c20: float,
-    c21: float,
-    c22: float,
-) -> tuple[float, ...]:
-    """One mechanisation step in plain floats: ``(r_e, v_e, C_b_e row-major)`` after ``tau`` s.
+def _terms(tau: _F, f: tuple[_F, _F, _F], w: tuple[_F, _F, _F], rodrigues: Callable) -> tuple[_F, ...]:
+    """The terms of a step that depend on the sample alone, of floats or elementwise of arrays.
 
-    The equations of :func:`body_rotation` and the 3x3 products written out in
-    scalar arithmetic: a few us per step against 25 us with numpy products (the
-    per-sample hot loop of the INS); the results agree to rounding.
-    """  # fmt: skip
-    # Attitude increment alpha = w tau and the Rodrigues coefficients (Groves eq. 5.73, 5.86).
-    ax, ay, az = wx * tau, wy * tau, wz * tau
+    The same expressions for one sample in floats (:func:`_increment`) and for
+    a block with numpy (:func:`_increments`): IEEE arithmetic, so the same
+    floats. ``rodrigues`` gives ``sin(a)/a``, ``(1-cos a)/a^2`` and
+    ``(1 - sin(a)/a)/a^2`` of ``a^2``.
+
+    Returns ``(tau, fx, fy, fz, gx, gy, gz, E00, ..., E22)``: the interval (s),
+    the specific force ``f_ib_b`` (m/s^2), the averaged specific force
+    ``C_b_bbar f_ib_b`` (Groves eq. 5.86) and the attitude increment
+    ``E = exp([alpha x]) = I + s1 A + s2 A^2``, ``A = [alpha x]``,
+    ``alpha = w_ib_b tau`` (eq. 5.73), row-major.
+    """
+    fx, fy, fz = f
+    ax, ay, az = w[0] * tau, w[1] * tau, w[2] * tau
     a2 = ax * ax + ay * ay + az * az
-    s1, s2, s3 = _rodrigues_scalar(a2)
+    s1, s2, s3 = rodrigues(a2)
     # C_avg f = f + s2 (alpha x f) + s3 (alpha (alpha . f) - a2 f), since [a x]^2 = a a^T - a2 I.
     af = ax * fx + ay * fy + az * fz
     gx = fx + s2 * (ay * fz - az * fy) + s3 * (ax * af - a2 * fx)
     gy = fy + s2 * (az * fx - ax * fz) + s3 * (ay * af - a2 * fy)
     gz = fz + s2 * (ax * fy - ay * fx) + s3 * (az * af - a2 * fz)
-    # Groves eq. 5.84-5.85: f_ib_e = C_old C_avg f - tau/2 Omega_ie C_old f.
-    half_w_tau = 0.5 * OMEGA_IE * tau
-    ox = c00 * fx + c01 * fy + c02 * fz
-    oy = c10 * fx + c11 * fy + c12 * fz
-    fex = c00 * gx + c01 * gy + c02 * gz + half_w_tau * oy
-    fey = c10 * gx + c11 * gy + c12 * gz - half_w_tau * ox
-    fez = c20 * gx + c21 * gy + c22 * gz
-    # Groves eq. 5.36: velocity with gravity and Coriolis (centrifugal is inside g).
-    gvx, gvy, gvz = gravity_ecef_xyz(rx, ry, rz)
-    two_w = 2.0 * OMEGA_IE
-    nvx = vx + (fex + gvx + two_w * vy) * tau
-    nvy = vy + (fey + gvy - two_w * vx) * tau
-    nvz = vz + (fez + gvz) * tau
-    # Groves eq. 5.38: trapezoidal position.
-    h = 0.5 * tau
-    nrx, nry, nrz = rx + h * (vx + nvx), ry + h * (vy + nvy), rz + h * (vz + nvz)
-    # Groves eq. 5.73: C_new = Rz(w_ie tau)^T C_old exp([alpha x]); row i of C_old exp([alpha x])
-    # is c_i + s1 (c_i x alpha) + s2 ((c_i . alpha) alpha - a2 c_i).
-    d = c00 * ax + c01 * ay + c02 * az
-    m00 = c00 + s1 * (c01 * az - c02 * ay) + s2 * (d * ax - a2 * c00)
-    m01 = c01 + s1 * (c02 * ax - c00 * az) + s2 * (d * ay - a2 * c01)
-    m02 = c02 + s1 * (c00 * ay - c01 * ax) + s2 * (d * az - a2 * c02)
-    d = c10 * ax + c11 * ay + c12 * az
-    m10 = c10 + s1 * (c11 * az - c12 * ay) + s2 * (d * ax - a2 * c10)
-    m11 = c11 + s1 * (c12 * ax - c10 * az) + s2 * (d * ay - a2 * c11)
-    m12 = c12 + s1 * (c10 * ay - c11 * ax) + s2 * (d * az - a2 * c12)
-    d = c20 * ax + c21 * ay + c22 * az
-    m20 = c20 + s1 * (c21 * az - c22 * ay) + s2 * (d * ax - a2 * c20)
-    m21 = c21 + s1 * (c22 * ax - c20 * az) + s2 * (d * ay - a2 * c21)
-    m22 = c22 + s1 * (c20 * ay - c21 * ax) + s2 * (d * az - a2 * c22)
-    e = OMEGA_IE * tau
-    ce, se = math.cos(e), math.sin(e)
     return (
-        nrx, nry, nrz, nvx, nvy, nvz,
-        ce * m00 + se * m10, ce * m01 + se * m11, ce * m02 + se * m12,
-        ce * m10 - se * m00, ce * m11 - se * m01, ce * m12 - se * m02,
-        m20, m21, m22,
+        tau, fx, fy, fz, gx, gy, gz,
+        1.0 + s2 * (ax * ax - a2), s2 * (ax * ay) - s1 * az, s2 * (ax * az) + s1 * ay,
+        s2 * (ay * ax) + s1 * az, 1.0 + s2 * (ay * ay - a2), s2 * (ay * az) - s1 * ax,
+        s2 * (az * ax) - s1 * ay, s2 * (az * ay) + s1 * ax, 1.0 + s2 * (az * az - a2),
     )  # fmt: skip
 
 
+def _increment(tau: float, f: list[float], w: list[float]) -> tuple[float, ...]:
+    """What :func:`_advance` takes for one sample: :func:`_terms` and ``cos``, ``sin`` of ``w_ie tau``."""
+    e = OMEGA_IE * tau
+    return (*_terms(tau, (f[0], f[1], f[2]), (w[0], w[1], w[2]), _rodrigues_scalar), math.cos(e), math.sin(e))
+
+
+def _rodrigues_math(a2: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """:func:`_rodrigues_scalar` elementwise: numpy arithmetic, the sines by :mod:`math` (the same floats)."""
+    small = a2 < 1e-8
+    safe_a2 = np.where(small, 1.0, a2)
+    a = np.sqrt(safe_a2)
+    s1 = np.array([math.sin(x) for x in a.tolist()]) / a
+    sin_half = np.array([math.sin(x) for x in (0.5 * a).tolist()])
+    return (
+        np.where(small, 1.0 - a2 / 6.0, s1),
+        np.where(small, 0.5 - a2 / 24.0, 2.0 * sin_half**2 / safe_a2),
+        np.where(small, 1.0 / 6.0 - a2 / 120.0, (1.0 - s1) / safe_a2),
+    )
+
+
+def _increments(tau: NDArray, f: NDArray, w: NDArray) -> list[list[float]]:
+    """:func:`_increment` of ``N`` samples, the same floats.
+
+    Parameters
+    ----------
+    tau : ndarray, shape (N,)
+        Intervals, s.
+    f, w : ndarray, shape (N, 3)
+        Bias-corrected specific force (m/s^2) and angular rate (rad/s), body frame.
+    """
+    cols = _terms(tau, (f[:, 0], f[:, 1], f[:, 2]), (w[:, 0], w[:, 1], w[:, 2]), _rodrigues_math)
+    e = (OMEGA_IE * tau).tolist()
+    rows = np.empty((len(cols) + 2, len(tau)))
+    rows[: len(cols)] = cols
+    rows[-2] = [math.cos(x) for x in e]
+    rows[-1] = [math.sin(x) for x in e]
+    return rows.T.tolist()  # (one list per sample: cheaper than zipping the columns)
+
+
+def _advance(increments: Sequence[Sequence[float]], x: tuple[float, ...]) -> list[tuple[float, ...]]:
+    """The mechanisation steps (the per-sample hot loop) from state ``x``, in plain floats.
+
+    Parameters
+    ----------
+    increments : sequence of sequences of float
+        Per sample, what :func:`_increment` gives.
+    x : tuple of 15 floats
+        ``(r_e, v_e, C_b_e row-major)`` before the first sample (m, m/s).
+
+    Returns
+    -------
+    list of tuple
+        ``x`` after each sample.
+
+    The recursion of the step in scalar arithmetic (the 3x3 products written
+    out, gravity, :func:`~insgps_ros.nav.earth.gravity_ecef_xyz`, inline): about
+    3 us per step against 25 us with numpy products; the results agree with
+    those to rounding.
+    """  # fmt: skip
+    rx, ry, rz, vx, vy, vz, c00, c01, c02, c10, c11, c12, c20, c21, c22 = x
+    mu, j2, w2, two_w, half_w = MU, _J2_TERM, OMEGA_IE * OMEGA_IE, 2.0 * OMEGA_IE, 0.5 * OMEGA_IE
+    out: list[tuple[float, ...]] = []
+    for tau, fx, fy, fz, gx, gy, gz, e00, e01, e02, e10, e11, e12, e20, e21, e22, ce, se in increments:
+        # Groves eq. 5.84-5.85: f_ib_e = C_old C_avg f - tau/2 Omega_ie C_old f.
+        half_w_tau = half_w * tau
+        ox = c00 * fx + c01 * fy + c02 * fz
+        oy = c10 * fx + c11 * fy + c12 * fz
+        fex = c00 * gx + c01 * gy + c02 * gz + half_w_tau * oy
+        fey = c10 * gx + c11 * gy + c12 * gz - half_w_tau * ox
+        fez = c20 * gx + c21 * gy + c22 * gz
+        # Gravity: J2 gravitation plus centrifugal (Groves eq. 2.142, 2.133).
+        r2 = rx * rx + ry * ry + rz * rz
+        k = j2 / r2
+        zr2 = rz * rz / r2
+        c = -mu / (r2 * math.sqrt(r2))
+        s_xy = c * (1.0 + k * (1.0 - 5.0 * zr2))
+        gvx, gvy, gvz = s_xy * rx + w2 * rx, s_xy * ry + w2 * ry, c * (1.0 + k * (3.0 - 5.0 * zr2)) * rz
+        # Groves eq. 5.36: velocity with gravity and Coriolis (centrifugal is inside g).
+        nvx = vx + (fex + gvx + two_w * vy) * tau
+        nvy = vy + (fey + gvy - two_w * vx) * tau
+        nvz = vz + (fez + gvz) * tau
+        # Groves eq. 5.38: trapezoidal position.
+        h = 0.5 * tau
+        rx, ry, rz = rx + h * (vx + nvx), ry + h * (vy + nvy), rz + h * (vz + nvz)
+        vx, vy, vz = nvx, nvy, nvz
+        # Groves eq. 5.73: C_new = Rz(w_ie tau)^T C_old exp([alpha x]).
+        m00 = c00 * e00 + c01 * e10 + c02 * e20
+        m01 = c00 * e01 + c01 * e11 + c02 * e21
+        m02 = c00 * e02 + c01 * e12 + c02 * e22
+        m10 = c10 * e00 + c11 * e10 + c12 * e20
+        m11 = c10 * e01 + c11 * e11 + c12 * e21
+        m12 = c10 * e02 + c11 * e12 + c12 * e22
+        c20, c21, c22 = (
+            c20 * e00 + c21 * e10 + c22 * e20,
+            c20 * e01 + c21 * e11 + c22 * e21,
+            c20 * e02 + c21 * e12 + c22 * e22,
+        )
+        c00, c01, c02 = ce * m00 + se * m10, ce * m01 + se * m11, ce * m02 + se * m12
+        c10, c11, c12 = ce * m10 - se * m00, ce * m11 - se * m01, ce * m12 - se * m02
+        out.append((rx, ry, rz, vx, vy, vz, c00, c01, c02, c10, c11, c12, c20, c21, c22))
+    return out
+
+
 def mechanise(state: NavState, f_ib_b: ArrayLike, w_ib_b: ArrayLike, t: float) -> NavState:
-    """Advance the navigation state to time ``t`` with one IMU sample (:func:`_step`).
+    """Advance the navigation state to time ``t`` with one IMU sample (:func:`_advance`).
 
     Parameters
     ----------
@@ -232,10 +291,8 @@ def mechanise(state: NavState, f_ib_b: ArrayLike, w_ib_b: ArrayLike, t: float) -
     NavState
         Solution at ``t``.
     """
-    x = _step(
-        float(t - state.t), *_floats3(f_ib_b), *_floats3(w_ib_b),
-        *state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist(),
-    )  # fmt: skip
+    x0 = (*state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist())
+    x = _advance([_increment(float(t - state.t), _floats3(f_ib_b), _floats3(w_ib_b))], x0)[0]
     return NavState(t, np.array(x[0:3]), np.array(x[3:6]), np.array(x[6:15]).reshape(3, 3))
 
 
@@ -262,17 +319,17 @@ def integrate(
     C_b_e : ndarray, shape (N, 3, 3)
         Attitude after each sample.
     """
-    ts = np.asarray(t, float).reshape(-1).tolist()
-    fs = np.asarray(f_ib_b, float).reshape(-1, 3).tolist()
-    ws = np.asarray(w_ib_b, float).reshape(-1, 3).tolist()
+    ts = np.asarray(t, float).reshape(-1)
+    if len(ts) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3))
+    fs = np.asarray(f_ib_b, float).reshape(-1, 3)
+    ws = np.asarray(w_ib_b, float).reshape(-1, 3)
+    tau = np.empty(len(ts))  # (the same floats as tk - t_prev)
+    tau[0] = ts[0] - float(state.t)
+    np.subtract(ts[1:], ts[:-1], out=tau[1:])
     x = (*state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist())
-    t_prev = float(state.t)
-    out = []
-    for tk, f, w in zip(ts, fs, ws, strict=True):
-        x = _step(tk - t_prev, *f, *w, *x)
-        t_prev = tk
-        out.append(x)
-    a = np.array(out).reshape(len(ts), 15)
+    steps = _advance(_increments(tau, fs, ws), x)
+    a = np.fromiter(chain.from_iterable(steps), float, 15 * len(ts)).reshape(len(ts), 15)
     return a[:, 0:3].copy(), a[:, 3:6].copy(), a[:, 6:15].reshape(-1, 3, 3).copy()
 
 
