@@ -237,6 +237,12 @@ def replay_bag(
         ``interrupted`` is set if Ctrl-C stopped the replay; the output bag is
         closed and readable either way.
 
+    Notes
+    -----
+    The first call in a process raises glibc's malloc mmap and trim thresholds
+    for the whole process (64 and 256 MiB; :func:`_keep_heap`): the block path's
+    MB-sized arrays are then reused instead of mapped and faulted in anew.
+
     Raises
     ------
     BagError
