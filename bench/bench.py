@@ -95,7 +95,7 @@ class Config:
     compare_reference: bool = True
     live: tuple[tuple[float, str, float | None], ...] = LIVE_RUNS
     live_duration: float = LIVE_DURATION
-    replay_repeats: int = 1  # (a) in this many fresh processes: the least CPU time is reported
+    replay_repeats: int = 3  # (a) in this many fresh processes: the least CPU time is reported (as timeit)
 
     @classmethod
     def offline(cls, work: Path, repeats: int = 3) -> Config:
@@ -105,7 +105,7 @@ class Config:
     @classmethod
     def quick(cls, work: Path) -> Config:
         """A few seconds of everything (smoke test)."""
-        return cls(work, 40.0, 60.0, {100.0: 30.0, 400.0: 15.0}, False, ((100.0, "internal", None),), 15.0)
+        return cls(work, 40.0, 60.0, {100.0: 30.0, 400.0: 15.0}, False, ((100.0, "internal", None),), 15.0, 1)
 
 
 # --------------------------------------------------------------------------- bags
