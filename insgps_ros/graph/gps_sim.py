@@ -2,7 +2,9 @@
 
 Valid fixes carry ``STATUS_FIX`` and the receiver's reported ENU covariance
 (``COVARIANCE_TYPE_DIAGONAL_KNOWN``); epochs in an outage or without a fix are
-published as ``STATUS_NO_FIX`` with NaN position, as receivers do.
+published as ``STATUS_NO_FIX`` with NaN position, as receivers do. When the
+scenario's receiver gives Doppler velocities (``gnss.velocity_sigma > 0``),
+:meth:`GpsSimComponent.velocities_until` releases them, on the valid epochs only.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from insgps_ros.graph.msgs import (
     STATUS_FIX,
     STATUS_NO_FIX,
     GnssFix,
+    GnssVelocity,
 )
 from insgps_ros.sim.scenario import SimulatedRun
 
@@ -39,11 +42,35 @@ class GpsSimComponent:
         self.run = run
         self.t0 = t0
         self._k = 0
+        self._kv = 0
 
     @property
     def done(self) -> bool:
         """True when every fix has been released."""
         return self._k >= len(self.run.gnss.t)
+
+    @property
+    def has_velocity(self) -> bool:
+        """True if the run's receiver gives velocities (``gnss.velocity_sigma > 0``)."""
+        return self.run.gnss.v_enu is not None
+
+    def velocities_until(self, t: float) -> list[GnssVelocity]:
+        """Velocities (antenna, ENU, m/s, with covariance) stamped up to ``t`` and not yet released.
+
+        One per valid fix epoch, none inside outages or on NO_FIX epochs; empty
+        when the receiver gives no velocity.
+        """
+        g = self.run.gnss
+        out: list[GnssVelocity] = []
+        if g.v_enu is None or g.v_cov_enu is None:
+            return out
+        while self._kv < len(g.t) and self.t0 + g.t[self._kv] <= t:
+            k = self._kv
+            if g.valid[k]:
+                stamp = self.t0 + float(g.t[k])
+                out.append(GnssVelocity(stamp, g.v_enu[k].copy(), g.v_cov_enu[k].copy(), GNSS_FRAME))
+            self._kv += 1
+        return out
 
     def until(self, t: float) -> list[GnssFix]:
         """Fixes stamped up to ``t`` and not yet released."""

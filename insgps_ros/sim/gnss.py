@@ -1,4 +1,4 @@
-"""GNSS receiver simulation: position fixes of the antenna with white and correlated errors.
+"""GNSS receiver simulation: position (and Doppler velocity) fixes of the antenna.
 
 The position error of each fix is resolved in the local ENU frame at the true
 antenna position (REP-103) and is the sum of
@@ -10,7 +10,16 @@ antenna position (REP-103) and is the sum of
 
 The reported covariance is the total (white plus correlated), as receivers
 report it. Fixes inside an outage, and randomly dropped NO_FIX epochs, are
-invalid and carry NaN positions. All random draws are made for every epoch
+invalid and carry NaN positions.
+
+With ``velocity_sigma > 0`` each fix also carries the antenna's velocity over
+ground in ENU (Doppler velocity, as marine receivers give it): the true
+antenna velocity plus white noise of ``velocity_sigma`` per axis, valid on the
+same epochs as the positions (none inside an outage or on a NO_FIX epoch). Its
+noise comes from a separate generator, so the position errors of a seed are
+the same with and without velocities.
+
+All random draws are made for every epoch
 whatever its validity, so a run with an outage has the same errors outside it
 as the same seed without one.
 
@@ -20,7 +29,7 @@ Units: s, m, rad (geodetic latitude/longitude), ellipsoidal height m.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -61,6 +70,9 @@ class GnssErrorModel:
         ``start <= t - t_start < end``) the fixes are offset by ``(east, north,
         up)`` m on top of the other errors, and the receiver does not know it
         (the reported covariance stays as it is).
+    velocity_sigma : float
+        White noise of the Doppler velocity per ENU axis, m/s; 0 (the default):
+        the receiver gives no velocity.
     """
 
     rate_hz: float = 1.0
@@ -73,10 +85,18 @@ class GnssErrorModel:
     no_fix_probability: float = 0.0
     latency: float = 0.0
     jumps: tuple[tuple[float, float, float, float, float], ...] = ()
+    velocity_sigma: float = 0.0
 
     def validate(self) -> GnssErrorModel:
         """Check the figures; return ``self`` or raise ValueError naming the field."""
-        for name in ("sigma_h", "sigma_v", "correlated_sigma_h", "correlated_sigma_v", "latency"):
+        for name in (
+            "sigma_h",
+            "sigma_v",
+            "correlated_sigma_h",
+            "correlated_sigma_v",
+            "latency",
+            "velocity_sigma",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"GnssErrorModel.{name} must be finite and >= 0, got {v!r}")
@@ -100,6 +120,10 @@ class GnssErrorModel:
         h = self.sigma_h**2 + self.correlated_sigma_h**2
         return np.diag([h, h, self.sigma_v**2 + self.correlated_sigma_v**2])
 
+    def velocity_cov_enu(self) -> NDArray:
+        """Receiver-reported ENU velocity covariance, (m/s)^2, shape (3, 3)."""
+        return self.velocity_sigma**2 * np.eye(3)
+
 
 @dataclass(frozen=True, eq=False)
 class GnssFixes:
@@ -121,6 +145,13 @@ class GnssFixes:
     error_enu : ndarray, shape (N, 3)
         True error added (measured minus true antenna position, ENU at the true
         position), m; NaN where not ``valid``.
+    v_enu : ndarray, shape (N, 3) or None
+        Measured antenna velocity over ground, ENU at the true position, m/s;
+        NaN where not ``valid``. None when the model has ``velocity_sigma == 0``.
+    v_cov_enu : ndarray, shape (N, 3, 3) or None
+        Its reported covariance, (m/s)^2.
+    v_error_enu : ndarray, shape (N, 3) or None
+        True velocity error added (measured minus true), m/s; NaN where not ``valid``.
     """
 
     t: NDArray
@@ -130,6 +161,9 @@ class GnssFixes:
     cov_enu: NDArray
     valid: NDArray
     error_enu: NDArray
+    v_enu: NDArray | None = None
+    v_cov_enu: NDArray | None = None
+    v_error_enu: NDArray | None = None
 
 
 def fix_times(t0: float, t1: float, rate_hz: float) -> NDArray:
@@ -153,6 +187,8 @@ def simulate_gnss(
     rng: np.random.Generator,
     *,
     t_start: float = 0.0,
+    v_ant_e: ArrayLike | None = None,
+    rng_velocity: np.random.Generator | None = None,
 ) -> GnssFixes:
     """Simulate receiver fixes from the true antenna positions.
 
@@ -169,6 +205,14 @@ def simulate_gnss(
         Source of the errors.
     t_start : float, optional
         Start of the run, s: ``model.outages`` are relative to it.
+    v_ant_e : array_like, shape (N, 3), optional
+        True antenna ECEF velocity (relative to the Earth, resolved in ECEF) at
+        ``t_fix``, m/s (Groves eq. 14.105 without errors: computed by the caller).
+        Needed when ``model.velocity_sigma > 0``.
+    rng_velocity : numpy.random.Generator, optional
+        Source of the velocity noise (its own stream, so that ``rng``'s draws do
+        not depend on whether there are velocities). Needed when
+        ``model.velocity_sigma > 0``.
 
     Returns
     -------
@@ -210,4 +254,21 @@ def simulate_gnss(
     err = err.copy()
     err[~valid] = np.nan
     cov = np.broadcast_to(model.cov_enu(), (n, 3, 3)).copy()
-    return GnssFixes(t=t.copy(), lat=lat, lon=lon, alt=alt, cov_enu=cov, valid=valid, error_enu=err)
+    fixes = GnssFixes(t=t.copy(), lat=lat, lon=lon, alt=alt, cov_enu=cov, valid=valid, error_enu=err)
+    if model.velocity_sigma <= 0.0:
+        return fixes
+    if v_ant_e is None or rng_velocity is None:
+        raise ValueError("velocity_sigma > 0 needs v_ant_e and rng_velocity")
+    v = np.asarray(v_ant_e, dtype=float)
+    if v.shape != (n, 3):
+        raise ValueError(f"expected v_ant_e (N, 3) = {(n, 3)}; got {v.shape}")
+    # ECEF -> ENU at the true antenna position: v_n = C_e_n v_e.
+    v_true_enu = np.einsum("nij,nj->ni", C_e_n(lat0, lon0), v)
+    v_err = model.velocity_sigma * rng_velocity.standard_normal((n, 3))
+    v_err[~valid] = np.nan
+    return replace(
+        fixes,
+        v_enu=v_true_enu + v_err,
+        v_cov_enu=np.broadcast_to(model.velocity_cov_enu(), (n, 3, 3)).copy(),
+        v_error_enu=v_err,
+    )

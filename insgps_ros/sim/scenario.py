@@ -18,7 +18,8 @@ A scenario file (angles in deg and deg/s, the rest SI)::
     gnss: {rate_hz: 1.0, sigma_h: 5.0, sigma_v: 8.0, correlated_sigma_h: 0.0,
            correlated_sigma_v: 0.0, correlation_time: 60.0, outages: [[20, 35]],
            no_fix_probability: 0.0,
-           jumps: [[600, 610, 20.0, 15.0, 0.0]]}   # multipath: s, s, m east, north, up
+           jumps: [[600, 610, 20.0, 15.0, 0.0]],   # multipath: s, s, m east, north, up
+           velocity_sigma: 0.0}   # m/s per ENU axis, Doppler velocity; 0: none
     initial_error: {position: 3.0, velocity: 0.1, tilt: 0.05, heading: 0.5}  # m, m/s, deg, deg
 """
 
@@ -31,9 +32,9 @@ from typing import Any
 
 import numpy as np
 import yaml
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
-from insgps_ros.nav.earth import C_n_e, ecef_to_geodetic
+from insgps_ros.nav.earth import OMEGA_IE_E, C_n_e, ecef_to_geodetic
 from insgps_ros.nav.imu_model import GRADES, ImuErrorModel, ImuOutput, corrupt
 from insgps_ros.nav.rotation import euler_to_dcm, rotvec_to_dcm
 from insgps_ros.nav.strapdown import NavState
@@ -103,6 +104,9 @@ class SimulatedRun:
         True antenna ECEF position at the fix times, m.
     initial : NavState
         Perturbed initial solution at ``t = 0``, drawn from ``scenario.initial_error``.
+    v_ant_e : ndarray, shape (M, 3)
+        True antenna ECEF velocity (relative to the Earth) at the fix times, m/s
+        (:func:`antenna_velocity`).
     """
 
     scenario: Scenario
@@ -112,6 +116,7 @@ class SimulatedRun:
     gnss: GnssFixes
     r_ant_e: NDArray
     initial: NavState
+    v_ant_e: NDArray | None = None
 
 
 def _merge(base: dict, override: dict) -> dict:
@@ -252,11 +257,47 @@ def perturb_initial(
     return NavState(truth0.t, truth0.r_e + d_r, truth0.v_e + d_v, rotvec_to_dcm(d_heading) @ C_level)
 
 
+def antenna_velocity(truth: Truth, w_ib_b: NDArray, lever_arm_b: ArrayLike, k: NDArray) -> NDArray:
+    """True antenna velocity over ground at truth samples ``k``, ECEF, m/s.
+
+    Groves eq. 14.105 without errors (the same form as the filter's velocity
+    measurement): ``v_ea^e = v_eb^e + C_b^e (w_ib^b x l_ba^b) - Omega_ie^e C_b^e l_ba^b``,
+    i.e. ``v_eb^e + (d C_b^e / dt) l_ba^b`` with ``d C_b^e / dt = C_b^e Omega_ib^b -
+    Omega_ie^e C_b^e`` (Groves eq. 2.56).
+
+    Parameters
+    ----------
+    truth : Truth
+    w_ib_b : ndarray, shape (N - 1, 3)
+        True mean angular rate over each truth interval (:func:`ideal_imu`), body FLU, rad/s.
+    lever_arm_b : array_like, shape (3,)
+        IMU origin to antenna, body FLU, m.
+    k : ndarray of int, shape (M,)
+        Truth sample indices.
+
+    Returns
+    -------
+    ndarray, shape (M, 3)
+    """
+    k = np.asarray(k, dtype=int)
+    # The rate at sample k: the mean of the intervals ending and starting there.
+    before = w_ib_b[np.clip(k - 1, 0, len(w_ib_b) - 1)]
+    after = w_ib_b[np.clip(k, 0, len(w_ib_b) - 1)]
+    w = 0.5 * (before + after)
+    lever = np.asarray(lever_arm_b, dtype=float)
+    C = truth.C_b_e[k]
+    rot = np.einsum("nij,nj->ni", C, np.cross(w, lever))
+    earth = np.cross(OMEGA_IE_E, C @ lever)
+    return truth.v_e[k] + rot - earth
+
+
 def simulate(scenario: Scenario, seed: int = 0) -> SimulatedRun:
     """Simulate truth, IMU and GNSS for a scenario.
 
     The truth depends only on the scenario; ``seed`` draws the sensor errors
-    and the initial-solution error.
+    and the initial-solution error. The GNSS velocity noise (when
+    ``scenario.gnss.velocity_sigma > 0``) comes from a stream of its own
+    spawned from ``seed``, so the other draws are the same with or without it.
 
     Parameters
     ----------
@@ -277,9 +318,13 @@ def simulate(scenario: Scenario, seed: int = 0) -> SimulatedRun:
     t_fix = fix_times(truth.t[0], truth.t[-1], scenario.gnss.rate_hz)
     k = np.clip(np.round(t_fix * scenario.profile.rate).astype(int), 0, len(truth.t) - 1)
     r_ant_e = truth.r_e[k] + (truth.C_b_e[k] @ np.asarray(scenario.lever_arm_b))
-    gnss = simulate_gnss(truth.t[k], r_ant_e, scenario.gnss, rng)
+    v_ant_e = antenna_velocity(truth, w_ib_b, scenario.lever_arm_b, k)
+    rng_velocity = None
+    if scenario.gnss.velocity_sigma > 0.0:
+        rng_velocity = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+    gnss = simulate_gnss(truth.t[k], r_ant_e, scenario.gnss, rng, v_ant_e=v_ant_e, rng_velocity=rng_velocity)
     initial = perturb_initial(truth, imu.f_ib_b @ C_b_imu, f_ib_b, scenario.initial_error, rng)
-    return SimulatedRun(scenario, truth, t_imu, imu, gnss, r_ant_e, initial)
+    return SimulatedRun(scenario, truth, t_imu, imu, gnss, r_ant_e, initial, v_ant_e)
 
 
 def preset_grade(model: ImuErrorModel) -> str | None:
