@@ -24,6 +24,11 @@ noise, as far as the filter does not compensate them), and the horizontal error
 each gives at the end of the outage is reported (mean norm over seeds; they add
 up as vectors to the total to first order).
 
+``--gnss-velocity-sigma 0.1`` gives the simulated receiver Doppler velocities
+(white, m/s per ENU axis, on the valid fix epochs) and feeds them to the fusion
+(``FusionComponent.on_velocity``) after the fix of the same epoch; the other
+draws of a seed stay as they are, so the runs pair with those without.
+
 The statistics are computed from the components' own outputs (no bags), at
 10 Hz for the forward filter and the smoother.
 """
@@ -108,9 +113,11 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
     "accel_instability": (),
 }
 #: The ablation of this process (:func:`ablate`): terms of :data:`ABLATIONS` and the factor on the
-#: simulated white GNSS error (``--gnss-white-scale``).
+#: simulated white GNSS error (``--gnss-white-scale``), and the simulated GNSS velocity noise, m/s per
+#: ENU axis (``--gnss-velocity-sigma``; 0: no velocities).
 WITHOUT: tuple[str, ...] = ()
 GNSS_WHITE_SCALE = 1.0
+GNSS_VELOCITY_SIGMA = 0.0
 BUDGET_TERMS = (
     "position",
     "velocity",
@@ -141,19 +148,22 @@ def configure(name: str) -> None:
     OUTAGE = extra if extra is not None else tuple(load_scenario(name).gnss.outages[0])
 
 
-def ablate(without: tuple[str, ...] = (), gnss_white_scale: float = 1.0) -> str:
+def ablate(
+    without: tuple[str, ...] = (), gnss_white_scale: float = 1.0, gnss_velocity_sigma: float = 0.0
+) -> str:
     """Take the error sources ``without`` (:data:`ABLATIONS`) out of this process's runs; a label suffix.
 
     The instability terms patch the grade presets (:meth:`ImuErrorStates.preset`, which the simulator
     and the filter both read) for the rest of the process: call it in a worker, once.
     """
-    global WITHOUT, GNSS_WHITE_SCALE
+    global WITHOUT, GNSS_WHITE_SCALE, GNSS_VELOCITY_SIGMA
     from insgps_ros.nav import imu_model
 
     unknown = set(without) - set(ABLATIONS)
     if unknown:
         raise ValueError(f"unknown --sim-without term(s): {sorted(unknown)}")
     WITHOUT, GNSS_WHITE_SCALE = tuple(without), float(gnss_white_scale)
+    GNSS_VELOCITY_SIGMA = float(gnss_velocity_sigma)
     terms = {
         "gyroscope_bias_instability": "gyro_instability",
         "accelerometer_bias_instability": "accel_instability",
@@ -163,7 +173,8 @@ def ablate(without: tuple[str, ...] = (), gnss_white_scale: float = 1.0) -> str:
         for g, es in imu_model._ERROR_STATES.items():
             imu_model._ERROR_STATES[g] = replace(es, **off)
     suffix = "".join(f" -{t}" for t in WITHOUT)
-    return suffix + (f" gnss x{GNSS_WHITE_SCALE:g}" if GNSS_WHITE_SCALE != 1.0 else "")
+    suffix += f" gnss x{GNSS_WHITE_SCALE:g}" if GNSS_WHITE_SCALE != 1.0 else ""
+    return suffix + (f" vel {GNSS_VELOCITY_SIGMA:g} m/s" if GNSS_VELOCITY_SIGMA > 0.0 else "")
 
 
 def scenario(grade: str, outage: tuple[float, float] | None = None, duration: float | None = None) -> Any:
@@ -183,6 +194,8 @@ def scenario(grade: str, outage: tuple[float, float] | None = None, duration: fl
         g = sc.gnss
         k = GNSS_WHITE_SCALE
         sc = replace(sc, gnss=replace(g, sigma_h=g.sigma_h * k, sigma_v=g.sigma_v * k))
+    if GNSS_VELOCITY_SIGMA > 0.0:
+        sc = replace(sc, gnss=replace(sc.gnss, velocity_sigma=GNSS_VELOCITY_SIGMA))
     return sc
 
 
@@ -275,6 +288,8 @@ def run_one(
             P_f.append(fc.ekf.P[DR, DR].copy())
         for fix in gps.until(t):
             fc.on_fix(fix)
+        for vel in gps.velocities_until(t):  # after the fix of the same epoch
+            fc.on_velocity(vel)
         if abs(t - t0) < 1e-6 and fc.nav is not None:
             start_state = (fc.nav, fc.b_a.copy(), fc.b_g.copy(), _scale_estimates(fc))
     forward_time = time.perf_counter() - t_wall
@@ -293,6 +308,9 @@ def run_one(
     out["outage_max_h"] = float(np.max(np.hypot(err_f[sel, 0], err_f[sel, 1])))
     out["forward_time"] = forward_time
     out["gnss_draw_chi2"] = gnss_draw_chi2(run, t0, t1)
+    if gps.has_velocity:
+        out["velocities_accepted"] = fc.counters.velocities_accepted
+        out["velocities_rejected"] = fc.counters.velocities_rejected
     if store is not None:
         out.update(_smoothed(run, fc, store, samples, C))
         store.close()
@@ -495,14 +513,15 @@ def _job(args: tuple) -> dict[str, Any]:
         os.nice(5)
     except OSError:
         pass
-    *job, (without, gnss_white_scale), name = args
+    *job, (without, gnss_white_scale, *vel), name = args
     configure(name)
-    suffix = ablate(without, gnss_white_scale)
+    suffix = ablate(without, gnss_white_scale, *vel)
     row = run_one(*job)
     row["scenario"] = name
     if suffix:
         row["config"] += suffix
         row["sim_without"], row["gnss_white_scale"] = list(without), gnss_white_scale
+        row["gnss_velocity_sigma"] = float(vel[0]) if vel else 0.0
     return row
 
 
@@ -622,6 +641,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--gnss-white-scale", type=float, default=1.0, help="factor on the simulated white GNSS error"
     )
+    ap.add_argument(
+        "--gnss-velocity-sigma",
+        type=float,
+        default=0.0,
+        help="simulated GNSS Doppler velocity noise, m/s per ENU axis, fed to the fusion (0: none)",
+    )
     a = ap.parse_args(argv)
     if a.from_rows:
         with open(a.from_rows) as fh:
@@ -636,7 +661,16 @@ def main(argv: list[str] | None = None) -> int:
     configure(a.scenario)
     duration = a.duration if a.duration is not None else SCENARIOS[a.scenario][1]
     jobs = [
-        (g, s, c, not a.no_smooth, a.budget, duration, (tuple(a.sim_without), a.gnss_white_scale), a.scenario)
+        (
+            g,
+            s,
+            c,
+            not a.no_smooth,
+            a.budget,
+            duration,
+            (tuple(a.sim_without), a.gnss_white_scale, a.gnss_velocity_sigma),
+            a.scenario,
+        )
         for s in range(a.first_seed, a.seeds)
         for g in a.grades
         for c in a.configs
