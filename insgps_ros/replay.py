@@ -37,6 +37,7 @@ from insgps_ros.graph.msgs import (
     MSGTYPE_ODOMETRY,
     MSGTYPE_POSE_COV_STAMPED,
     MSGTYPE_TF,
+    MSGTYPE_TWIST_COV_STAMPED,
     STAMPS,
     ImuSample,
     Odom,
@@ -50,11 +51,12 @@ from insgps_ros.graph.msgs import (
     t_to_ns,
     tf_to_msg,
     velocity_from_msg,
+    velocity_to_msg,
 )
 from insgps_ros.graph.params import FUSION, INS, imu_error_states, load_params
 from insgps_ros.nav.loosely_coupled import FilterConfig
 from insgps_ros.nav.strapdown import NavState
-from insgps_ros.sim.scenario import load_scenario, matching_parameters, simulate
+from insgps_ros.sim.scenario import GNSS_VELOCITY_TOPIC, load_scenario, matching_parameters, simulate
 
 #: Output topics of the estimation nodes: name -> (type, offered QoS).
 OUTPUT_TOPICS: dict[str, tuple[str, str]] = {
@@ -74,6 +76,9 @@ SIM_TOPICS: dict[str, tuple[str, str]] = {
     "/gps/fix": (MSGTYPE_NAVSATFIX, "sensor"),
     "/ground_truth/odom": (MSGTYPE_ODOMETRY, "reliable"),
 }
+#: GNSS Doppler velocity in a simulated bag, when the scenario's receiver gives it
+#: (``gnss.velocity_sigma > 0``); ``insgps_params.yaml`` then sets ``gnss_velocity_topic`` to it.
+SIM_VELOCITY_TOPIC = (GNSS_VELOCITY_TOPIC, MSGTYPE_TWIST_COV_STAMPED, "sensor")
 #: Name of the parameter file ``simulate`` writes into the bag directory, and ``replay`` into its
 #: output (the parameters it ran with: ``insgps report`` reads them from there).
 SIM_PARAMS_FILE = "insgps_params.yaml"
@@ -99,6 +104,10 @@ def simulate_bag(
     compress: bool = False,
 ) -> Path:
     """Simulate a scenario into a rosbag2 MCAP bag (``/imu/data``, ``/gps/fix``, ``/ground_truth/odom``).
+
+    With a receiver that gives Doppler velocities (scenario ``gnss.velocity_sigma > 0``)
+    also ``/gps/vel`` (:data:`SIM_VELOCITY_TOPIC`, ENU m/s with covariance, on the
+    valid fix epochs).
 
     Also writes ``OUT/insgps_params.yaml``: a ROS 2 parameter file that matches
     the simulated sensors (IMU grade, lever arm, GNSS error model, initial
@@ -135,6 +144,8 @@ def simulate_bag(
     with BagWriter(out, compress=compress) as w:
         for name, (msgtype, qos) in SIM_TOPICS.items():
             w.add_topic(name, msgtype, qos)
+        if gps.has_velocity:
+            w.add_topic(*SIM_VELOCITY_TOPIC)
         types = w.types
         for t in run.t_imu:
             for sample, truth in imu.until(float(t)):
@@ -143,6 +154,8 @@ def simulate_bag(
                 w.write("/ground_truth/odom", odom_to_msg(types, truth), ns)
             for fix in gps.until(float(t)):
                 w.write("/gps/fix", fix_to_msg(types, fix), t_to_ns(fix.t))
+            for vel in gps.velocities_until(float(t)):
+                w.write(SIM_VELOCITY_TOPIC[0], velocity_to_msg(types, vel), t_to_ns(vel.t))
     params = matching_parameters(run)
     header = f"# insgps_ros parameters matching the simulated scenario {sc.name!r} (seed {seed}).\n"
     (out / SIM_PARAMS_FILE).write_text(header + yaml.safe_dump({"/**": {"ros__parameters": params}}))

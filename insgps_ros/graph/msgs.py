@@ -72,6 +72,7 @@ __all__ = [
     "MSGTYPE_ODOMETRY",
     "MSGTYPE_POSE_COV_STAMPED",
     "MSGTYPE_TF",
+    "MSGTYPE_TWIST_COV_STAMPED",
     "SERVICE_COMPASS",
     "SERVICE_GALILEO",
     "SERVICE_GLONASS",
@@ -120,6 +121,7 @@ MSGTYPE_ODOMETRY = "nav_msgs/msg/Odometry"
 MSGTYPE_DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 MSGTYPE_TF = "tf2_msgs/msg/TFMessage"
 MSGTYPE_POSE_COV_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
+MSGTYPE_TWIST_COV_STAMPED = "geometry_msgs/msg/TwistWithCovarianceStamped"
 
 # sensor_msgs/NavSatStatus.status (Jazzy adds STATUS_UNKNOWN). ``>= STATUS_FIX`` is a valid fix.
 STATUS_UNKNOWN = -2
@@ -192,6 +194,7 @@ class MsgTypes:
     Transform: Any = None
     TransformStamped: Any = None
     PoseWithCovarianceStamped: Any = None
+    TwistWithCovarianceStamped: Any = None
     #: ``tf2_msgs/msg/TFMessage``; None where the message package is not installed (it is not
     #: in common_interfaces, nor on PyPI): rosbags' typestore always has it.
     TFMessage: Any = None
@@ -217,6 +220,7 @@ class MsgTypes:
         "Transform": "geometry_msgs/msg/Transform",
         "TransformStamped": "geometry_msgs/msg/TransformStamped",
         "PoseWithCovarianceStamped": MSGTYPE_POSE_COV_STAMPED,
+        "TwistWithCovarianceStamped": MSGTYPE_TWIST_COV_STAMPED,
     }
     #: Classes that may be missing (``from_rclpy`` leaves them None).
     OPTIONAL: ClassVar[dict[str, str]] = {"TFMessage": MSGTYPE_TF}
@@ -945,6 +949,25 @@ def velocity_from_msg(msg: Any) -> GnssVelocity:
         cov = c if np.any(c) else None
         twist = twist.twist
     return GnssVelocity(stamp_to_t(msg.header.stamp), _xyz(twist.linear), cov, str(msg.header.frame_id))
+
+
+def velocity_to_msg(types: MsgTypes, vel: GnssVelocity) -> Any:
+    """:class:`GnssVelocity` to ``geometry_msgs/TwistWithCovarianceStamped``.
+
+    ``twist.linear`` is the ENU velocity (m/s), the linear 3x3 block of the
+    covariance its covariance ((m/s)^2; zeros when ``cov_enu`` is None); the
+    angular part is zero (a receiver does not measure it).
+    """
+    cov = np.zeros((6, 6))
+    if vel.cov_enu is not None:
+        cov[:3, :3] = vel.cov_enu
+    return types.TwistWithCovarianceStamped(
+        header=_header(types, vel.t, vel.frame_id),
+        twist=types.TwistWithCovariance(
+            twist=types.Twist(linear=_vec3(types, vel.v_enu), angular=_vec3(types, np.zeros(3))),
+            covariance=_flat(cov, 36),
+        ),
+    )
 
 
 # --------------------------------------------------------------------------- transforms (/tf)

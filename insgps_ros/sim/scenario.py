@@ -43,6 +43,8 @@ from insgps_ros.sim.gnss import GnssErrorModel, GnssFixes, fix_times, simulate_g
 from insgps_ros.sim.trajectory import MotionProfile, Pulse, Truth, Wave, ideal_imu, make_trajectory
 
 SCENARIO_DIR = config_dir() / "scenarios"
+#: Topic of the simulated GNSS velocity (``insgps simulate`` with ``gnss.velocity_sigma > 0``).
+GNSS_VELOCITY_TOPIC = "/gps/vel"
 
 
 @dataclass(frozen=True)
@@ -350,7 +352,9 @@ def matching_parameters(run: SimulatedRun) -> dict[str, Any]:
     clockwise from North), the datum of ``/ground_truth/odom``'s ``map`` frame
     (the first valid fix, as ``datum: []`` gives it),
     and a levelling window that ends before the first manoeuvre (the vessel is
-    still at its mooring then).
+    still at its mooring then). With GNSS velocities (``gnss.velocity_sigma > 0``)
+    also ``gnss_velocity_topic`` (``/gps/vel``, as ``insgps simulate`` writes it),
+    its type and ``gnss.velocity_sigma``.
     """
     sc, tr = run.scenario, run.truth
     g = sc.gnss
@@ -364,6 +368,10 @@ def matching_parameters(run: SimulatedRun) -> dict[str, Any]:
         "imu.mounting_rpy": [float(np.degrees(a)) for a in sc.imu_mounting_rpy],
         "init.levelling_time": float(min(5.0, min((p.start for p in sc.profile.pulses), default=5.0))),
     }
+    if g.velocity_sigma > 0.0:
+        params["gnss_velocity_topic"] = GNSS_VELOCITY_TOPIC
+        params["gnss_velocity_type"] = "twist_with_covariance"
+        params["gnss.velocity_sigma"] = float(g.velocity_sigma)
     grade = preset_grade(sc.imu)
     if grade is not None:
         params["imu.grade"] = grade
