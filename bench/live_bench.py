@@ -229,8 +229,10 @@ def run_live(
     subscribers = len(names)  # fusion (and ins) subscribe the IMU
     env_player = dict(env, BENCH_SUBSCRIBERS=str(subscribers))
     log = work / "player.npy"
-    player_p = subprocess.Popen([*me, "--player", str(bag), str(log)], env=env_player)
     start, end = Path(str(log) + ".start"), Path(str(log) + ".end")
+    for marker in (start, end):  # a run before in the same directory left its own
+        marker.unlink(missing_ok=True)
+    player_p = subprocess.Popen([*me, "--player", str(bag), str(log)], env=env_player)
     while not start.exists() and player_p.poll() is None:
         time.sleep(0.01)
     cpu0 = {n: _cpu_s(p.pid) for n, p in nodes.items()}
