@@ -137,58 +137,8 @@ class FusedState:
 
 
 @dataclass(slots=True)
-class FusedRun:
-    """Consecutive IMU-rate outputs of the fusion as arrays: :class:`FusedState` of many samples.
-
-    Made by the block path for a host that asks for them (``FusionComponent(runs=True)``,
-    the offline host: :mod:`insgps_ros.graph.blocks` encodes them without a
-    state object per sample); the same outputs as :meth:`states`.
-
-    Attributes
-    ----------
-    t : list of float
-        Stamps, s.
-    r_e, v_e : ndarray, shape (N, 3)
-        Corrected INS positions (m) and velocities (m/s), ECEF.
-    C_b_e : ndarray, shape (N, 3, 3)
-        Attitudes, body to ECEF.
-    w_ib_b : ndarray, shape (N, 3)
-        Bias-corrected angular rates, rad/s.
-    P : list of ndarray, shape (9, 9)
-        The covariances of ``[dr_e, dv_e, psi_e]`` (m, m/s, rad) over the run.
-    index : ndarray of int, shape (N,)
-        The element of ``P`` of each output.
-    gyro_sigma, map, service, base_frame, map_frame
-        As in :class:`FusedState`, common to the run.
-    """
-
-    t: list[float]
-    r_e: NDArray
-    v_e: NDArray
-    C_b_e: NDArray
-    w_ib_b: NDArray
-    P: list[NDArray]
-    index: NDArray
-    gyro_sigma: float
-    map: MapFrame
-    service: int
-    base_frame: str
-    map_frame: str
-
-    def __len__(self) -> int:
-        return len(self.t)
-
-    def states(self) -> list[FusedState]:
-        """The outputs as :class:`FusedState` objects."""
-        navs = map(NavState, self.t, self.r_e, self.v_e, self.C_b_e)
-        P = [self.P[k] for k in self.index.tolist()]
-        same = (self.gyro_sigma, self.map, self.service, self.base_frame, self.map_frame)
-        return list(map(FusedState, navs, self.w_ib_b, P, *(repeat(x, len(self.t)) for x in same)))
-
-
-@dataclass(slots=True)
 class InsRun:
-    """Consecutive states of the hosted INS as arrays (``/ins/odom``; see :class:`FusedRun`).
+    """Consecutive states of the hosted INS as arrays (``/ins/odom``; :class:`FusedRun` adds covariances).
 
     Attributes
     ----------
@@ -210,6 +160,42 @@ class InsRun:
 
     def __len__(self) -> int:
         return len(self.t)
+
+
+@dataclass(slots=True)
+class FusedRun(InsRun):
+    """Consecutive IMU-rate outputs of the fusion as arrays: :class:`FusedState` of many samples.
+
+    Made by the block path for a host that asks for them (``FusionComponent(runs=True)``,
+    the offline host: :mod:`insgps_ros.graph.blocks` encodes them without a
+    state object per sample); the same outputs as :meth:`states`.
+
+    Attributes
+    ----------
+    t, r_e, v_e, C_b_e, w_ib_b
+        As in :class:`InsRun`: the corrected INS states of the run and their rates.
+    P : list of ndarray, shape (9, 9)
+        The covariances of ``[dr_e, dv_e, psi_e]`` (m, m/s, rad) over the run.
+    index : ndarray of int, shape (N,)
+        The element of ``P`` of each output.
+    gyro_sigma, map, service, base_frame, map_frame
+        As in :class:`FusedState`, common to the run.
+    """
+
+    P: list[NDArray]
+    index: NDArray
+    gyro_sigma: float
+    map: MapFrame
+    service: int
+    base_frame: str
+    map_frame: str
+
+    def states(self) -> list[FusedState]:
+        """The outputs as :class:`FusedState` objects."""
+        navs = map(NavState, self.t, self.r_e, self.v_e, self.C_b_e)
+        P = [self.P[k] for k in self.index.tolist()]
+        same = (self.gyro_sigma, self.map, self.service, self.base_frame, self.map_frame)
+        return list(map(FusedState, navs, self.w_ib_b, P, *(repeat(x, len(self.t)) for x in same)))
 
 
 _OUTPUT_LISTS = ("fused", "reset", "bias", "scale", "diagnostics", "log", "gps_odom", "datum", "tf", "ins")
