@@ -107,9 +107,7 @@ def imu_samples_from_cdr(records: Sequence[bytes | memoryview]) -> list[ImuSampl
     Fewer than :data:`BLOCK_DECODE` records are decoded one by one: cheaper, warm
     or cold (``bench/wakeup.py``: 2 records 13 / 287 us one by one, 51 / 491 us as a block).
     """
-    if len(records) < BLOCK_DECODE:
-        return [imu_from_cdr(r) for r in records]
-    decoded = imu_block_from_cdr(records)
+    decoded = imu_block_from_cdr(records) if len(records) >= BLOCK_DECODE else None
     if decoded is None:
         return [imu_from_cdr(r) for r in records]
     ns, f, w, frame_id = decoded
