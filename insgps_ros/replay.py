@@ -13,6 +13,7 @@ them (DESIGN.md section 5).
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -342,9 +343,9 @@ def replay_bag(
 
 #: glibc ``mallopt`` parameters of the offline host (see :func:`_keep_heap`).
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
-_heap_kept = False
 
 
+@functools.cache  # (once per process)
 def _keep_heap() -> None:
     """Let glibc's malloc keep freed memory for reuse in this process (once; nothing elsewhere).
 
@@ -356,10 +357,6 @@ def _keep_heap() -> None:
     trimming above 256 MiB they come from the heap and are reused; the peak
     resident memory stays what the live arrays need.
     """
-    global _heap_kept
-    if _heap_kept:
-        return
-    _heap_kept = True
     try:
         import ctypes
 

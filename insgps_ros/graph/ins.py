@@ -58,8 +58,6 @@ class StateBlock:
     runs: list[tuple[list[int], list[float], NDArray, NDArray, NDArray, NDArray]] = field(
         default_factory=list
     )
-    #: The runs integrated in one call that made state objects: ``(a, b, r_e, v_e, C_b_e, w_ib_b)``,
-    #: the states of samples ``a`` to ``b - 1`` as the arrays they are views of.
     integrated: list[tuple[int, int, NDArray, NDArray, NDArray, NDArray]] = field(default_factory=list)
 
     def add(self, i: int, state: NavState, w_ib_b: NDArray) -> None:
