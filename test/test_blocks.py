@@ -32,6 +32,7 @@ from insgps_ros.graph.blocks import (
 from insgps_ros.graph.frames import MapFrame, nav_to_odom
 from insgps_ros.graph.fusion import FusedRun, FusedState, InsRun
 from insgps_ros.graph.ins import InsComponent
+from insgps_ros.nav import strapdown
 from insgps_ros.nav.earth import geodetic_to_ecef
 from insgps_ros.nav.rotation import euler_to_dcm
 from insgps_ros.nav.strapdown import NavState, integrate, mechanise
@@ -57,13 +58,31 @@ def _samples(n: int, t0: float = 0.0, dt: float = 0.01) -> tuple[np.ndarray, np.
 
 
 def test_integrate_is_mechanise_step_by_step():
+    """A short block is stepped in floats, bit-identical to :func:`mechanise`."""
     s0 = _state()
-    t, f, w = _samples(300)
+    t, f, w = _samples(strapdown.BLOCK_INTEGRATE - 1)
     r, v, C = integrate(s0, t, f, w)
     s = s0
     for k in range(len(t)):
         s = mechanise(s, f[k], w[k], t[k])
         assert np.array_equal(r[k], s.r_e) and np.array_equal(v[k], s.v_e) and np.array_equal(C[k], s.C_b_e)
+
+
+@pytest.mark.parametrize("n", [strapdown.BLOCK_INTEGRATE, 300, strapdown.BLOCK_MAX + 77])
+def test_integrate_as_a_block_is_mechanise_to_rounding(n):
+    """A long block (numpy: scan, Coriolis in closed form, gravity passes; pieces past BLOCK_MAX),
+    stamps with jitter and turning fast: the step by step solution to rounding."""
+    s0 = _state()
+    t, f, w = _samples(n)
+    t = t + RNG.uniform(-2e-3, 2e-3, n)  # (intervals of 6 to 14 ms)
+    w[:, 2] += 0.5  # (30 deg/s of yaw rate: large attitude increments)
+    r, v, C = integrate(s0, t, f, w)
+    s = s0
+    for k in range(n):
+        s = mechanise(s, f[k], w[k], t[k])
+    assert np.abs(r[-1] - s.r_e).max() < 1e-8 and np.abs(v[-1] - s.v_e).max() < 1e-10  # m, m/s
+    assert np.abs(C[-1] - s.C_b_e).max() < 1e-13
+    assert np.linalg.norm(r[-1] - s0.r_e) > 0.5 * n * 0.01 * 3.0  # (it moved: ~3 m/s)
 
 
 def test_ins_step_block_equals_step():
@@ -81,8 +100,10 @@ def test_ins_step_block_equals_step():
         assert len(got) == len(navs) == 399
         t, r, v, C, _ = got.arrays()
         assert t == [n.t for n in navs] and len(got.states) == (0 if free else 399)  # free: arrays only
-        assert np.array_equal(r, [n.r_e for n in navs]) and np.array_equal(C, [n.C_b_e for n in navs])
-        assert np.array_equal(v, [n.v_e for n in navs])
+        # (integrated as a block: the per-sample steps to rounding, test_integrate_as_a_block_...)
+        np.testing.assert_allclose(r, [n.r_e for n in navs], rtol=0, atol=1e-8)
+        np.testing.assert_allclose(v, [n.v_e for n in navs], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(C, [n.C_b_e for n in navs], rtol=0, atol=1e-13)
         assert one.counters.dropped_samples == block.counters.dropped_samples == 1
         if not free:  # the same buffer: a correction re-integrates the same way
             for ins in (one, block):

@@ -220,7 +220,7 @@ def test_integrate_equals_repeated_mechanise(harbour):
         s = mechanise(s, f[k0 + k], w[k0 + k], t[k0 + k])
         np.testing.assert_allclose(r[k], s.r_e, rtol=0, atol=1e-9)
         np.testing.assert_allclose(v[k], s.v_e, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(C[k], s.C_b_e, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(C[k], s.C_b_e, rtol=0, atol=1e-14)  # (a block: to rounding)
     assert s.t == pytest.approx(t[k0 + n - 1])
 
 

@@ -36,6 +36,12 @@ from insgps_ros.nav.earth import _J2_TERM, MU, OMEGA_IE, OMEGA_IE_E, gravity_ece
 from insgps_ros.nav.rotation import dcm_to_rotvec, skew
 
 _OMEGA_IE_SKEW = skew(OMEGA_IE_E)
+#: :func:`integrate` steps fewer samples than this in floats, more with numpy (the faster side of each).
+BLOCK_INTEGRATE = 80
+#: Longest piece :func:`_advance_block` takes at once (its scan is log2 of it deep).
+BLOCK_MAX = 1024
+#: Passes of :func:`_velocities_positions` at most; the bound on the next pass's change that ends them, m.
+_PASSES, _CONVERGED = 8, 1e-9
 _F = TypeVar("_F", float, NDArray)
 _I3 = np.eye(3)
 
@@ -97,11 +103,15 @@ def _rodrigues_coefficients(a2: NDArray | float) -> tuple:
         return _rodrigues_scalar(float(a2))
     a2 = np.asarray(a2, dtype=float)
     small = a2 < 1e-8
-    safe_a2 = np.where(small, 1.0, a2)
-    safe_a = np.sqrt(safe_a2)
-    s1 = np.where(small, 1.0 - a2 / 6.0, np.sin(safe_a) / safe_a)
-    s2 = np.where(small, 0.5 - a2 / 24.0, 2.0 * np.sin(0.5 * safe_a) ** 2 / safe_a2)
-    s3 = np.where(small, 1.0 / 6.0 - a2 / 120.0, (1.0 - np.sin(safe_a) / safe_a) / safe_a2)
+    any_small = bool(small.any())
+    safe_a2 = np.where(small, 1.0, a2) if any_small else a2
+    a = np.sqrt(safe_a2)
+    s1 = np.sin(a) / a
+    s2 = 2.0 * np.sin(0.5 * a) ** 2 / safe_a2
+    s3 = (1.0 - s1) / safe_a2
+    if any_small:
+        x = a2[small]
+        s1[small], s2[small], s3[small] = 1.0 - x / 6.0, 0.5 - x / 24.0, 1.0 / 6.0 - x / 120.0
     return s1, s2, s3
 
 
@@ -296,12 +306,126 @@ def mechanise(state: NavState, f_ib_b: ArrayLike, w_ib_b: ArrayLike, t: float) -
     return NavState(t, np.array(x[0:3]), np.array(x[3:6]), np.array(x[6:15]).reshape(3, 3))
 
 
+def _attitudes(C0: NDArray, tau: NDArray, E: NDArray) -> NDArray:
+    """Groves eq. 5.73 over a block at once: the attitude before and after each sample.
+
+    The step ``C_k = Rz(w_ie tau_k)^T C_{k-1} E_k`` unrolls to
+    ``C_k = Rz(w_ie (t_k - t_0))^T C_0 E_1 ... E_k`` (rotations about the
+    Earth's axis commute); the prefix products ``E_1 ... E_k`` are a
+    log2(N)-step scan of batched 3x3 products, ``C_0`` multiplied in first.
+
+    Parameters
+    ----------
+    C0 : ndarray, shape (3, 3)
+        Attitude before the first sample, body to ECEF.
+    tau : ndarray, shape (N,)
+        Intervals, s.
+    E : ndarray, shape (N, 3, 3)
+        Body attitude increments ``exp([alpha x])`` (eq. 5.73); overwritten.
+
+    Returns
+    -------
+    ndarray, shape (N + 1, 3, 3)
+        ``C_b_e`` before the first sample, then after each.
+    """
+    n, d = len(tau), 1
+    M = E
+    M[0] = C0 @ M[0]
+    while d < n:  # (Hillis-Steele scan: M[k] becomes M[k - 2d + 1] ... M[k], C0 in front from M[0])
+        M[d:] = M[:-d] @ M[d:]
+        d *= 2
+    theta = OMEGA_IE * np.cumsum(tau)
+    c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    C = np.empty((n + 1, 3, 3))
+    C[0] = C0
+    C[1:, 0] = c * M[:, 0] + s * M[:, 1]
+    C[1:, 1] = c * M[:, 1] - s * M[:, 0]
+    C[1:, 2] = M[:, 2]
+    return C
+
+
+def _velocities_positions(
+    r0: NDArray, v0: NDArray, tau: NDArray, f_ib_e: NDArray
+) -> tuple[NDArray, NDArray]:
+    """Groves eq. 5.36 and 5.38 over a block at once.
+
+    The step ``v_k = v_{k-1} + (f_ib_e_k + g(r_{k-1}) - 2 Omega_ie v_{k-1}) tau_k``
+    is linear in ``v`` but for gravity. With ``z = v_x + i v_y`` the Coriolis
+    term is ``-2 i w_ie z``, so ``z_k = lambda_k z_{k-1} + b_k tau_k``,
+    ``lambda_k = 1 - 2 i w_ie tau_k``, and
+    ``z_k = Lambda_k (z_0 + sum_j b_j tau_j / Lambda_j)`` with the prefix
+    products ``Lambda_k = lambda_1 ... lambda_k``; ``v_z`` and the trapezoidal
+    positions ``r_k = r_{k-1} + (v_{k-1} + v_k) tau_k / 2`` are cumulative sums.
+    Gravity is taken at the previous pass's positions (the first pass: ``r0``);
+    a pass shrinks its error by about ``mu T^2 / r^3`` over the block's length
+    ``T`` (5e-6 for a second), and the passes end once the next could not move
+    a position by a nanometre.
+
+    Parameters
+    ----------
+    r0, v0 : ndarray, shape (3,)
+        ECEF position (m) and velocity (m/s) before the first sample.
+    tau : ndarray, shape (N,)
+        Intervals, s.
+    f_ib_e : ndarray, shape (N, 3)
+        Specific force resolved in ECEF over each interval, m/s^2 (eq. 5.84-5.85).
+
+    Returns
+    -------
+    r_e, v_e : ndarray, shape (N + 1, 3)
+        Before the first sample, then after each.
+    """
+    n = len(tau)
+    Lambda = np.cumprod(1.0 - (2.0j * OMEGA_IE) * tau)
+    T = float(np.sum(tau))
+    contraction = 3.0 * MU / float(r0 @ r0) ** 1.5 * T * T  # (>= the gradient's norm times T^2 / 2)
+    v_e, dr = np.empty((n + 1, 3)), np.empty((n + 1, 3))
+    v_e[0], dr[0] = v0, r0
+    g = gravity_ecef(r0)
+    r_e = None
+    for _ in range(_PASSES):
+        a = (f_ib_e + g) * tau[:, None]
+        z = Lambda * (complex(v0[0], v0[1]) + np.cumsum((a[:, 0] + 1j * a[:, 1]) / Lambda))
+        v_e[1:, 0], v_e[1:, 1] = z.real, z.imag
+        v_e[1:, 2] = v0[2] + np.cumsum(a[:, 2])
+        dr[1:] = (0.5 * tau)[:, None] * (v_e[:-1] + v_e[1:])
+        r_last, r_e = r_e, np.cumsum(dr, axis=0)
+        if r_last is not None and contraction * np.abs(r_e - r_last).max() < _CONVERGED:
+            break
+        g = gravity_ecef(r_e[:-1])
+    return r_e, v_e
+
+
+def _advance_block(tau: NDArray, f: NDArray, w: NDArray, r0: NDArray, v0: NDArray, C0: NDArray) -> NDArray:
+    """:func:`_advance` of a block with numpy: eq. 5.73 by a scan, eq. 5.36-5.38 by fixed-point passes.
+
+    Agrees with the step by step recursion to rounding (``test/test_blocks.py``).
+    Arguments as :func:`_increments` takes them, and the state before the first
+    sample; returns ``(N, 15)``: ``(r_e, v_e, C_b_e row-major)`` after each sample.
+    """
+    cols = _terms(tau, (f[:, 0], f[:, 1], f[:, 2]), (w[:, 0], w[:, 1], w[:, 2]), _rodrigues_coefficients)
+    T = np.stack(cols[4:], axis=-1)  # C_b_bbar f (3), then E row-major (9)
+    C = _attitudes(C0, tau, T[:, 3:].reshape(-1, 3, 3))
+    # Groves eq. 5.84-5.85: f_ib_e = C_old C_b_bbar f - tau/2 Omega_ie C_old f.
+    C_old = C[:-1]
+    f_ib_e = np.einsum("nij,nj->ni", C_old, T[:, :3])
+    o = np.einsum("nij,nj->ni", C_old[:, :2], f)
+    half_w_tau = 0.5 * OMEGA_IE * tau
+    f_ib_e[:, 0] += half_w_tau * o[:, 1]
+    f_ib_e[:, 1] -= half_w_tau * o[:, 0]
+    r_e, v_e = _velocities_positions(r0, v0, tau, f_ib_e)
+    return np.concatenate([r_e[1:], v_e[1:], C[1:].reshape(-1, 9)], axis=1)
+
+
 def integrate(
     state: NavState, t: ArrayLike, f_ib_b: ArrayLike, w_ib_b: ArrayLike
 ) -> tuple[NDArray, NDArray, NDArray]:
     """:func:`mechanise` over a sequence of samples in one call, no state objects between the steps.
 
-    Bit-identical to chaining :func:`mechanise` (``test/test_blocks.py``).
+    Fewer than :data:`BLOCK_INTEGRATE` samples are stepped in floats
+    (:func:`_advance`: bit-identical to chaining :func:`mechanise`); more, in
+    pieces of up to :data:`BLOCK_MAX` with numpy (:func:`_advance_block`:
+    the same to rounding, about 1e-9 m). ``test/test_blocks.py`` checks both.
 
     Parameters
     ----------
@@ -320,16 +444,25 @@ def integrate(
         Attitude after each sample.
     """
     ts = np.asarray(t, float).reshape(-1)
-    if len(ts) == 0:
+    n = len(ts)
+    if n == 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3))
     fs = np.asarray(f_ib_b, float).reshape(-1, 3)
     ws = np.asarray(w_ib_b, float).reshape(-1, 3)
-    tau = np.empty(len(ts))  # (the same floats as tk - t_prev)
+    tau = np.empty(n)  # (the same floats as tk - t_prev)
     tau[0] = ts[0] - float(state.t)
     np.subtract(ts[1:], ts[:-1], out=tau[1:])
-    x = (*state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist())
-    steps = _advance(_increments(tau, fs, ws), x)
-    a = np.fromiter(chain.from_iterable(steps), float, 15 * len(ts)).reshape(len(ts), 15)
+    if n < BLOCK_INTEGRATE:
+        x = (*state.r_e.tolist(), *state.v_e.tolist(), *state.C_b_e.reshape(9).tolist())
+        steps = _advance(_increments(tau, fs, ws), x)
+        a = np.fromiter(chain.from_iterable(steps), float, 15 * n).reshape(n, 15)
+    else:
+        a = np.empty((n, 15))
+        r0, v0, C0 = state.r_e, state.v_e, state.C_b_e
+        for i in range(0, n, BLOCK_MAX):
+            j = min(i + BLOCK_MAX, n)
+            a[i:j] = _advance_block(tau[i:j], fs[i:j], ws[i:j], r0, v0, C0)
+            r0, v0, C0 = a[j - 1, 0:3], a[j - 1, 3:6], a[j - 1, 6:15].reshape(3, 3)
     return a[:, 0:3].copy(), a[:, 3:6].copy(), a[:, 6:15].reshape(-1, 3, 3).copy()
 
 
