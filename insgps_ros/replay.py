@@ -376,6 +376,18 @@ def _blocks(loop: Loop) -> bool:
 _Inputs = tuple[str, str, "str | None", "str | None"]  # IMU, GNSS, GNSS velocity, set_pose topics
 
 
+def _on_input(graph: _Graph | _BlockGraph, inputs: _Inputs, topic: str, msg: BagMessage) -> None:
+    """A message of an input other than the IMU (GNSS fix, GNSS velocity, set_pose) to the fusion."""
+    _, gnss_topic, vel_topic, _ = inputs
+    if topic == gnss_topic:
+        graph.summary.fixes += 1
+        graph.emit(graph.fusion.on_fix(fix_from_msg(msg)))
+    elif topic == vel_topic:
+        graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
+    else:
+        graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
+
+
 def _message_loop(
     graph: _Graph,
     reader: BagReader,
@@ -393,13 +405,8 @@ def _message_loop(
             w.write(topic, msg, stamp_ns)
         if topic == imu_topic:
             graph.imu(imu_from_msg(msg))
-        elif topic == gnss_topic:
-            graph.summary.fixes += 1
-            graph.emit(graph.fusion.on_fix(fix_from_msg(msg)))
-        elif topic == vel_topic:
-            graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
-        elif topic == set_pose:
-            graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
+        elif topic in (gnss_topic, vel_topic, set_pose):
+            _on_input(graph, inputs, topic, msg)
         if progress is not None and n % 2000 == 0:
             progress(n / total)
 
@@ -441,13 +448,7 @@ def _block_loop(
                 if topic in copied:
                     graph.copy(topic, data, stamp_ns)
                 msg = BagMessage(copied.get(topic) or MSGTYPE_NAVSATFIX, data, graph.typestore, reader.path)
-                if topic == gnss_topic:
-                    graph.summary.fixes += 1
-                    graph.emit(graph.fusion.on_fix(fix_from_msg(msg)))
-                elif topic == vel_topic:
-                    graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
-                else:
-                    graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
+                _on_input(graph, inputs, topic, msg)
             done += n
             if progress is not None:
                 progress(done / total)
