@@ -493,6 +493,9 @@ class _BlockGraph:
         self._fused: list[FusedState | FusedRun] = []
         self._ins: list[tuple[NavState, NDArray] | InsRun] = []
         self._free: list[tuple[list[float], NDArray, NDArray, NDArray, NDArray]] = []
+        #: Samples the free INS has not integrated yet: once it is initialised it ignores every
+        #: correction, so it takes them a write at a time (longer blocks integrate faster).
+        self._free_in: list[tuple[list[ImuSample], SampleArrays | None]] = []
         self._unwritten = 0  # IMU samples processed since the last write
 
     def add_records(self, block: RecordBlock, a: int, e: int, kinds: NDArray, copied: dict[str, str]) -> None:
@@ -569,16 +572,42 @@ class _BlockGraph:
         out = self.fusion.on_imu_block(samples, arrays)
         self.emit(out, block=True)
         # After the fusion: an initialising correction in this block reaches the free INS first.
-        free = self.ins_free.step_block(samples, arrays)
+        if samples:
+            self._free_in.append((samples, arrays))
+        if not self.ins_free.initialised:
+            self._step_free()
         self._fused.extend(out.fused)
         self._ins.extend(out.ins)
-        if len(free):
-            self._free.append(free.arrays())
         self._unwritten += len(samples)
         if final or self._unwritten >= self.WRITE:
+            self._step_free()
             self._write_copies()
             self._write_states()
             self._unwritten = 0
+
+    def _step_free(self) -> None:
+        """The free INS integrates the samples waiting for it, in one call."""
+        parts, self._free_in = self._free_in, []
+        if not parts:
+            return
+        samples = [s for p, _ in parts for s in p]
+        arrays = None
+        if all(a is not None for _, a in parts):
+            arrays = SampleArrays(
+                *(np.concatenate([getattr(a, k) for _, a in parts]) for k in ("t", "f", "w", "finite"))
+            )
+        free = self.ins_free.step_block(samples, arrays)
+        if len(free):
+            self._free.append(free.arrays())
+
+    def _free_may_loop(self) -> bool:
+        """Whether the samples waiting for the free INS may go back in time (a loop: it would wait for
+        the next initialising correction again); without arrays, assumed so."""
+        arrays = [a for _, a in self._free_in]
+        if any(a is None for a in arrays):
+            return True
+        t = np.concatenate([[self.ins_free.gate.last_t], *(a.t for a in arrays if a is not None)])
+        return bool(np.any(~(np.diff(t) > 0.0)))
 
     def _write_states(self) -> None:
         """Encode and write the IMU-rate outputs waiting (``/ins/odom``, ``/ins_free/odom``, fused)."""
@@ -628,6 +657,8 @@ class _BlockGraph:
             self.summary.corrections_sent += 1
             if self.summary.aligned_at is None:
                 self.summary.aligned_at = reset.t
+            if self._free_in and self._free_may_loop():
+                self._step_free()  # (the samples before the correction first)
             self.ins_free.on_reset(reset)  # (the hosted INS has applied it)
         self.log.extend(out.log)
 

@@ -9,6 +9,7 @@ whole replay what the message-at-a-time graph gives.
 
 from __future__ import annotations
 
+import shutil
 import sys
 from pathlib import Path
 
@@ -253,11 +254,13 @@ def _topics(out: Path) -> dict[str, list[tuple[int, np.ndarray | bytes]]]:
     return got
 
 
-def test_block_replay_equals_the_message_graph(bag, tmp_path, monkeypatch):
-    replay_bag(bag, tmp_path / "blocks", bag / SIM_PARAMS_FILE)
-    monkeypatch.setattr(replay_mod, "_blocks", lambda loop: False)  # the graph of a loop with latency/loss
-    replay_bag(bag, tmp_path / "messages", bag / SIM_PARAMS_FILE, loop=Loop())
-    a, b = _topics(tmp_path / "blocks"), _topics(tmp_path / "messages")
+def _replay_both_ways(bag: Path, out: Path, monkeypatch) -> tuple[dict, dict]:
+    """The outputs of the block replay and of the message graph, which agree (:func:`_topics` of each)."""
+    replay_bag(bag, out / "blocks", bag / SIM_PARAMS_FILE)
+    with monkeypatch.context() as mp:
+        mp.setattr(replay_mod, "_blocks", lambda loop: False)  # the graph of a loop with latency/loss
+        replay_bag(bag, out / "messages", bag / SIM_PARAMS_FILE, loop=Loop())
+    a, b = _topics(out / "blocks"), _topics(out / "messages")
     assert set(a) == set(b) and len(a["/odometry/filtered"]) > 1000
     for topic in a:
         assert [n for n, _ in a[topic]] == [n for n, _ in b[topic]], topic  # same messages, same stamps
@@ -268,6 +271,29 @@ def test_block_replay_equals_the_message_graph(bag, tmp_path, monkeypatch):
                 same = np.isnan(x[:3]) & np.isnan(y[:3])  # (NO_FIX input fixes)
                 assert np.all(same | (np.abs(x[:3] - y[:3]) < 1e-6)), topic  # positions: rounding only
                 np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6, err_msg=topic)
+    return a, b
+
+
+def test_block_replay_equals_the_message_graph(bag, tmp_path, monkeypatch):
+    _replay_both_ways(bag, tmp_path, monkeypatch)
+
+
+def test_block_replay_of_a_looped_bag_equals_the_message_graph(bag, tmp_path, monkeypatch):
+    """A recorded ``ros2 bag play --loop``: the stamps jump back. The free INS (which takes its samples
+    a write at a time once initialised) is cleared by the loop and initialised again, as per message."""
+    looped = tmp_path / "looped"
+    with BagReader(bag) as r, BagWriter(looped) as w:
+        for name, msgtype in r.topics().items():
+            w.add_topic(name, msgtype, "sensor" if name in ("/imu/data", "/gps/fix") else "reliable")
+        messages = list(r.messages())
+        period = messages[-1][1] - messages[0][1] + 10_000_000
+        for k in range(2):  # (the same header stamps again, logged after the first pass)
+            for topic, ns, msg in messages:
+                w.write(topic, msg, ns + k * period)
+    shutil.copy(bag / SIM_PARAMS_FILE, looped / SIM_PARAMS_FILE)
+    a, _ = _replay_both_ways(looped, tmp_path, monkeypatch)
+    free = [ns for ns, _ in a["/ins_free/odom"]]  # (stamps: the passes' states interleave in the output)
+    assert len(free) > 2000 and len(set(free)) == len(free) // 2  # both passes: a free-INS state per stamp
 
 
 def test_output_rate_decimates_the_fused_outputs(bag, tmp_path):
