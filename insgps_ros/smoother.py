@@ -130,7 +130,7 @@ from numpy.typing import NDArray
 from insgps_ros.graph.fusion import EpochRecord
 from insgps_ros.graph.ins import STAMP_TOLERANCE
 from insgps_ros.graph.msgs import MSGTYPE_NAVSATFIX, MSGTYPE_ODOMETRY, ImuSample
-from insgps_ros.nav.ekf import BA, BG, DR, N_INS_STATES, ErrorStateEKF, correct_nav, gyro_compensation
+from insgps_ros.nav.ekf import BA, BG, N_INS_STATES, ErrorStateEKF, correct_nav, gyro_compensation
 from insgps_ros.nav.imu_model import compensate
 from insgps_ros.nav.loosely_coupled import FilterConfig
 from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm
@@ -827,6 +827,10 @@ def smoothed_states(
 # ------------------------------------------------------------------------------------------------
 # Into the output bag
 # ------------------------------------------------------------------------------------------------
+#: Smoothed states encoded and written at once (templates over arrays: :mod:`insgps_ros.graph.blocks`).
+_WRITE = 2000
+
+
 def _median_interval(times: Iterable[float]) -> float:
     t = np.array(list(times))
     return float(np.median(np.diff(t))) if len(t) >= 2 else 0.01
@@ -866,10 +870,10 @@ def smooth_into_bag(
         Smoothed states written (0 if the filter never aligned).
     """
     from insgps_ros.bag import BagReader
-    from insgps_ros.graph.cdr import fix_to_cdr, odom_to_cdr
-    from insgps_ros.graph.frames import nav_to_fix
+    from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
+    from insgps_ros.graph.fusion import FusedRun
     from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
-    from insgps_ros.graph.msgs import imu_from_msg, t_to_ns
+    from insgps_ros.graph.msgs import SERVICE_GPS
 
     if len(store) == 0:
         return 0
@@ -883,31 +887,51 @@ def smooth_into_bag(
     t_first = float(records[0]["t"])
     recent: deque[float] = deque(maxlen=20)  # the forward filter's IMU interval: at its alignment
     density = config.noise.gyroscope_noise_density
+    encoder = Encoder()
+    out: list[SmoothedState] = []  # (encoded and written a block at a time)
+    gyro_sigma = math.nan
+
+    def write() -> None:
+        t = [st.t for st in out]
+        r, v, C = (np.array([getattr(st.nav, k) for st in out]) for k in ("r_e", "v_e", "C_b_e"))
+        run = FusedRun(
+            t, r, v, C, np.array([st.w_ib_b for st in out]), [st.P for st in out], np.arange(len(out)),
+            gyro_sigma, map_frame, SERVICE_GPS, base, frame,
+        )  # fmt: skip
+        for ns, odom, fix in encoder.fused([run]):
+            writer.write_block("/odometry/smoothed", ns, odom)  # (odom_to_cdr of map_frame.odom's bytes)
+            writer.write_block("/gps/smoothed", ns, fix)  # (of nav_to_fix's)
+        out.clear()
+
     written = 0
     with BagReader(bag) as reader:
         total = max(reader.message_count(imu_topic), 1)
 
         def samples() -> Iterator[ImuSample | None]:
-            for i, (_, _, msg) in enumerate(reader.messages([imu_topic])):
-                if progress is not None and i % 2000 == 0:
-                    progress(i / total)
-                s = imu_from_msg(msg)
-                verdict = gate.check(s)
-                if verdict == LOOP:  # the forward filter restarts and takes this sample as its first
-                    yield None
-                    verdict = OK
-                if verdict == OK:
-                    if s.t <= t_first + _TOL:
-                        recent.append(s.t)
-                    yield s if rotate is None else rotate(s)
+            done = 0
+            for block in reader.record_blocks([imu_topic]):
+                for s in imu_samples_from_cdr([block.record(i) for i in range(len(block))]):
+                    verdict = gate.check(s)
+                    if verdict == LOOP:  # the forward filter restarts and takes this sample as its first
+                        yield None
+                        verdict = OK
+                    if verdict == OK:
+                        if s.t <= t_first + _TOL:
+                            recent.append(s.t)
+                        yield s if rotate is None else rotate(s)
+                done += len(block)
+                if progress is not None:
+                    progress(done / total)
 
-        gyro_sigma = math.nan
-        for st in smoothed_states(records, smoothed, config, samples()):
-            if math.isnan(gyro_sigma):
-                gyro_sigma = density / math.sqrt(_median_interval(recent))
-            odom = map_frame.odom(st.nav, st.w_ib_b, st.P, gyro_sigma, base, frame)
-            ns = t_to_ns(st.t)
-            writer.write_cdr("/odometry/smoothed", odom_to_cdr(odom), ns)  # (the bytes of odom_to_msg's)
-            writer.write_cdr("/gps/smoothed", fix_to_cdr(nav_to_fix(st.nav, st.P[DR, DR], base)), ns)
-            written += 1
+        try:
+            for st in smoothed_states(records, smoothed, config, samples()):
+                if math.isnan(gyro_sigma):
+                    gyro_sigma = density / math.sqrt(_median_interval(recent))
+                out.append(st)
+                written += 1
+                if len(out) >= _WRITE:
+                    write()
+        finally:  # (an interrupted pass keeps what it has smoothed)
+            if out:
+                write()
     return written
