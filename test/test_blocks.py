@@ -80,14 +80,21 @@ def test_ins_step_block_equals_step():
         got = block.step_block(samples[1:])
         assert len(got) == len(navs) == 399
         t, r, v, C, _ = got.arrays()
-        assert t == [n.t for n in navs] and len(got.states) == (0 if free else 399)  # free: arrays only
+        assert t == [n.t for n in navs] and not got.states  # the states of one integration: arrays only
+        assert [n.t for _, n, _ in got.per_sample()] == [n.t for n in navs]
         assert np.array_equal(r, [n.r_e for n in navs]) and np.array_equal(C, [n.C_b_e for n in navs])
         assert np.array_equal(v, [n.v_e for n in navs])
         assert one.counters.dropped_samples == block.counters.dropped_samples == 1
-        if not free:  # the same buffer: a correction re-integrates the same way
+        if not free:  # the same buffer: corrections inside the block's run re-integrate the same way
+            bias = m.ImuSample(samples[250].t, np.full(3, 0.01), np.full(3, 1e-4))
             for ins in (one, block):
-                ins.on_reset(nav_to_odom(_state(samples[300].t)))
-            assert np.array_equal(one.nav.r_e, block.nav.r_e)
+                assert ins.on_bias(bias) and ins.on_reset(nav_to_odom(_state(samples[300].t)))
+            assert np.array_equal(one.nav.r_e, block.nav.r_e) and np.array_equal(one.nav.v_e, block.nav.v_e)
+            for a, b in zip(one._history, block._history, strict=True):
+                assert a[0] == b[0] and np.array_equal(a[3].r_e, b[3].r_e)
+            old = nav_to_odom(_state(samples[1].t))  # older than the buffer (2 s): stale
+            assert not one.on_reset(old) and not block.on_reset(old)
+            assert one.counters.stale_corrections == block.counters.stale_corrections == 1
 
 
 def test_imu_block_decoder_equals_the_message_decoder():

@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 
 from insgps_ros.graph.align import Aligner
 from insgps_ros.graph.frames import MapFrame, OdomFrame, bias_to_imu, nav_to_fix, nav_to_odom, odom_to_nav
+from insgps_ros.graph.history import History, Rows
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting, fix_problem
 from insgps_ros.graph.ins import STAMP_TOLERANCE, InsComponent, SampleArrays, StateBlock, sample_arrays
 from insgps_ros.graph.msgs import (
@@ -380,7 +381,7 @@ class FusionComponent:
         self.m_g: NDArray | None = None
         self._G_g: NDArray | None = None
         self._prev_ins: NavState | None = None  # last /ins/odom state as received (jump test)
-        self._imu: deque[ImuSample] = deque()  # recent samples: levelling window and F
+        self._imu: History[ImuSample] = History()  # recent samples: levelling window and F
         self._early: deque[GnssFix] = deque()  # valid fixes stamped after the newest IMU sample
         self._early_ins: deque[Odom] = deque()  # /ins/odom states stamped after the newest IMU sample
         self._fixes: deque[GnssFix] = deque()  # valid fixes waiting for their INS state
@@ -404,7 +405,7 @@ class FusionComponent:
         self.mounting = Mounting.from_rpy_deg(values["imu.mounting_rpy"])  # type: ignore[arg-type]
         lever = np.asarray(values["gnss.lever_arm"], float)
         self.aligner = Aligner(values, self._fix_covariance, lever)
-        self._navs: deque[NavState] = deque()  # recent corrected states, for late fixes
+        self._navs: History[NavState] = History()  # recent corrected states, for late fixes
         self._rejected_since = math.inf  # first of the current run of gate rejections, s
         self._init_frames()
         self._run: deque[tuple[GnssFix, NDArray]] = deque()  # its fixes and their ENU covariances
@@ -495,15 +496,15 @@ class FusionComponent:
         if not self._run_outputs(run, sub, block, out):
             window = self._imu_window()
             imu = self._imu
-            k, m = 0, len(block)
+            made = block.per_sample()
+            k, m = 0, len(made)
             for j, s in enumerate(run):
-                imu.append(s)
-                while imu[0].t < s.t - window:
-                    imu.popleft()
-                if k < m and block.index[k] == j:
-                    nav = block.states[k]
+                imu.append(s.t, s)
+                imu.trim(s.t - window)
+                if k < m and made[k][0] == j:
+                    _, nav, w = made[k]
                     if self.share_ins:
-                        out.ins.append((nav, block.w_ib_b[k]))
+                        out.ins.append((nav, w))
                     k += 1
                     out.extend(self._on_ins_state(nav, s))
 
@@ -515,11 +516,10 @@ class FusionComponent:
             self.ekf is not None and self.nav is not None and self.config is not None and self.map is not None
         )
         n = len(run)
-        states = block.states
         if (
-            len(states) != n
-            or block.runs
-            or (n and block.index[-1] != n - 1)
+            len(block.runs) != 1  # (the states of one integration: arrays, no state objects)
+            or block.states
+            or len(block.runs[0][0]) != n
             or self.s_g is not None
             or self.odom_frame is not None
             or float(self.values["output.rate"]) > 0.0
@@ -532,14 +532,9 @@ class FusionComponent:
         np.subtract(t[1:], t[:-1], out=tau_a[1:])
         if not (tau_a.min() > STAMP_TOLERANCE and tau_a.max() <= 1.5 * self.gate.interval):
             return False  # a state not newer, or an interval _on_ins_state bridges as a gap
-        arrays = None
-        if len(block.integrated) == 1 and block.integrated[0][:2] == (0, n):  # (the arrays at hand)
-            _, _, r_a, v_a, C_a, w_a = arrays = block.integrated[0]
-            C_prev = np.concatenate([prev.C_b_e[None], C_a[:-1]])
-            r_prev = np.concatenate([prev.r_e[None], r_a[:-1]])
-        else:
-            C_prev = np.array([prev.C_b_e, *(x.C_b_e for x in states[:-1])])
-            r_prev = np.array([prev.r_e, *(x.r_e for x in states[:-1])])
+        _, ts, r_a, v_a, C_a, w_a = block.runs[0]
+        C_prev = np.concatenate([prev.C_b_e[None], C_a[:-1]])
+        r_prev = np.concatenate([prev.r_e[None], r_a[:-1]])
         P9 = self.ekf.P[:9, :9].copy()
         propagated = self.ekf.predict_many(
             C_prev, r_prev, compensate(sub.f, self.b_a, self.s_a), tau_a.tolist()
@@ -554,23 +549,23 @@ class FusionComponent:
             self.map,
         )
         # The covariance of each output: the one after the last propagation at or before it.
-        if self.runs and arrays is not None:
+        if self.runs:
             P_u = [P9, *(P[:9, :9].copy() for _, P in propagated)]
             index = np.searchsorted([j for j, _ in propagated], np.arange(n), side="right")
-            ts = t.tolist()
             if self.share_ins:
                 out.ins.append(InsRun(ts, r_a, v_a, C_a, w_a))
             out.fused.append(
                 FusedRun(ts, r_a, v_a, C_a, w, P_u, index, gyro_sigma, frame, service, base, map_frame)
             )
         else:
+            states = list(map(NavState, ts, r_a, v_a, C_a))
             Ps: list[NDArray] = []
             for j, P in propagated:
                 Ps.extend([P9] * (j - len(Ps)))
                 P9 = P[:9, :9].copy()
             Ps.extend([P9] * (n - len(Ps)))
             if self.share_ins:
-                out.ins.extend(zip(states, block.w_ib_b, strict=True))
+                out.ins.extend(zip(states, w_a, strict=True))
             same = (gyro_sigma, frame, service, base, map_frame)
             out.fused.extend(map(FusedState, states, w, Ps, *(repeat(x, n) for x in same)))
         # The samples and states in runs up to each diagnostics stamp (they read the newest sample).
@@ -578,17 +573,16 @@ class FusionComponent:
         period = float(v["diagnostics_period"])
         imu, navs = self._imu, self._navs
         start, last = 0, self._last_diag_t
-        for j, tj in enumerate(t.tolist()):
+        for j, tj in enumerate(ts):
             if tj - last < period and j < n - 1:
                 continue
-            imu.extend(run[start : j + 1])
-            while imu[0].t < tj - window:
-                imu.popleft()
-            navs.extend(states[start : j + 1])
-            while navs[0].t < tj - keep:
-                navs.popleft()
+            part = slice(start, j + 1)
+            imu.extend(ts[part], run[part])
+            imu.trim(tj - window)
+            navs.extend(ts[part], Rows(NavState, ts[part], r_a[part], v_a[part], C_a[part]))
+            navs.trim(tj - keep)
             start = j + 1
-            self.nav, self._last_ins_t = states[j], tj
+            self.nav, self._last_ins_t = NavState(tj, r_a[j], v_a[j], C_a[j]), tj
             if tj - last >= period:
                 out.extend(self._diagnostics(tj, force=False))
                 last = self._last_diag_t
@@ -610,10 +604,8 @@ class FusionComponent:
         if self.gate.gaps > gaps:
             out.log.append((DIAG_WARN, f"IMU gap of {self.gate.last_gap:.2f} s at t={s.t:.3f} s: bridged"))
         s = self.mounting.apply(s)
-        self._imu.append(s)
-        window = self._imu_window()
-        while self._imu and self._imu[0].t < s.t - window:
-            self._imu.popleft()
+        self._imu.append(s.t, s)
+        self._imu.trim(s.t - self._imu_window())
         if self.internal:
             assert self.ins is not None
             nav = self.ins.step(s)
@@ -844,7 +836,7 @@ class FusionComponent:
         if self.map is None:  # (the datum is set at the first valid fix: on_fix)
             out.extend(self._set_map(MapFrame.at(a.fix.lat_rad, a.fix.lon_rad, a.fix.alt_m), a.fix.t))
         self.nav = nav
-        self._navs.append(nav)
+        self._navs.append(nav.t, nav)
         self._dt = _interval(self._imu)
         self._prev_ins = nav
         self._last_fix_t = a.fix.t
@@ -913,9 +905,8 @@ class FusionComponent:
         if tau > 1.5 * interval:
             self._bridge_gap(tau - interval, interval)
         self.nav = nav
-        self._navs.append(nav)
-        while self._navs[0].t < nav.t - float(self.values["ins.buffer_length"]):
-            self._navs.popleft()
+        self._navs.append(nav.t, nav)
+        self._navs.trim(nav.t - float(self.values["ins.buffer_length"]))
         # The output at a fix epoch is the state before that fix is fused, whichever of the
         # fix and the INS state arrived first (see on_fix).
         out.extend(self._publish(self.nav))
@@ -1064,11 +1055,11 @@ class FusionComponent:
                 self.m_g = self.ekf.correct_misalignment(self.m_g)
                 self._G_g = gyro_compensation(self.s_g, self.m_g)
         self._navs.clear()  # older states predate the correction
-        self._navs.append(corrected)
+        self._navs.append(corrected.t, corrected)
         nav = corrected
         for s in self._samples_after(corrected.t, self.nav.t):
             nav = self._integrate(nav, s)
-            self._navs.append(nav)
+            self._navs.append(nav.t, nav)
         self.nav = nav
         if not self.internal:
             # A correction sent at this same instant (fixes fused one after the other) and not
@@ -1166,7 +1157,7 @@ class FusionComponent:
         self._rejected_since = math.inf
         self._run.clear()
         self._navs.clear()
-        self._navs.append(self.nav)
+        self._navs.append(self.nav.t, self.nav)
         if not self.internal:
             self._pending = _Correction(self.nav.t, np.zeros(3), np.zeros(3), self.nav, self.nav.t)
         out.log.append(
@@ -1305,7 +1296,7 @@ class FusionComponent:
             P[sl, sl] = c_e + floor * np.eye(3)
             self.ekf.x[sl] = 0.0
         self._navs.clear()
-        self._navs.append(self.nav)
+        self._navs.append(self.nav.t, self.nav)
         if not self.internal:
             self._pending = _Correction(self.nav.t, np.zeros(3), np.zeros(3), self.nav)
         what = "position and orientation" if set_attitude else "position"
@@ -1488,7 +1479,7 @@ class FusionComponent:
         return out
 
 
-def _interval(samples: deque[ImuSample]) -> float:
+def _interval(samples: History[ImuSample]) -> float:
     """Median IMU interval of the recent samples, s (0.01 before there are two)."""
     if len(samples) < 2:
         return 0.01

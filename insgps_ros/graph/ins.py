@@ -14,7 +14,6 @@ as its initial state and ignores every later correction.
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -22,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from insgps_ros.graph.frames import nav_to_odom, odom_to_nav
+from insgps_ros.graph.history import History, Rows
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
 from insgps_ros.graph.msgs import ImuSample, Odom
 from insgps_ros.graph.params import Value
@@ -38,18 +38,16 @@ class StateBlock:
     Attributes
     ----------
     index : list of int
-        Index of the sample each state is at.
+        Index of the sample each state is at (the states made one sample at a time).
     states : list of NavState
         The states.
     w_ib_b : list of ndarray
         Bias-corrected angular rate of each step, rad/s.
     runs : list
-        States kept as arrays only (a free INS keeps no state objects):
-        ``(index, t, r_e, v_e, C_b_e, w_ib_b)``, see :meth:`arrays`.
-    integrated : list
-        ``(a, b, r_e, v_e, C_b_e, w_ib_b)``: the states of samples ``a`` to
-        ``b - 1`` came from one integration and are rows of these arrays (m,
-        m/s; rates rad/s).
+        The states of one integration each, as arrays only (no state objects):
+        ``(index, t, r_e, v_e, C_b_e, w_ib_b)``, sample indices, stamps (s),
+        ECEF position (N, 3) m, velocity (N, 3) m/s, attitude (N, 3, 3) and
+        rates (N, 3) rad/s; see :meth:`arrays`.
     """
 
     index: list[int]
@@ -58,7 +56,6 @@ class StateBlock:
     runs: list[tuple[list[int], list[float], NDArray, NDArray, NDArray, NDArray]] = field(
         default_factory=list
     )
-    integrated: list[tuple[int, int, NDArray, NDArray, NDArray, NDArray]] = field(default_factory=list)
 
     def add(self, i: int, state: NavState, w_ib_b: NDArray) -> None:
         """Append the state at sample ``i``."""
@@ -78,6 +75,15 @@ class StateBlock:
             return [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
         t = [x for p in pieces for x in p[1]]
         return t, *(np.concatenate([p[k] for p in pieces]) for k in range(2, 6))  # type: ignore[return-value]
+
+    def per_sample(self) -> list[tuple[int, NavState, NDArray]]:
+        """Every state in sample order as ``(index, state, w_ib_b)``, the runs' states made as objects."""
+        made = [
+            (i, NavState(t, r, v, C), w)
+            for index, ts, r_e, v_e, C_b_e, w_ib_b in self.runs
+            for i, t, r, v, C, w in zip(index, ts, r_e, v_e, C_b_e, w_ib_b, strict=True)
+        ]
+        return sorted([*zip(self.index, self.states, self.w_ib_b, strict=True), *made], key=lambda x: x[0])
 
 
 @dataclass(frozen=True)
@@ -152,9 +158,9 @@ class InsComponent:
         self.G_g: NDArray | None = None
         self.w_ib_b = np.zeros(3)
         self.counters = InsCounters()
-        # (t, f_ib_b, w_ib_b) measured samples, and the state after each (None before initialisation).
-        self._samples: deque[tuple[float, NDArray, NDArray]] = deque()
-        self._states: deque[NavState | None] = deque()
+        # (t, f_ib_b, w_ib_b, state): the measured samples and the state after each (None before
+        # initialisation), ``buffer_length`` of them.
+        self._history: History[tuple[float, NDArray, NDArray, NavState | None]] = History()
 
     @classmethod
     def from_params(cls, values: Mapping[str, Value], free: bool | None = None) -> InsComponent:
@@ -189,8 +195,7 @@ class InsComponent:
         """The rest of :meth:`step` once the gate has judged ``s``."""
         if verdict == LOOP:
             self.nav = None
-            self._samples.clear()
-            self._states.clear()
+            self._history.clear()
             self.b_a, self.b_g = np.zeros(3), np.zeros(3)
             self.s_a = self.s_g = None
         elif verdict != OK:
@@ -202,11 +207,8 @@ class InsComponent:
         if self.nav is not None and s.t > self.nav.t:
             state = self._step(self.nav, f, w, s.t)
             self.nav = state
-        self._samples.append((s.t, f, w))
-        self._states.append(state)
-        while self._samples and self._samples[0][0] < s.t - self.buffer_length:
-            self._samples.popleft()
-            self._states.popleft()
+        self._history.append(s.t, (s.t, f, w, state))
+        self._history.trim(s.t - self.buffer_length)
         return state
 
     def step_block(self, samples: Sequence[ImuSample], arrays: SampleArrays | None = None) -> StateBlock:
@@ -261,25 +263,12 @@ class InsComponent:
         f, w = arrays.f[a:b], arrays.w[a:b]
         f_hat, w_hat = self._compensated(f, w)
         r, v, C = integrate(self.nav, ts, f_hat, w_hat)
-        run = list(range(a, b))
-        if self.free:  # no corrections to re-integrate for: arrays only
-            block.runs.append((run, ts, r, v, C, w_hat))
-            state = NavState(ts[-1], r[-1], v[-1], C[-1])
-        else:  # (rows of the arrays as views, a run at a time)
-            states = list(map(NavState, ts, r, v, C))
-            block.index.extend(run)
-            block.states.extend(states)
-            block.w_ib_b.extend(w_hat)
-            block.integrated.append((a, b, r, v, C, w_hat))
-            self._samples.extend(zip(ts, f, w, strict=True))
-            self._states.extend(states)
-            state = states[-1]
-        self.nav = state
+        block.runs.append((list(range(a, b)), ts, r, v, C, w_hat))
+        if not self.free:  # (a free INS ignores every later correction: nothing re-integrates it)
+            self._history.extend(ts, Rows(_entry, ts, f, w, r, v, C))
+        self.nav = NavState(ts[-1], r[-1], v[-1], C[-1])
         self.w_ib_b = w_hat[-1]
-        t_last = ts[-1]
-        while self._samples and self._samples[0][0] < t_last - self.buffer_length:
-            self._samples.popleft()
-            self._states.popleft()
+        self._history.trim(ts[-1] - self.buffer_length)
 
     def _to_body(self, s: ImuSample) -> ImuSample:
         """``self.mounting.apply(s)``, skipped for the identity (checked once per mounting: ~25 us)."""
@@ -341,32 +330,40 @@ class InsComponent:
 
     def _state_at(self, t: float) -> NavState | None:
         """The buffered state at stamp ``t``, if any."""
-        for (ts, _, _), state in zip(reversed(self._samples), reversed(self._states), strict=True):
+        for k, ts in enumerate(self._history.stamps_newest_first()):
             if abs(ts - t) <= STAMP_TOLERANCE:
-                return state
+                return self._history[-1 - k][3]
             if ts < t:
                 break
         return None
 
     def _reintegrate(self, start: NavState) -> bool:
         """Replace the state at ``start.t`` and integrate every later buffered sample."""
-        if self._samples and start.t < self._samples[0][0] - STAMP_TOLERANCE and self.initialised:
+        history = self._history
+        if history and start.t < history[0][0] - STAMP_TOLERANCE and self.initialised:
             self.counters.stale_corrections += 1
             return False
         self.counters.corrections += 1
-        nav = start
-        samples, states = self._samples, self._states
         # The buffer is in stamp order: from the newest back to the state replaced (not all of it).
-        i = len(samples)
-        while i > 0 and samples[i - 1][0] > start.t + STAMP_TOLERANCE:
-            i -= 1
-        first = i
-        while i > 0 and samples[i - 1][0] >= start.t - STAMP_TOLERANCE:
-            i -= 1
-            states[i] = start
-        for i in range(first, len(samples)):
-            ts, f, w = samples[i]
-            nav = self._step(nav, f, w, ts)
-            states[i] = nav
+        newer = replaced = 0
+        for ts in history.stamps_newest_first():
+            if ts > start.t + STAMP_TOLERANCE:
+                newer += 1
+            elif ts >= start.t - STAMP_TOLERANCE:
+                replaced += 1
+            else:
+                break
+        nav = start  # the state of the samples at start.t, then of each later one integrated
+        for k, (ts, f, w, _) in enumerate(history.pop_newest(newer + replaced)):
+            if k >= replaced:
+                nav = self._step(nav, f, w, ts)
+            history.append(ts, (ts, f, w, nav))
         self.nav = nav
         return True
+
+
+def _entry(
+    t: float, f: NDArray, w: NDArray, r_e: NDArray, v_e: NDArray, C_b_e: NDArray
+) -> tuple[float, NDArray, NDArray, NavState]:
+    """An entry of the INS history: stamp (s), measured f (m/s^2) and w (rad/s), the state after it."""
+    return t, f, w, NavState(t, r_e, v_e, C_b_e)
