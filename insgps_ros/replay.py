@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from itertools import repeat
 from pathlib import Path
@@ -30,6 +30,7 @@ from insgps_ros.graph.cdr import diagnostics_to_cdr, fix_to_cdr, imu_from_cdr, i
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import EpochRecord, FusedRun, FusedState, FusionComponent, FusionOutput, InsRun
 from insgps_ros.graph.gps_sim import GpsSimComponent
+from insgps_ros.graph.history import Rows
 from insgps_ros.graph.imu_sim import ImuSimComponent
 from insgps_ros.graph.ins import InsComponent, SampleArrays
 from insgps_ros.graph.msgs import (
@@ -535,30 +536,34 @@ class _BlockGraph:
                             w.write_cdr(topic, d, k)
             items.clear()
 
-    def _samples(self, parts: list[NDArray | list[bytes]]) -> tuple[list[ImuSample], SampleArrays | None]:
-        """The IMU samples of the records, and the same as arrays if every part decoded as a block."""
-        out: list[ImuSample] = []
-        t, f, w = [], [], []
-        blocks = True
-        for records in parts:
-            decoded = imu_block_from_cdr(records)
-            if decoded is None:
+    def _samples(self, parts: list[NDArray | list[bytes]]) -> tuple[Sequence[ImuSample], SampleArrays | None]:
+        """The IMU samples of the records, and the same as arrays if every part decoded as a block.
+
+        Records of one frame id that all decode as blocks give the samples as
+        :class:`~insgps_ros.graph.history.Rows` of the arrays: a sample object
+        is made only where a component reads one.
+        """
+        decoded = [imu_block_from_cdr(records) for records in parts]
+        blocks = [d for d in decoded if d is not None]
+        if blocks and len(blocks) == len(parts) and len({d[3] for d in blocks}) == 1:
+            t: list[float] = []
+            for d in blocks:
+                t.extend(STAMPS.remember_many(d[0]))
+            t_a = np.array(t)
+            f_a, w_a = np.concatenate([d[1] for d in blocks]), np.concatenate([d[2] for d in blocks])
+            finite = np.isfinite(t_a) & np.isfinite(f_a).all(axis=1) & np.isfinite(w_a).all(axis=1)
+            samples = Rows(functools.partial(ImuSample, frame_id=blocks[0][3]), t, f_a, w_a)
+            return samples, SampleArrays(t_a, f_a, w_a, finite)
+        out: list[ImuSample] = []  # (the components make the arrays of these if they need them)
+        for records, part in zip(parts, decoded, strict=True):
+            if part is None:
                 rows = records if isinstance(records, list) else [r.tobytes() for r in records]
                 out.extend(imu_from_cdr(r) for r in rows)
-                blocks = False
-                continue
-            ns, fb, wb, frame_id = decoded
-            tb = STAMPS.remember_many(ns)
-            out.extend(map(ImuSample, tb, fb, wb, repeat(None, len(tb)), repeat(frame_id, len(tb))))
-            t.extend(tb)
-            f.append(fb)
-            w.append(wb)
-        if not blocks or not out:
-            return out, None
-        t_a = np.array(t)
-        f_a, w_a = np.concatenate(f), np.concatenate(w)
-        finite = np.isfinite(t_a) & np.isfinite(f_a).all(axis=1) & np.isfinite(w_a).all(axis=1)
-        return out, SampleArrays(t_a, f_a, w_a, finite)
+            else:
+                ns, fb, wb, frame_id = part
+                tb = STAMPS.remember_many(ns)
+                out.extend(map(ImuSample, tb, fb, wb, repeat(None, len(tb)), repeat(frame_id, len(tb))))
+        return out, None
 
     def flush(self, final: bool = False) -> None:
         """Process the block of IMU samples; write outputs every :attr:`WRITE` samples and if ``final``."""

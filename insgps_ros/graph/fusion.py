@@ -468,8 +468,8 @@ class FusionComponent:
                 self._imu_run(samples, arrays, i, i + k, ins, out)
                 i += k
             if i < n:  # a sample the gate does not pass plainly (or one after a gap): as on_imu
-                gaps = gate.gaps
-                out.extend(self._after_gate(samples[i], gate.check(samples[i]), gaps))
+                gaps, s = gate.gaps, samples[i]  # (a host's samples may be made on access: once)
+                out.extend(self._after_gate(s, gate.check(s), gaps))
                 i += 1
         return out
 

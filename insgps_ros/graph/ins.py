@@ -245,12 +245,13 @@ class InsComponent:
                 arrays = sample_arrays(samples)
             t = arrays.t
             # The samples the gate passes plainly, newer than the state: one integration.
-            k = self.gate.check_run(t[i:], arrays.finite[i:]) if samples[i].t > self.nav.t else 0
+            k = self.gate.check_run(t[i:], arrays.finite[i:]) if t[i] > self.nav.t else 0
             if k:
                 self._integrate_run(arrays, i, i + k, block)
                 i += k
             if i < n:  # a sample the gate does not pass plainly (or not newer): as step() does
-                state = self._accept(samples[i], self.gate.check(samples[i]))
+                s = samples[i]  # (a host's samples may be made on access: once)
+                state = self._accept(s, self.gate.check(s))
                 if state is not None:
                     block.add(i, state, self.w_ib_b)
                 i += 1
