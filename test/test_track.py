@@ -11,6 +11,7 @@ import pytest
 
 from insgps_ros.nav.alignment import level, level_window
 from insgps_ros.nav.ekf import DV, PSI, MotionHistory, gap_covariance, system_matrix_e
+from insgps_ros.nav.rotation import rotvec_to_dcm
 from insgps_ros.nav.track import TrackPoint, YawTracker, fit_heading, fit_track
 
 G = 9.80665
@@ -164,10 +165,17 @@ def test_level_window_checks_its_premise():
 def test_bridge_covariance_follows_the_motion_before_the_gap():
     F = system_matrix_e(np.eye(3), np.array([0.0, 0.0, G]), np.array([6378137.0, 0.0, 0.0]))
     steady, waves = MotionHistory(), MotionHistory()
+    C = {id(steady): np.eye(3), id(waves): np.eye(3)}
+
+    def add(history: MotionHistory, f_e: np.ndarray, w_e: np.ndarray) -> None:  # (the rate as attitudes)
+        start = C[id(history)]
+        C[id(history)] = end = rotvec_to_dcm(0.1 * w_e) @ start
+        history.add(0.1, f_e, start, end)
+
     for k in range(300):  # 30 s at 10 Hz
         t = 0.1 * k
-        steady.add(0.1, np.array([0.0, 0.3, G]), np.array([0.0, 0.0, 0.05]))  # a steady turn
-        waves.add(0.1, np.array([0.0, 0.0, G]), np.array([0.06 * math.sin(2 * math.pi * t / 7.5), 0.0, 0.0]))
+        add(steady, np.array([0.0, 0.3, G]), np.array([0.0, 0.0, 0.05]))  # a steady turn
+        add(waves, np.array([0.0, 0.0, G]), np.array([0.06 * math.sin(2 * math.pi * t / 7.5), 0.0, 0.0]))
     Q_steady = steady.bridge_covariance(2.0, F)
     Q_waves = waves.bridge_covariance(2.0, F)
     Q_long = waves.bridge_covariance(5.0, F)

@@ -378,7 +378,9 @@ def gap_input_matrix(F: NDArray, gap: float) -> NDArray:
 class MotionHistory:
     """Recent specific force and angular rate (ECEF), to size the error of bridging an IMU gap.
 
-    Fed at the covariance-propagation rate with interval means. Over a gap of
+    Fed at the covariance-propagation rate with interval means (the rate as the
+    attitudes at the interval's start and end: it is made from them only when a
+    gap asks, not at every propagation). Over a gap of
     ``gap`` seconds the INS integrates the one sample after the gap in place of
     the missing ones, so its input is wrong by ``e(s) = x_end - x(s)`` (``x``:
     the specific force ``f`` or the rate ``w``, ``s`` from the start of the gap).
@@ -407,15 +409,16 @@ class MotionHistory:
         self.span = span
         self._t: deque[float] = deque()  # end of each interval, s (from 0 at the first)
         self._tau: deque[float] = deque()
-        self._x: deque[NDArray] = deque()  # [f_e, w_e], interval means
+        self._x: deque[tuple[NDArray, NDArray, NDArray]] = deque()  # f_e, C_b_e at the start and end
         self._clock = 0.0
 
-    def add(self, tau: float, f_e: NDArray, w_e: NDArray) -> None:
-        """One interval of ``tau`` s with mean specific force ``f_e`` (m/s^2) and rate ``w_e`` (rad/s)."""
+    def add(self, tau: float, f_e: NDArray, C_start: NDArray, C_end: NDArray) -> None:
+        """One interval of ``tau`` s: mean specific force ``f_e`` (ECEF, m/s^2), attitude (body to ECEF)
+        at its start and at its end (the arrays are kept, not copied: not to be changed after)."""
         self._clock += tau
         self._t.append(self._clock)
         self._tau.append(tau)
-        self._x.append(np.concatenate([f_e, w_e]))
+        self._x.append((f_e, C_start, C_end))
         while self._t and self._t[0] < self._clock - self.span:
             self._t.popleft()
             self._tau.popleft()
@@ -445,7 +448,13 @@ class MotionHistory:
         if n < 3 or self._t[-1] - self._t[0] < 1.0:
             return None
         tau = np.array(self._tau)
-        x = np.array(self._x)
+        # [f_e, w_e] per interval, the mean rate from the attitudes (ECEF, rad/s).
+        x = np.array(
+            [
+                np.concatenate([f, dcm_to_rotvec(C1 @ C0.T) / t])
+                for (f, C0, C1), t in zip(self._x, self._tau, strict=True)
+            ]
+        )
         span = float(tau.sum())
         lag = min(gap, 0.5 * span)
         m = max(1, round(lag / float(np.median(tau))))
@@ -770,8 +779,7 @@ class ErrorStateEKF:
         for k in range(K):
             # The previous interval's mean rate, from the attitudes at the starts of the two intervals.
             if self._prev_C0 is not None and C0[k] is not None and self._prev_tau > 0.0:
-                w_e = dcm_to_rotvec(C0[k] @ self._prev_C0.T) / self._prev_tau
-                self.motion.add(self._prev_tau, self._prev_f_e, w_e)
+                self.motion.add(self._prev_tau, self._prev_f_e, self._prev_C0, C0[k])  # type: ignore[arg-type]
             self._prev_C0, self._prev_tau, self._prev_f_e = C0[k], tau_l[k], f_e[k]
         self._acc_tau = 0.0
         self._acc_C = np.zeros((3, 3))
