@@ -36,6 +36,7 @@ def test_history_reads_as_its_items():
     assert len(h) == len(ref) and list(h) == list(ref) and list(reversed(h)) == list(reversed(ref))
     assert [h[i] for i in range(-len(ref), len(ref))] == [ref[i] for i in range(-len(ref), len(ref))]
     assert list(h.stamps_newest_first()) == [t for t, _ in reversed(ref)]
+    assert [h.stamp(i) for i in range(-len(ref), len(ref))] == [ref[i][0] for i in range(-len(ref), len(ref))]
     with pytest.raises(IndexError):
         h[len(ref)]
 
@@ -50,7 +51,7 @@ def test_trim_drops_what_is_older_inside_a_run_too(cut):
     h.trim(cut + 0.5)  # again, from inside the first run
     while ref and ref[0][0] < cut + 0.5:
         ref.popleft()
-    assert list(h) == list(ref) and (not ref or h[0] == ref[0])
+    assert list(h) == list(ref) and (not ref or (h[0], h.stamp(0)) == (ref[0], ref[0][0]))
 
 
 @pytest.mark.parametrize("k", [0, 1, 3, 4, 5, 30, RUN + 20])

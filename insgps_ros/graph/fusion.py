@@ -672,7 +672,7 @@ class FusionComponent:
             self._invalid_reason = problem
             return FusionOutput()
         self._fixes_valid += 1
-        if not self._imu or self._imu[-1].t < fix.t - STAMP_TOLERANCE:
+        if not self._imu or self._imu.stamp(-1) < fix.t - STAMP_TOLERANCE:
             self._early.append(fix)
             while self._early[0].t < fix.t - float(self.values["ins.buffer_length"]):
                 self._early.popleft()  # no IMU for that long: nothing to fuse them with
@@ -761,7 +761,7 @@ class FusionComponent:
         """
         if self.internal or not self.aligned:
             return FusionOutput()
-        if not self._imu or self._imu[-1].t < odom.t - STAMP_TOLERANCE:
+        if not self._imu or self._imu.stamp(-1) < odom.t - STAMP_TOLERANCE:
             self._early_ins.append(odom)
             while self._early_ins[0].t < odom.t - float(self.values["ins.buffer_length"]):
                 self._early_ins.popleft()  # the IMU stopped: those samples are not coming
@@ -1361,12 +1361,12 @@ class FusionComponent:
 
     def _stream_silence(self) -> tuple[float | None, float | None]:
         """IMU and INS silences in the sensors' own time (stamps), for diagnostics within the stream."""
-        t = self._imu[-1].t if self._imu else math.nan
+        t = self._imu.stamp(-1) if self._imu else math.nan
         return (0.0 if self._imu else None), t - self._last_ins_t
 
     def _gnss_age(self) -> float:
         """Sensor time since the last fix was used, s (newest IMU stamp minus the fix stamp)."""
-        return (self._imu[-1].t if self._imu else math.nan) - self._last_fix_t
+        return (self._imu.stamp(-1) if self._imu else math.nan) - self._last_fix_t
 
     def _status(self, imu_silence: float | None, ins_silence: float | None) -> tuple[int, str]:
         """Level and message of the fusion's state."""

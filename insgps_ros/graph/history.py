@@ -79,18 +79,28 @@ class History(Generic[T]):
         return self._n
 
     def __getitem__(self, i: int) -> T:
+        run, k = self._locate(i)
+        return run[1][k]
+
+    def stamp(self, i: int) -> float:
+        """The stamp of item ``i`` (indexed as ``h[i]``), s, without making the item."""
+        run, k = self._locate(i)
+        return run[0][k]
+
+    def _locate(self, i: int) -> tuple[tuple[list[float], Sequence[T]], int]:
+        """The run that holds item ``i``, and the item's index in it."""
         if not -self._n <= i < self._n:
             raise IndexError(i)
         if i < 0:
-            for _, items in reversed(self._runs):
-                if -i <= len(items):
-                    return items[i]
-                i += len(items)
+            for run in reversed(self._runs):
+                if -i <= len(run[0]):
+                    return run, i
+                i += len(run[0])
         i += self._first
-        for _, items in self._runs:
-            if i < len(items):
-                return items[i]
-            i -= len(items)
+        for run in self._runs:
+            if i < len(run[0]):
+                return run, i
+            i -= len(run[0])
         raise IndexError(i)  # (unreachable: the count covers the runs)
 
     def __iter__(self) -> Iterator[T]:

@@ -341,7 +341,7 @@ class InsComponent:
     def _reintegrate(self, start: NavState) -> bool:
         """Replace the state at ``start.t`` and integrate every later buffered sample."""
         history = self._history
-        if history and start.t < history[0][0] - STAMP_TOLERANCE and self.initialised:
+        if history and start.t < history.stamp(0) - STAMP_TOLERANCE and self.initialised:
             self.counters.stale_corrections += 1
             return False
         self.counters.corrections += 1
