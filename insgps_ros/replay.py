@@ -552,8 +552,7 @@ class _BlockGraph:
             t_a = np.array(t)
             f_a, w_a = np.concatenate([d[1] for d in blocks]), np.concatenate([d[2] for d in blocks])
             finite = np.isfinite(t_a) & np.isfinite(f_a).all(axis=1) & np.isfinite(w_a).all(axis=1)
-            n = len(t)  # (constant columns as lists: a map over them makes samples as fast as a list does)
-            samples = Rows(ImuSample, t, f_a, w_a, [None] * n, [blocks[0][3]] * n)
+            samples = Rows(functools.partial(ImuSample, frame_id=blocks[0][3]), t, f_a, w_a)
             return samples, SampleArrays(t_a, f_a, w_a, finite)
         out: list[ImuSample] = []  # (the components make the arrays of these if they need them)
         for records, part in zip(parts, decoded, strict=True):
