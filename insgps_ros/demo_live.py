@@ -24,9 +24,10 @@ import numpy as np
 
 from insgps_ros.analysis import Solution, error_stats
 from insgps_ros.report import plot_errors, solutions_from_bag
-from insgps_ros.sim.scenario import load_scenario
+from insgps_ros.sim.scenario import GNSS_VELOCITY_TOPIC, Scenario, load_scenario
 
-#: What the outside subscriber records: the inputs too, so the live bag replays offline.
+#: What the outside subscriber records: the inputs too, so the live bag replays offline (and
+#: ``/gps/vel`` when the scenario's receiver gives velocities: :func:`recorded_topics`).
 RECORDED = (
     "/imu/data",
     "/gps/fix",
@@ -40,6 +41,11 @@ RECORDED = (
 SUBSCRIBERS = 4
 #: Default speed of the live run (x real time, on the simulator's /clock).
 RATE = 4.0
+
+
+def recorded_topics(scenario: Scenario) -> tuple[str, ...]:
+    """The topics :func:`run_live` records: :data:`RECORDED`, with ``/gps/vel`` if the run has velocities."""
+    return RECORDED + ((GNSS_VELOCITY_TOPIC,) if scenario.gnss.velocity_sigma > 0.0 else ())
 
 
 def _script(name: str) -> str:
@@ -126,7 +132,8 @@ def run_live(
         shutil.rmtree(bag)
     env = _env()
     rec_log, run_log = bag.parent / f"{name}_live_record.log", bag.parent / f"{name}_live_bringup.log"
-    record_cmd = [_script("insgps"), "record", "--out", str(bag), *RECORDED, "--idle", "5"]
+    topics = recorded_topics(scenario)
+    record_cmd = [_script("insgps"), "record", "--out", str(bag), *topics, "--idle", "5"]
     bringup_cmd = [
         _script("bringup"), "--scenario", str(source), "--seed", str(seed), "--rate", f"{rate:g}",
         "--ros-args", "-p", f"sim.wait_for_subscribers:={SUBSCRIBERS}",
@@ -135,7 +142,7 @@ def run_live(
         recorder = subprocess.Popen(record_cmd, stdout=rl, stderr=subprocess.STDOUT, env=env)
         bringup = None
         try:
-            if not _wait_for(rec_log, f"recording {RECORDED[-1]}", recorder, 60.0):
+            if not _wait_for(rec_log, f"recording {topics[-1]}", recorder, 60.0):
                 raise RuntimeError(f"insgps record did not start: see {rec_log}")
             bringup = subprocess.Popen(bringup_cmd, stdout=bl, stderr=subprocess.STDOUT, env=env)
             limit = scenario.profile.duration / rate + 120.0

@@ -125,8 +125,9 @@ PARAMETERS: tuple[Param, ...] = (
     Param(
         "gnss_velocity_topic",
         "",
-        "GNSS velocity input topic (ENU, m/s; type: gnss_velocity_type); empty: off",
-        (FUSION,),
+        "GNSS velocity topic (ENU, m/s; type: gnss_velocity_type): the fusion's input, empty: off; "
+        "gps_sim publishes the scenario's velocities on it (gnss.velocity_sigma > 0), empty: /gps/vel",
+        (FUSION, GPS_SIM),
     ),
     Param(
         "gnss_velocity_type",

@@ -1,9 +1,14 @@
-"""``gps_sim_node``: a simulated scenario's GNSS fixes on ``/gps/fix``.
+"""``gps_sim_node``: a simulated scenario's GNSS fixes on ``/gps/fix`` (and velocities on ``/gps/vel``).
 
 Hosts :class:`insgps_ros.graph.gps_sim.GpsSimComponent`. A timer at the fix
 rate releases the fixes whose stamp has come on the node clock (epochs in an
-outage are published as ``STATUS_NO_FIX``, as receivers do). Published with
-sensor-data QoS.
+outage are published as ``STATUS_NO_FIX``, as receivers do). When the
+scenario's receiver gives Doppler velocities (``gnss: {velocity_sigma: ...}``
+> 0), each valid epoch's velocity follows its fix on ``gnss_velocity_topic``
+(empty: ``/gps/vel``) as ``geometry_msgs/TwistWithCovarianceStamped``: the
+antenna's velocity over ground in ENU (m/s) in ``twist.linear``, its
+covariance ((m/s)^2) in the linear 3x3 block, frame ``gnss_link``, what
+``insgps simulate`` writes into a bag. Published with sensor-data QoS.
 
 Time. Scenario time zero is stamp ``sim.start_time`` if set, else the one that
 ``imu_sim_node`` publishes on ``/sim/start_time`` (transient local: it reaches
@@ -11,7 +16,8 @@ this node whether it starts before or after the IMU simulator, in the same
 process or another), so the fixes lie on the IMU's time line. A new start time
 (the IMU simulator restarted) starts the fixes over.
 
-Parameters: ``scenario``, ``seed``, ``gnss_topic``, ``sim.start_time``, ``use_sim_time``.
+Parameters: ``scenario``, ``seed``, ``gnss_topic``, ``gnss_velocity_topic``, ``sim.start_time``,
+``use_sim_time``.
 
     ros2 run insgps_ros gps_sim_node --ros-args -p scenario:=paper_planar
 """
@@ -26,11 +32,13 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from typing import Any
 
     from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import TwistWithCovarianceStamped
+    from rclpy.publisher import Publisher
     from sensor_msgs.msg import NavSatFix
 
     from insgps_ros.graph.cdr import fix_to_cdr
     from insgps_ros.graph.gps_sim import GpsSimComponent
-    from insgps_ros.graph.msgs import stamp_to_t
+    from insgps_ros.graph.msgs import stamp_to_t, velocity_to_msg
     from insgps_ros.graph.params import GPS_SIM, ParameterError
     from insgps_ros.ros.common import (
         SENSOR_QOS,
@@ -38,8 +46,10 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
         START_TIME_TOPIC,
         ComponentNode,
         SimShared,
+        msg_types,
         spin_node,
     )
+    from insgps_ros.sim.scenario import GNSS_VELOCITY_TOPIC
 
 #: Longest time between a fix's stamp and its publication, s (the /clock tick of ``sim.rate``).
 PUBLISH_TICK = 0.01
@@ -72,6 +82,12 @@ class GpsSimNode(ComponentNode):
         if self.t0 is None:
             self.internal_input(Time, START_TIME_TOPIC, self._on_start_time, START_TIME_QOS, raw=False)
         self.pub_fix = self.output(NavSatFix, self.str_param("gnss_topic"), SENSOR_QOS)
+        self.types = msg_types()
+        self.pub_vel: Publisher | None = None
+        velocity_sigma = float(self.run.scenario.gnss.velocity_sigma)
+        if velocity_sigma > 0.0:
+            vel_topic = self.str_param("gnss_velocity_topic") or GNSS_VELOCITY_TOPIC
+            self.pub_vel = self.output(TwistWithCovarianceStamped, vel_topic, SENSOR_QOS)
         rate = float(self.run.scenario.gnss.rate_hz)
         # Each fix goes out within PUBLISH_TICK of its stamp, as the simulated bag orders it: a timer
         # at the fix rate would publish with the timer's phase (up to a whole fix interval late).
@@ -79,6 +95,11 @@ class GpsSimNode(ComponentNode):
         self.startup_info(
             f"scenario {self.run.scenario.name!r} (seed {self.values['seed']}): "
             f"{len(self.run.gnss.t)} GNSS epochs at {rate:g} Hz"
+            + (
+                ""
+                if self.pub_vel is None
+                else f", velocities ({velocity_sigma:g} m/s) on {self.pub_vel.topic_name}"
+            )
             + ("" if self.t0 is None else f", scenario start at stamp {self.t0:.3f} s")
         )
 
@@ -104,6 +125,9 @@ class GpsSimNode(ComponentNode):
             self.sim = GpsSimComponent(self.run, self.t0)
         for fix in self.sim.until(now):
             self.pub_fix.publish(fix_to_cdr(fix))
+        if self.pub_vel is not None:  # after the fixes of the same epochs, as in a simulated bag
+            for vel in self.sim.velocities_until(now):
+                self.pub_vel.publish(velocity_to_msg(self.types, vel))
         if self.sim.done:
             self.get_logger().info("scenario finished: no more GNSS fixes")
             self.timer.cancel()

@@ -28,13 +28,14 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from insgps_ros.bag import BagWriter
-from insgps_ros.replay import OUTPUT_TOPICS, SIM_TOPICS
+from insgps_ros.replay import OUTPUT_TOPICS, SIM_TOPICS, SIM_VELOCITY_TOPIC
 from insgps_ros.ros.executor import LeanExecutor
 
 #: The package's topics: name -> (type, offered QoS), subscribed without waiting for discovery.
 KNOWN_TOPICS: dict[str, tuple[str, str]] = {
     **SIM_TOPICS,
     **OUTPUT_TOPICS,
+    SIM_VELOCITY_TOPIC[0]: SIM_VELOCITY_TOPIC[1:],
     "/sim/start_time": ("builtin_interfaces/msg/Time", "latched"),
 }
 #: Topics never recorded with ``--all`` (every node has them).
