@@ -19,31 +19,61 @@ from insgps_ros.graph.cdr import imu_from_cdr, imu_to_cdr
 from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.inputs import ImuGate, StampSkew
 from insgps_ros.graph.ins import InsComponent
-from insgps_ros.graph.msgs import DIAG_ERROR, STAMPS, ImuSample, fix_from_msg, imu_from_msg, ns_to_t, t_to_ns
+from insgps_ros.graph.msgs import (
+    DIAG_ERROR,
+    STAMPS,
+    ImuSample,
+    fix_from_msg,
+    imu_from_msg,
+    ns_to_t,
+    t_to_ns,
+    velocity_from_msg,
+)
 from insgps_ros.graph.params import FUSION, INS, load_params
 from insgps_ros.replay import SIM_PARAMS_FILE, simulate_bag
+from insgps_ros.sim.scenario import GNSS_VELOCITY_TOPIC
+
+#: Message kind of each bag topic and its decoder.
+KINDS = {
+    "/imu/data": ("imu", imu_from_msg),
+    "/gps/fix": ("fix", fix_from_msg),
+    GNSS_VELOCITY_TOPIC: ("vel", velocity_from_msg),
+}
+
+
+def _messages(bag: Path) -> list:
+    """A bag's IMU samples, fixes and GNSS velocities in log order (IMU first at equal stamps)."""
+    with BagReader(bag) as r:
+        topics = [t for t in KINDS if t in r.topics()]
+        return [(KINDS[topic][0], KINDS[topic][1](m)) for topic, _, m in r.messages(topics)]
 
 
 @pytest.fixture(scope="module")
 def planar(tmp_path_factory) -> tuple[list, Path]:
     """30 s of paper_planar: its messages in log order (IMU first at equal stamps) and its parameters."""
     bag = simulate_bag("paper_planar", tmp_path_factory.mktemp("arrival") / "bag", seed=1, duration=30.0)
-    msgs = []
-    with BagReader(bag) as r:
-        for topic, _, m in r.messages(["/imu/data", "/gps/fix"]):
-            msgs.append(("imu", imu_from_msg(m)) if topic == "/imu/data" else ("fix", fix_from_msg(m)))
-    return msgs, bag / SIM_PARAMS_FILE
+    return _messages(bag), bag / SIM_PARAMS_FILE
+
+
+@pytest.fixture(scope="module")
+def planar_velocity(tmp_path_factory) -> tuple[list, Path]:
+    """The same with the receiver's velocities (0.1 m/s, ``/gps/vel`` after each valid fix)."""
+    path = tmp_path_factory.mktemp("arrival_velocity") / "planar_velocity.yaml"
+    path.write_text("base: paper_planar\nduration: 30.0\ngnss: {velocity_sigma: 0.1}\n")
+    bag = simulate_bag(path, path.parent / "bag", seed=1)
+    return _messages(bag), bag / SIM_PARAMS_FILE
 
 
 def _delayed(msgs: list, delay: int) -> list:
-    """The messages with every fix ``delay`` IMU samples late (-1: before the IMU sample of its stamp)."""
+    """The messages with every fix (and velocity) ``delay`` IMU samples late (-1: before the IMU
+    sample of its stamp; a velocity then also before its epoch's fix)."""
     out: list = []
     late: list = []  # [samples still to come, message]
     for kind, m in msgs:
-        if kind == "fix" and delay < 0:
+        if kind != "imu" and delay < 0:
             i = next((j for j in range(len(out) - 1, -1, -1) if out[j][1].t < m.t - 1e-6), -1)
             out.insert(i + 1, (kind, m))
-        elif kind == "fix":
+        elif kind != "imu":
             late.append([delay, (kind, m)])
         else:
             out.append((kind, m))
@@ -78,6 +108,9 @@ def _run(msgs: list, params: Path, mode: str, ins_first: bool = False) -> dict[i
         if kind == "fix":
             emit(fusion.on_fix(m))
             continue
+        if kind == "vel":
+            emit(fusion.on_velocity(m))
+            continue
         odom = ins.on_imu(m) if ins is not None else None
         if ins_first and odom is not None:
             emit(fusion.on_ins_odom(odom))
@@ -95,6 +128,20 @@ def test_a_fix_before_or_after_the_imu_sample_of_its_stamp_gives_the_same_output
     assert imu_first.keys() == fix_first.keys() and len(imu_first) > 2500
     diff = max(float(np.linalg.norm(imu_first[k] - fix_first[k])) for k in imu_first)
     assert diff == 0.0
+
+
+@pytest.mark.parametrize("mode", ["internal", "external"])
+def test_a_velocity_before_its_imu_sample_its_ins_state_or_its_fix_gives_the_same_output(
+    planar_velocity, mode
+):
+    """Each epoch's velocity is fused at the state of its stamp and after that epoch's fix, in any order."""
+    msgs, params = planar_velocity
+    in_order = _run(msgs, params, mode)
+    for got in (_run(_delayed(msgs, -1), params, mode), _run(msgs, params, mode, ins_first=True)):
+        assert got.keys() == in_order.keys() and len(got) > 2500
+        assert max(float(np.linalg.norm(in_order[k] - got[k])) for k in in_order) == 0.0
+    positions_only = _run([m for m in msgs if m[0] != "vel"], params, mode)
+    assert max(float(np.linalg.norm(in_order[k] - positions_only[k])) for k in in_order) > 0.1
 
 
 def test_an_ins_state_before_its_imu_sample_waits_for_it(planar):

@@ -384,6 +384,7 @@ class FusionComponent:
         self._early: deque[GnssFix] = deque()  # valid fixes stamped after the newest IMU sample
         self._early_ins: deque[Odom] = deque()  # /ins/odom states stamped after the newest IMU sample
         self._fixes: deque[GnssFix] = deque()  # valid fixes waiting for their INS state
+        self._velocities: deque[GnssVelocity] = deque()  # waiting for their state and earlier fixes
         #: Called with an :class:`EpochRecord` at alignment and every accepted update (smoother).
         self.recorder: Callable[[EpochRecord], None] | None = None
         self._pending: _Correction | None = None
@@ -455,6 +456,7 @@ class FusionComponent:
                 and self.aligned
                 and not self._early
                 and not self._fixes
+                and not self._velocities
                 and self.mounting.identity
             ):
                 out.extend(self.on_imu(samples[i]))
@@ -631,6 +633,7 @@ class FusionComponent:
             out.extend(self._diagnostics(s.t, force=False))
         while self._early and self._early[0].t <= s.t + STAMP_TOLERANCE:
             out.extend(self._take_fix(self._early.popleft()))
+        out.extend(self._take_velocities())
         return out
 
     def on_fix(self, fix: GnssFix) -> FusionOutput:
@@ -662,6 +665,7 @@ class FusionComponent:
                     str(v["map_frame"]),
                 )
             )
+        out.extend(self._take_velocities())  # those that waited for this fix
         return out
 
     def _on_fix(self, fix: GnssFix) -> FusionOutput:
@@ -718,9 +722,37 @@ class FusionComponent:
         return out
 
     def on_velocity(self, vel: GnssVelocity) -> FusionOutput:
-        """A GNSS velocity (``gnss_velocity_topic``): fused with the lever arm (Groves eq. 14.105)."""
+        """A GNSS velocity (``gnss_velocity_topic``): fused with the lever arm (Groves eq. 14.105).
+
+        As a fix (:meth:`_on_fix`), a velocity is fused once the state at its
+        stamp is in hand, and after the fixes stamped up to it: DDS gives no
+        order between topics, so the velocity of an epoch may arrive before the
+        IMU sample (or ``/ins/odom`` state) of its stamp, or before that epoch's
+        fix is fused; either way the result is the same, and offline's.
+        """
+        if not np.all(np.isfinite(vel.v_enu)):
+            return FusionOutput()
+        self._velocities.append(vel)
+        while self._velocities[0].t < vel.t - float(self.values["ins.buffer_length"]):
+            self._velocities.popleft()  # no state for that long: nothing to fuse them with
+            self.counters.fixes_too_old += self.aligned
+        return self._take_velocities()
+
+    def _take_velocities(self) -> FusionOutput:
+        """The waiting velocities whose state is in hand and whose epoch's fixes are fused, in order."""
         out = FusionOutput()
-        if not self.aligned or not np.all(np.isfinite(vel.v_enu)):
+        while self._velocities:
+            t = self._velocities[0].t + STAMP_TOLERANCE
+            fix_waits = (self._early and self._early[0].t <= t) or (self._fixes and self._fixes[0].t <= t)
+            if not self.aligned or fix_waits or not self.navs_cover(self._velocities[0].t):
+                break
+            out.extend(self._fuse_velocity(self._velocities.popleft()))
+        return out
+
+    def _fuse_velocity(self, vel: GnssVelocity) -> FusionOutput:
+        """Fuse one velocity at the state of its stamp (:meth:`on_velocity`)."""
+        out = FusionOutput()
+        if not self.aligned:
             return out
         assert self.ekf is not None and self.nav is not None and self.config is not None
         at = next((n for n in reversed(self._navs) if n.t <= vel.t + STAMP_TOLERANCE), None)
@@ -826,6 +858,8 @@ class FusionComponent:
             self._align_status = self.aligner.status
             return out
         self._fixes.clear()
+        while self._velocities and self._velocities[0].t < a.nav.t - STAMP_TOLERANCE:
+            self._velocities.popleft()  # before the filter's start: nothing to fuse them into
         config = filter_config(self.values, a.position_sigma)
         self.config = c = replace(
             config,
@@ -922,6 +956,7 @@ class FusionComponent:
         out.extend(self._diagnostics(nav.t, force=False))
         while self._fixes and self._fixes[0].t <= nav.t + STAMP_TOLERANCE:
             out.extend(self._fuse(self._fixes.popleft()))
+        out.extend(self._take_velocities())
         return out
 
     def _bridge_gap(self, gap: float, interval: float) -> None:
