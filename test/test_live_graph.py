@@ -19,17 +19,28 @@ import yaml
 pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TwistWithCovarianceStamped
 from live import Listener, NodeProcess
 from nav_msgs.msg import Odometry
 from rcl_interfaces.srv import GetParameters
+from sensor_msgs.msg import NavSatFix
 
 from insgps_ros.bag import BagReader
 from insgps_ros.demo_live import run_live
-from insgps_ros.graph.msgs import DIAG_ERROR, diagnostics_from_msg, odom_from_msg, stamp_to_ns
+from insgps_ros.graph.msgs import (
+    DIAG_ERROR,
+    diagnostics_from_msg,
+    odom_from_msg,
+    stamp_to_ns,
+    stamp_to_t,
+    t_to_ns,
+    velocity_from_msg,
+)
+from insgps_ros.nav.rotation import quat_to_dcm
 from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
 from insgps_ros.report import report_bag
 from insgps_ros.ros.common import OUTPUT_QOS, SENSOR_QOS
-from insgps_ros.sim.scenario import load_scenario_dict
+from insgps_ros.sim.scenario import GNSS_VELOCITY_TOPIC, load_scenario, load_scenario_dict, simulate
 
 pytestmark = pytest.mark.live  # node processes over DDS: make test runs these alone
 
@@ -141,9 +152,11 @@ def test_a_played_bag_through_the_nodes_equals_insgps_replay(domain_id, sim_bag,
     assert late <= 0.2, f"outputs {late:.2f} s of bag time after a fix differ by more than 1 cm"
 
 
-def _shortened(scenario: str, duration: float, tmp: Path) -> Path:
+def _shortened(scenario: str, duration: float, tmp: Path, **gnss: object) -> Path:
+    """``scenario`` cut to ``duration`` s, its receiver changed by ``gnss`` (e.g. ``velocity_sigma``)."""
     d = load_scenario_dict(scenario)
     d["duration"] = duration
+    d["gnss"] = {**d.get("gnss", {}), **gnss}
     path = tmp / f"{scenario}.yaml"
     path.write_text(yaml.safe_dump(d))
     return path
@@ -170,6 +183,116 @@ def test_live_bringup_scores_as_the_offline_replay_of_the_same_run(domain_id, tm
     assert got["nees_h_mean"] == pytest.approx(want["nees_h_mean"], rel=0.25), (got, want)
     assert got["n"] >= 0.99 * want["n"], (got, want)
     assert (tmp_path / live["figure"]).is_file()
+
+
+def _velocities_match_the_simulator(received: list, scenario: Path, t0: float) -> None:
+    """GNSS velocities received live are the offline simulator's (same scenario, seed 0), epoch by epoch.
+
+    ``received``: the live ``geometry_msgs/TwistWithCovarianceStamped`` messages; ``t0``: the stamp
+    of scenario time zero. Every one is a valid epoch's velocity with its stamp (to 1 us), its ENU
+    value and covariance exactly (float64 through CDR), frame ``gnss_link``, no angular part;
+    none is missing (but one, best effort on a starved machine) and none comes from an epoch without
+    a fix.
+    """
+    g = simulate(load_scenario(scenario), 0).gnss
+    ok = np.flatnonzero(g.valid)
+    want = {t_to_ns(t0 + float(g.t[k])): k for k in ok}
+    got = {}
+    for m in received:
+        v = velocity_from_msg(m)
+        assert v.frame_id == "gnss_link" and not np.any(list(m.twist.covariance)[21:]), m
+        ns = stamp_to_ns(m.header.stamp)
+        near = min(want, key=lambda w: abs(w - ns))
+        assert abs(near - ns) < 1000, f"no valid epoch at stamp {v.t - t0:.6f} s"
+        k = want[near]
+        np.testing.assert_array_equal(v.v_enu, g.v_enu[k])
+        np.testing.assert_array_equal(v.cov_enu, g.v_cov_enu[k])
+        assert (m.twist.twist.angular.x, m.twist.twist.angular.y, m.twist.twist.angular.z) == (0.0, 0.0, 0.0)
+        got[k] = got.get(k, 0) + 1
+    assert set(got.values()) <= {1}, "an epoch's velocity came twice"
+    assert len(got) >= len(ok) - 1, f"{len(got)} of {len(ok)} valid epochs' velocities received"
+
+
+def _velocity_rms(bag: Path, after: float = 30.0) -> float:
+    """Horizontal RMS of /odometry/filtered's velocity minus the truth's (map ENU, m/s), from ``after`` s."""
+
+    def velocities(topic: str) -> dict[int, np.ndarray]:
+        with BagReader(bag) as r:
+            out = {}
+            for _, _, m in r.messages([topic]):
+                o = odom_from_msg(m)
+                # twist in base_link, rotated into map
+                out[stamp_to_ns(m.header.stamp)] = quat_to_dcm(o.orientation_xyzw) @ o.linear
+            return out
+
+    fused, truth = velocities("/odometry/filtered"), velocities("/ground_truth/odom")
+    start = min(truth) + int(after * 1e9)
+    err = np.array([fused[k][:2] - truth[k][:2] for k in sorted(fused) if k in truth and k >= start])
+    assert len(err) > 1000, len(err)
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+
+
+def test_live_bringup_publishes_the_simulated_gnss_velocity_and_fuses_it(domain_id, tmp_path):
+    """A Doppler receiver (0.1 m/s): bringup's gps_sim_node publishes /gps/vel, its fusion fuses it.
+
+    ``insgps record`` (an outside subscriber) gets the offline simulator's velocities; the live
+    fused velocity and position score as the offline replay with the velocities, far better than
+    the replay of the same bag without them.
+    """
+    yaml_path = _shortened("paper_planar", 90.0, tmp_path, velocity_sigma=0.1)
+    sim = simulate_bag(yaml_path, tmp_path / "sim", seed=0)
+    with_velocity, positions_only = tmp_path / "offline", tmp_path / "offline_positions_only"
+    replay_bag(sim, with_velocity, sim / SIM_PARAMS_FILE)
+    replay_bag(sim, positions_only, _params(sim, tmp_path, gnss_velocity_topic=""))
+    want = report_bag(with_velocity, tmp_path / "offline_report")["fused"]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("ROS_DOMAIN_ID", str(domain_id))
+        live = run_live(yaml_path, tmp_path, seed=0, rate=float(RATE))
+    bag = tmp_path / live["bag"]
+    with BagReader(bag) as r:
+        t0 = next(stamp_to_t(m) for _, _, m in r.messages(["/sim/start_time"]))
+        received = [m for _, _, m in r.messages([GNSS_VELOCITY_TOPIC])]
+    _velocities_match_the_simulator(received, yaml_path, t0)
+    diag = _diagnostics(bag)[-1][2]
+    offline_diag = _diagnostics(with_velocity)[-1][2]
+    assert int(diag["velocities_accepted"]) >= int(offline_diag["velocities_accepted"]) - 2, diag
+    assert int(diag["corrections_lost"]) <= 2, diag  # a velocity fused out of order: one per epoch
+    got_v, want_v, without_v = _velocity_rms(bag), _velocity_rms(with_velocity), _velocity_rms(positions_only)
+    assert got_v == pytest.approx(want_v, rel=0.25), (got_v, want_v)
+    assert got_v < 0.5 * without_v, (got_v, without_v)
+    got = live["fused"]
+    assert got["rms_h"] == pytest.approx(want["rms_h"], rel=0.10), (got, want)
+    without = report_bag(positions_only, tmp_path / "positions_only_report")["fused"]
+    assert got["rms_h"] < 0.5 * without["rms_h"], (got, without)
+
+
+def test_gps_sim_node_alone_publishes_the_velocities_only_with_a_velocity_receiver(domain_id, tmp_path):
+    """gps_sim_node as its own process (no gnss_velocity_topic: /gps/vel), scenario time zero given."""
+    yaml_path = _shortened("paper_planar", 15.0, tmp_path, velocity_sigma=0.1, outages=[[5.0, 9.0]])
+    with Listener(domain_id) as ls:
+        ls.listen(GNSS_VELOCITY_TOPIC, TwistWithCovarianceStamped, SENSOR_QOS)
+        ls.listen("/gps/fix", NavSatFix, SENSOR_QOS)
+        t0 = float(round(time.time() + 8.0))  # the node starts (and is discovered) meanwhile
+        args = ["--ros-args", "-p", f"scenario:={yaml_path}", "-p", f"sim.start_time:={t0}"]
+        with NodeProcess("gps_sim_node", *args, domain_id=domain_id) as node:
+            assert ls.wait_for_publishers(GNSS_VELOCITY_TOPIC, timeout=60), node.output()
+            assert time.time() < t0, "gps_sim_node took too long to start: raise the 8 s"
+            assert node.wait_for_text("scenario finished", timeout=60), node.output()
+            ls.wait_quiet(GNSS_VELOCITY_TOPIC, 2.0, timeout=10)
+            assert node.interrupt() == 0, node.output()
+        _velocities_match_the_simulator([m for _, m in ls.messages(GNSS_VELOCITY_TOPIC)], yaml_path, t0)
+        assert len(ls.messages("/gps/fix")) >= 15  # NO_FIX epochs inside the outage too
+        # A receiver without velocity: no /gps/vel publisher.
+        deadline = time.monotonic() + 30.0  # the first node's publisher leaves the graph
+        while ls.publishers_info(GNSS_VELOCITY_TOPIC) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not ls.publishers_info(GNSS_VELOCITY_TOPIC), ls.publishers_info(GNSS_VELOCITY_TOPIC)
+        plain = ["--ros-args", "-p", "scenario:=paper_planar", "-p", f"sim.start_time:={t0}"]
+        with NodeProcess("gps_sim_node", *plain, domain_id=domain_id) as node:
+            assert ls.wait_for_publishers("/gps/fix", timeout=60), node.output()
+            assert node.wait_for_text("GNSS epochs", timeout=60), node.output()
+            assert ls.publishers_info(GNSS_VELOCITY_TOPIC) == [], ls.publishers_info(GNSS_VELOCITY_TOPIC)
+            assert node.interrupt() == 0, node.output()
 
 
 def test_bringup_reaches_a_best_effort_subscriber_at_the_imu_rate(domain_id):
