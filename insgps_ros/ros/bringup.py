@@ -15,7 +15,9 @@ Every node gets the parameter file and the remaps (``--remap FROM:=TO`` is
 ``-r FROM:=TO`` for each node). With the simulators, the parameters that
 describe the simulated sensors (initial heading, datum of the truth's
 ``map`` frame, lever arm, IMU grade, GNSS error correlation, levelling window
-before the first manoeuvre, as ``insgps simulate`` writes them next to a bag)
+before the first manoeuvre, and with a Doppler receiver ``gnss_velocity_topic:
+/gps/vel``, where ``gps_sim_node`` publishes its velocities; as ``insgps
+simulate`` writes them next to a bag)
 are put *under* the parameter file: the file, then ``--scenario`` / ``--seed``
 / ``--use-sim-time``, override them. ROS arguments after ``--ros-args`` apply to
 every node (e.g. ``-p use_sim_time:=true``; not ``__node`` or ``__ns``)::
