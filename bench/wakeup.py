@@ -26,7 +26,7 @@ import numpy as np
 
 from insgps_ros.graph.blocks import imu_samples_from_cdr
 from insgps_ros.graph.cdr import imu_from_cdr, imu_to_cdr
-from insgps_ros.graph.msgs import ImuSample
+from insgps_ros.graph.types import ImuSample
 
 
 def cold_warm(call: Callable[[], object], sleep: float, repeats: int) -> tuple[float, float]:

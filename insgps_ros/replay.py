@@ -33,6 +33,18 @@ from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
 from insgps_ros.graph.ins import InsComponent, SampleArrays
 from insgps_ros.graph.msgs import (
+    fix_from_msg,
+    fix_to_msg,
+    imu_from_msg,
+    imu_to_msg,
+    odom_to_msg,
+    pose_from_msg,
+    tf_to_msg,
+    velocity_from_msg,
+    velocity_to_msg,
+)
+from insgps_ros.graph.params import FUSION, INS, imu_error_states, load_params
+from insgps_ros.graph.types import (
     MSGTYPE_DIAGNOSTIC_ARRAY,
     MSGTYPE_IMU,
     MSGTYPE_NAVSATFIX,
@@ -43,18 +55,8 @@ from insgps_ros.graph.msgs import (
     STAMPS,
     ImuSample,
     Odom,
-    fix_from_msg,
-    fix_to_msg,
-    imu_from_msg,
-    imu_to_msg,
-    odom_to_msg,
-    pose_from_msg,
     t_to_ns,
-    tf_to_msg,
-    velocity_from_msg,
-    velocity_to_msg,
 )
-from insgps_ros.graph.params import FUSION, INS, imu_error_states, load_params
 from insgps_ros.nav.loosely_coupled import FilterConfig
 from insgps_ros.nav.strapdown import NavState
 from insgps_ros.sim.scenario import GNSS_VELOCITY_TOPIC, load_scenario, matching_parameters, simulate

@@ -129,7 +129,7 @@ from numpy.typing import NDArray
 
 from insgps_ros.graph.fusion import EpochRecord
 from insgps_ros.graph.ins import STAMP_TOLERANCE
-from insgps_ros.graph.msgs import MSGTYPE_NAVSATFIX, MSGTYPE_ODOMETRY, ImuSample
+from insgps_ros.graph.types import MSGTYPE_NAVSATFIX, MSGTYPE_ODOMETRY, ImuSample
 from insgps_ros.nav.ekf import BA, BG, DR, N_INS_STATES, ErrorStateEKF, correct_nav, gyro_compensation
 from insgps_ros.nav.imu_model import compensate
 from insgps_ros.nav.loosely_coupled import FilterConfig
@@ -869,7 +869,8 @@ def smooth_into_bag(
     from insgps_ros.graph.cdr import fix_to_cdr, odom_to_cdr
     from insgps_ros.graph.frames import nav_to_fix
     from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
-    from insgps_ros.graph.msgs import imu_from_msg, t_to_ns
+    from insgps_ros.graph.msgs import imu_from_msg
+    from insgps_ros.graph.types import t_to_ns
 
     if len(store) == 0:
         return 0

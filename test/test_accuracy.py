@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from insgps_ros.graph.ins import InsComponent
-from insgps_ros.graph.msgs import ImuSample
 from insgps_ros.graph.params import ParameterError, imu_error_states, parse
+from insgps_ros.graph.types import ImuSample
 from insgps_ros.nav.ekf import (
     DV,
     PSI,

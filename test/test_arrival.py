@@ -19,17 +19,9 @@ from insgps_ros.graph.cdr import imu_from_cdr, imu_to_cdr
 from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.inputs import ImuGate, StampSkew
 from insgps_ros.graph.ins import InsComponent
-from insgps_ros.graph.msgs import (
-    DIAG_ERROR,
-    STAMPS,
-    ImuSample,
-    fix_from_msg,
-    imu_from_msg,
-    ns_to_t,
-    t_to_ns,
-    velocity_from_msg,
-)
+from insgps_ros.graph.msgs import fix_from_msg, imu_from_msg, velocity_from_msg
 from insgps_ros.graph.params import FUSION, INS, load_params
+from insgps_ros.graph.types import DIAG_ERROR, STAMPS, ImuSample, ns_to_t, t_to_ns
 from insgps_ros.replay import SIM_PARAMS_FILE, simulate_bag
 from insgps_ros.sim.scenario import GNSS_VELOCITY_TOPIC
 

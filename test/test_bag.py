@@ -17,6 +17,7 @@ from ruamel.yaml import YAML
 from insgps_ros import bag as bagmod
 from insgps_ros.bag import BagError, BagReader, BagWriter, msg_types
 from insgps_ros.graph import msgs as m
+from insgps_ros.graph import types as tp
 
 HUSKY = Path("/work/shared/data/husky_gps_imu")
 needs_husky = pytest.mark.skipif(not HUSKY.is_dir(), reason="husky bag not available")
@@ -28,8 +29,8 @@ DT_NS = 10_000_000  # 100 Hz
 # --------------------------------------------------------------------------- sample data
 
 
-def _imu(t: float, with_orientation: bool = True) -> m.ImuSample:
-    return m.ImuSample(
+def _imu(t: float, with_orientation: bool = True) -> tp.ImuSample:
+    return tp.ImuSample(
         t=t,
         f_ib_b=np.array([0.1, -0.2, 9.81]),
         w_ib_b=np.array([1e-3, -2e-3, 3e-3]),
@@ -38,22 +39,22 @@ def _imu(t: float, with_orientation: bool = True) -> m.ImuSample:
     )
 
 
-def _fix(t: float) -> m.GnssFix:
-    return m.GnssFix(
+def _fix(t: float) -> tp.GnssFix:
+    return tp.GnssFix(
         t=t,
         lat_rad=math.radians(59.91273),
         lon_rad=math.radians(10.74609),
         alt_m=42.5,
         cov_enu=np.arange(1.0, 10.0).reshape(3, 3),  # distinct entries: checks row-major order
-        cov_type=m.COVARIANCE_TYPE_KNOWN,
-        status=m.STATUS_SBAS_FIX,
-        service=m.SERVICE_GPS | m.SERVICE_GALILEO,
+        cov_type=tp.COVARIANCE_TYPE_KNOWN,
+        status=tp.STATUS_SBAS_FIX,
+        service=tp.SERVICE_GPS | tp.SERVICE_GALILEO,
         frame_id="gps_antenna",
     )
 
 
-def _odom(t: float) -> m.Odom:
-    return m.Odom(
+def _odom(t: float) -> tp.Odom:
+    return tp.Odom(
         t=t,
         frame_id="map",
         child_frame_id="base_link",
@@ -66,10 +67,10 @@ def _odom(t: float) -> m.Odom:
     )
 
 
-def _diag() -> list[m.DiagStatus]:
+def _diag() -> list[tp.DiagStatus]:
     return [
-        m.DiagStatus("insgps: gnss", m.DIAG_WARN, "GNSS outage", "rx0", {"age_s": "3.5", "outage": "true"}),
-        m.DiagStatus("insgps: filter", m.DIAG_OK, "ok", "", {}),
+        tp.DiagStatus("insgps: gnss", tp.DIAG_WARN, "GNSS outage", "rx0", {"age_s": "3.5", "outage": "true"}),
+        tp.DiagStatus("insgps: filter", tp.DIAG_OK, "ok", "", {}),
     ]
 
 
@@ -82,13 +83,13 @@ def _write_sample_bag(path: Path, n: int = 20) -> dict[str, list[int]]:
         "/diagnostics": [],
     }
     with BagWriter(path) as w:
-        w.add_topic("/imu/data", m.MSGTYPE_IMU, qos="sensor")
-        w.add_topic("/gps/fix", m.MSGTYPE_NAVSATFIX, qos="sensor")
-        w.add_topic("/odometry/filtered", m.MSGTYPE_ODOMETRY, qos="reliable")
-        w.add_topic("/diagnostics", m.MSGTYPE_DIAGNOSTIC_ARRAY, qos="reliable")
+        w.add_topic("/imu/data", tp.MSGTYPE_IMU, qos="sensor")
+        w.add_topic("/gps/fix", tp.MSGTYPE_NAVSATFIX, qos="sensor")
+        w.add_topic("/odometry/filtered", tp.MSGTYPE_ODOMETRY, qos="reliable")
+        w.add_topic("/diagnostics", tp.MSGTYPE_DIAGNOSTIC_ARRAY, qos="reliable")
         for k in range(n):
             ns = T0_NS + k * DT_NS
-            t = m.ns_to_t(ns)
+            t = tp.ns_to_t(ns)
             w.write("/imu/data", m.imu_to_msg(w.types, _imu(t, with_orientation=k % 2 == 0)), ns)
             stamps["/imu/data"].append(ns)
             w.write("/odometry/filtered", m.odom_to_msg(w.types, _odom(t)), ns)
@@ -136,23 +137,23 @@ def test_written_bag_reads_back_with_bag_reader(sample_bag):
             last = ns
             got[topic].append(ns)
             # header stamps went through float seconds (plain data): quantised, within ~120 ns at Unix time
-            assert m.stamp_to_ns(msg.header.stamp) == m.t_to_ns(m.ns_to_t(ns))
+            assert m.stamp_to_ns(msg.header.stamp) == tp.t_to_ns(tp.ns_to_t(ns))
             assert abs(m.stamp_to_ns(msg.header.stamp) - ns) < 200
             if topic == "/gps/fix":
                 assert msg.latitude == pytest.approx(59.91273, abs=1e-12)  # degrees on the wire
                 assert msg.longitude == pytest.approx(10.74609, abs=1e-12)
                 np.testing.assert_array_equal(msg.position_covariance, np.arange(1.0, 10.0))
                 fix = m.fix_from_msg(msg)
-                assert fix.status == m.STATUS_SBAS_FIX and fix.cov_type == m.COVARIANCE_TYPE_KNOWN
+                assert fix.status == tp.STATUS_SBAS_FIX and fix.cov_type == tp.COVARIANCE_TYPE_KNOWN
             elif topic == "/imu/data":
                 s = m.imu_from_msg(msg)
                 k = (ns - T0_NS) // DT_NS
                 assert (s.orientation_xyzw is None) == (k % 2 == 1)
             elif topic == "/diagnostics":
                 t, statuses = m.diagnostics_from_msg(msg)
-                assert t == m.ns_to_t(ns)
+                assert t == tp.ns_to_t(ns)
                 assert [s.name for s in statuses] == ["insgps: gnss", "insgps: filter"]
-                assert statuses[0].level == m.DIAG_WARN
+                assert statuses[0].level == tp.DIAG_WARN
                 assert statuses[0].values == {"age_s": "3.5", "outage": "true"}
         assert got == stamps
 
@@ -179,7 +180,7 @@ def test_written_bag_reads_with_official_mcap_reader(sample_bag):
         for _schema, channel, message, decoded in reader.iter_decoded_messages():
             got[channel.topic].append(message.log_time)
             stamp = decoded.header.stamp
-            assert stamp.sec * 1_000_000_000 + stamp.nanosec == m.t_to_ns(m.ns_to_t(message.log_time))
+            assert stamp.sec * 1_000_000_000 + stamp.nanosec == tp.t_to_ns(tp.ns_to_t(message.log_time))
             if channel.topic == "/gps/fix":
                 assert decoded.latitude == pytest.approx(59.91273, abs=1e-12)
                 assert decoded.longitude == pytest.approx(10.74609, abs=1e-12)
@@ -244,12 +245,12 @@ def test_metadata_v9_mcap_and_offered_qos(sample_bag):
 def test_writer_errors(tmp_path):
     path = tmp_path / "bag"
     with BagWriter(path) as w:
-        w.add_topic("/imu/data", m.MSGTYPE_IMU)
-        w.add_topic("/imu/data", m.MSGTYPE_IMU)  # identical: no-op
+        w.add_topic("/imu/data", tp.MSGTYPE_IMU)
+        w.add_topic("/imu/data", tp.MSGTYPE_IMU)  # identical: no-op
         with pytest.raises(BagError, match="already added"):
-            w.add_topic("/imu/data", m.MSGTYPE_IMU, qos="reliable")
+            w.add_topic("/imu/data", tp.MSGTYPE_IMU, qos="reliable")
         with pytest.raises(BagError, match="unknown QoS"):
-            w.add_topic("/x", m.MSGTYPE_IMU, qos="fast")
+            w.add_topic("/x", tp.MSGTYPE_IMU, qos="fast")
         with pytest.raises(BagError, match="unknown message type"):
             w.add_topic("/x", "my_msgs/msg/Nope")
         with pytest.raises(BagError, match="was not added"):
@@ -261,7 +262,7 @@ def test_writer_errors(tmp_path):
     with pytest.raises(BagError, match="exists already"):
         BagWriter(path).open()
     with BagWriter(path, overwrite=True) as w:  # replaces a bag directory
-        w.add_topic("/imu/data", m.MSGTYPE_IMU)
+        w.add_topic("/imu/data", tp.MSGTYPE_IMU)
     with BagReader(path) as r:
         assert r.message_count("/imu/data") == 0
     other = tmp_path / "not_a_bag"
@@ -276,10 +277,10 @@ def test_writer_errors(tmp_path):
 def test_writer_leaves_readable_bag_after_exception(tmp_path, exc_type):
     path = tmp_path / "interrupted"
     with pytest.raises(exc_type), BagWriter(path) as w:
-        w.add_topic("/imu/data", m.MSGTYPE_IMU)
+        w.add_topic("/imu/data", tp.MSGTYPE_IMU)
         for k in range(7):
             ns = T0_NS + k * DT_NS
-            w.write("/imu/data", m.imu_to_msg(w.types, _imu(m.ns_to_t(ns))), ns)
+            w.write("/imu/data", m.imu_to_msg(w.types, _imu(tp.ns_to_t(ns))), ns)
         raise exc_type("stop")
     assert _load_metadata(path)["message_count"] == 7
     with BagReader(path) as r:
@@ -291,7 +292,7 @@ def test_sigint_during_record_write_is_deferred(tmp_path, monkeypatch):
     """A Ctrl-C that arrives inside rosbags' write is raised only after the record is complete."""
     path = tmp_path / "sigint"
     with pytest.raises(KeyboardInterrupt), BagWriter(path) as w:
-        w.add_topic("/imu/data", m.MSGTYPE_IMU)
+        w.add_topic("/imu/data", tp.MSGTYPE_IMU)
         inner = w._writer
         original = inner.write
         calls = []
@@ -342,7 +343,7 @@ def test_husky_topics_counts_and_conversions():
                 fixes.append(m.fix_from_msg(msg))
         assert counts == meta_counts
 
-    assert isinstance(first_imu, m.ImuSample)
+    assert isinstance(first_imu, tp.ImuSample)
     assert np.linalg.norm(first_imu.f_ib_b) == pytest.approx(9.8, abs=0.3)
     assert abs(first_imu.f_ib_b[1]) > 9.0  # mounting: gravity on +y (data/README.md)
     assert first_imu.orientation_xyzw is not None
@@ -350,8 +351,8 @@ def test_husky_topics_counts_and_conversions():
     assert first_imu.frame_id == "imu_link"
 
     assert len(fixes) == meta_counts["/fix"]
-    assert all(f.status == m.STATUS_SBAS_FIX and f.is_valid() for f in fixes)
-    assert all(f.cov_type == m.COVARIANCE_TYPE_APPROXIMATED for f in fixes)
+    assert all(f.status == tp.STATUS_SBAS_FIX and f.is_valid() for f in fixes)
+    assert all(f.cov_type == tp.COVARIANCE_TYPE_APPROXIMATED for f in fixes)
     lat = np.degrees([f.lat_rad for f in fixes])
     assert 42.0 < lat.min() <= lat.max() < 43.0  # the recording site, deg
     sigma = np.sqrt([f.cov_enu[0, 0] for f in fixes])
@@ -364,7 +365,7 @@ def test_husky_single_mcap_file():
     with BagReader(mcap) as r:
         assert r.message_count("/fix") == 989
         _, ns, msg = next(iter(r.messages(["/fix"])))
-        assert ns > 0 and msg.status.status == m.STATUS_SBAS_FIX
+        assert ns > 0 and msg.status.status == tp.STATUS_SBAS_FIX
 
 
 # --------------------------------------------------------------------------- BagError
@@ -447,7 +448,7 @@ def test_corrupt_mcap_raises_only_bag_error(tmp_path):
 def test_bag_error_missing_topic(sample_bag):
     path, _ = sample_bag
     with BagReader(path) as r:
-        assert r.require_topic("/imu/data") == m.MSGTYPE_IMU
+        assert r.require_topic("/imu/data") == tp.MSGTYPE_IMU
         with pytest.raises(BagError, match=r"no topic /fix \(topics: /diagnostics, /gps/fix") as err:
             r.require_topic("/fix")
         _assert_one_line(err)
@@ -477,7 +478,7 @@ def _through_cdr(msg):
     return ts.deserialize_cdr(ts.serialize_cdr(msg, msg.__msgtype__), msg.__msgtype__)
 
 
-@pytest.mark.parametrize("t", [m.ns_to_t(T0_NS), 12.345, m.ns_to_t(987_654_321), 1432235497.988949])
+@pytest.mark.parametrize("t", [tp.ns_to_t(T0_NS), 12.345, tp.ns_to_t(987_654_321), 1432235497.988949])
 @pytest.mark.parametrize("via_cdr", [False, True])
 def test_round_trip_plain_msg_plain_is_exact(t, via_cdr):
     types = msg_types()
@@ -536,36 +537,36 @@ def test_time_helpers():
     # whole-ns times round-trip exactly through float seconds when float resolution allows (< 2^23 s)
     rng = np.random.default_rng(1)
     for ns in rng.integers(0, 8_000_000 * 10**9, 2000):
-        assert m.t_to_ns(m.ns_to_t(int(ns))) == int(ns)
+        assert tp.t_to_ns(tp.ns_to_t(int(ns))) == int(ns)
     # Unix-time floats round-trip exactly through ns
     for t in rng.uniform(1.0e9, 2.0e9, 2000):
-        assert m.ns_to_t(m.t_to_ns(float(t))) == float(t)
-    assert m.t_to_ns(0.5) == 500_000_000
-    assert m.t_to_ns(-0.25) == -250_000_000
+        assert tp.ns_to_t(tp.t_to_ns(float(t))) == float(t)
+    assert tp.t_to_ns(0.5) == 500_000_000
+    assert tp.t_to_ns(-0.25) == -250_000_000
     with pytest.raises(ValueError, match="finite"):
-        m.t_to_ns(float("nan"))
+        tp.t_to_ns(float("nan"))
 
 
 def test_fix_validity_and_constants():
     f = _fix(1.0)
     assert f.is_valid()
-    f.status = m.STATUS_NO_FIX
+    f.status = tp.STATUS_NO_FIX
     assert not f.is_valid()
-    f.status = m.STATUS_UNKNOWN
+    f.status = tp.STATUS_UNKNOWN
     assert not f.is_valid()
-    f.status, f.lat_rad = m.STATUS_FIX, float("nan")
+    f.status, f.lat_rad = tp.STATUS_FIX, float("nan")
     assert not f.is_valid()
     nav = bagmod.typestore().types["sensor_msgs/msg/NavSatStatus"]
     fixt = bagmod.typestore().types["sensor_msgs/msg/NavSatFix"]
     diag = bagmod.typestore().types["diagnostic_msgs/msg/DiagnosticStatus"]
     for name in ("STATUS_UNKNOWN", "STATUS_NO_FIX", "STATUS_FIX", "STATUS_SBAS_FIX", "STATUS_GBAS_FIX"):
-        assert getattr(m, name) == getattr(nav, name)
+        assert getattr(tp, name) == getattr(nav, name)
     for name in ("SERVICE_GPS", "SERVICE_GLONASS", "SERVICE_COMPASS", "SERVICE_GALILEO"):
-        assert getattr(m, name) == getattr(nav, name)
+        assert getattr(tp, name) == getattr(nav, name)
     for name in ("UNKNOWN", "APPROXIMATED", "DIAGONAL_KNOWN", "KNOWN"):
-        assert getattr(m, "COVARIANCE_TYPE_" + name) == getattr(fixt, "COVARIANCE_TYPE_" + name)
+        assert getattr(tp, "COVARIANCE_TYPE_" + name) == getattr(fixt, "COVARIANCE_TYPE_" + name)
     for name in ("OK", "WARN", "ERROR", "STALE"):
-        assert getattr(m, "DIAG_" + name) == getattr(diag, name) == getattr(m.DiagStatus, name)
+        assert getattr(tp, "DIAG_" + name) == getattr(diag, name) == getattr(tp.DiagStatus, name)
 
 
 def test_msgtypes_builds_messages_with_rclpy_style_byte_fields():
@@ -582,7 +583,7 @@ def test_msgtypes_builds_messages_with_rclpy_style_byte_fields():
     msg = m.diagnostics_to_msg(types, 2.0, _diag())
     assert calls[0]["level"] == b"\x01"
     _, statuses = m.diagnostics_from_msg(msg)
-    assert [s.level for s in statuses] == [m.DIAG_WARN, m.DIAG_OK]
+    assert [s.level for s in statuses] == [tp.DIAG_WARN, tp.DIAG_OK]
 
 
 @pytest.mark.parametrize("n_statuses", [0, 1, 3])
@@ -590,7 +591,7 @@ def test_diagnostics_cdr_encoder_gives_the_serialiser_bytes(n_statuses):
     from insgps_ros.graph.cdr import diagnostics_to_cdr
 
     statuses = [
-        m.DiagStatus(
+        tp.DiagStatus(
             f"insgps_ros: fusion{'x' * k}",
             k % 3,
             "GNSS outage" * k,
@@ -601,6 +602,6 @@ def test_diagnostics_cdr_encoder_gives_the_serialiser_bytes(n_statuses):
     ]
     ts = bagmod.typestore()
     ref = ts.serialize_cdr(
-        m.diagnostics_to_msg(msg_types(), 1.7e9 + 0.123456789, statuses), m.MSGTYPE_DIAGNOSTIC_ARRAY
+        m.diagnostics_to_msg(msg_types(), 1.7e9 + 0.123456789, statuses), tp.MSGTYPE_DIAGNOSTIC_ARRAY
     )
     assert diagnostics_to_cdr(1.7e9 + 0.123456789, statuses) == bytes(ref)

@@ -21,6 +21,7 @@ from insgps_ros import bag as bagmod
 from insgps_ros.bag import BagMessage, BagReader, BagWriter, decoded, msg_types, typestore
 from insgps_ros.graph import cdr
 from insgps_ros.graph import msgs as m
+from insgps_ros.graph import types as tp
 from insgps_ros.graph.frames import MapFrame, nav_to_fix, nav_to_odom, odom_to_nav
 from insgps_ros.nav import earth
 from insgps_ros.nav.rotation import dcm_to_quat, euler_to_dcm, quat_to_dcm, skew
@@ -227,29 +228,29 @@ def test_frame_conversions_equal_their_matrix_form():
 def test_cdr_encoders_and_decoders_equal_rosbags(frame_id):
     ts, T = typestore(), msg_types()
     for t in (0.0, 12.345, 1.7e9 + 0.123456789, -3.25):
-        o = m.Odom(t, frame_id, frame_id[::-1] + "c", *(RNG.standard_normal(n) for n in (3, 4, 3, 3)),
+        o = tp.Odom(t, frame_id, frame_id[::-1] + "c", *(RNG.standard_normal(n) for n in (3, 4, 3, 3)),
                    RNG.standard_normal((6, 6)), RNG.standard_normal((6, 6)))  # fmt: skip
-        ref = bytes(ts.serialize_cdr(m.odom_to_msg(T, o), m.MSGTYPE_ODOMETRY))
-        assert cdr.odom_to_cdr(o) == ref and cdr.MSG_TO_CDR[m.MSGTYPE_ODOMETRY](m.odom_to_msg(T, o)) == ref
-        _same_plain(cdr.odom_from_cdr(ref), m.odom_from_msg(ts.deserialize_cdr(ref, m.MSGTYPE_ODOMETRY)))
+        ref = bytes(ts.serialize_cdr(m.odom_to_msg(T, o), tp.MSGTYPE_ODOMETRY))
+        assert cdr.odom_to_cdr(o) == ref and cdr.MSG_TO_CDR[tp.MSGTYPE_ODOMETRY](m.odom_to_msg(T, o)) == ref
+        _same_plain(cdr.odom_from_cdr(ref), m.odom_from_msg(ts.deserialize_cdr(ref, tp.MSGTYPE_ODOMETRY)))
         for q in (None, RNG.standard_normal(4), np.zeros(4)):
-            s = m.ImuSample(t, RNG.standard_normal(3), RNG.standard_normal(3), q, frame_id)
+            s = tp.ImuSample(t, RNG.standard_normal(3), RNG.standard_normal(3), q, frame_id)
             for covs in (
                 {},
                 {"accel_cov": np.eye(3), "gyro_cov": RNG.standard_normal(9), "orientation_cov": np.eye(3)},
             ):
                 msg = m.imu_to_msg(T, s, **covs)
-                ref = bytes(ts.serialize_cdr(msg, m.MSGTYPE_IMU))
-                assert cdr.imu_to_cdr(s, **covs) == ref and cdr.MSG_TO_CDR[m.MSGTYPE_IMU](msg) == ref
-                _same_plain(cdr.imu_from_cdr(ref), m.imu_from_msg(ts.deserialize_cdr(ref, m.MSGTYPE_IMU)))
+                ref = bytes(ts.serialize_cdr(msg, tp.MSGTYPE_IMU))
+                assert cdr.imu_to_cdr(s, **covs) == ref and cdr.MSG_TO_CDR[tp.MSGTYPE_IMU](msg) == ref
+                _same_plain(cdr.imu_from_cdr(ref), m.imu_from_msg(ts.deserialize_cdr(ref, tp.MSGTYPE_IMU)))
         for status, service, cov_type in ((-2, 0, 0), (-1, 1, 1), (0, 15, 2), (2, 65535, 3)):
-            f = m.GnssFix(
+            f = tp.GnssFix(
                 t, 1.04, 0.18, 12.5, RNG.standard_normal((3, 3)), cov_type, status, service, frame_id
             )
             msg = m.fix_to_msg(T, f)
-            ref = bytes(ts.serialize_cdr(msg, m.MSGTYPE_NAVSATFIX))
-            assert cdr.fix_to_cdr(f) == ref and cdr.MSG_TO_CDR[m.MSGTYPE_NAVSATFIX](msg) == ref
-            _same_plain(cdr.fix_from_cdr(ref), m.fix_from_msg(ts.deserialize_cdr(ref, m.MSGTYPE_NAVSATFIX)))
+            ref = bytes(ts.serialize_cdr(msg, tp.MSGTYPE_NAVSATFIX))
+            assert cdr.fix_to_cdr(f) == ref and cdr.MSG_TO_CDR[tp.MSGTYPE_NAVSATFIX](msg) == ref
+            _same_plain(cdr.fix_from_cdr(ref), m.fix_from_msg(ts.deserialize_cdr(ref, tp.MSGTYPE_NAVSATFIX)))
 
 
 def _same_plain(a, b):
@@ -263,7 +264,8 @@ def _same_plain(a, b):
 
 
 def test_cdr_decoders_reject_big_endian_and_short_data():
-    ref = cdr.odom_to_cdr(m.Odom(1.0, "map", "b", *(np.zeros(n) for n in (3, 4, 3, 3)), np.eye(6), np.eye(6)))
+    odom = tp.Odom(1.0, "map", "b", *(np.zeros(n) for n in (3, 4, 3, 3)), np.eye(6), np.eye(6))
+    ref = cdr.odom_to_cdr(odom)
     with pytest.raises(ValueError):
         cdr.odom_from_cdr(b"\x00\x00" + ref[2:])  # big-endian encapsulation
     with pytest.raises((ValueError, Exception)):
@@ -276,14 +278,14 @@ def test_cdr_decoders_reject_big_endian_and_short_data():
 def _write(path: Path, n: int = 50) -> None:
     T = msg_types()
     with BagWriter(path) as w:
-        w.add_topic("/imu/data", m.MSGTYPE_IMU)
-        w.add_topic("/odom", m.MSGTYPE_ODOMETRY, "reliable")
+        w.add_topic("/imu/data", tp.MSGTYPE_IMU)
+        w.add_topic("/odom", tp.MSGTYPE_ODOMETRY, "reliable")
         for k in range(n):
             t = 100.0 + 0.01 * k
-            w.write("/imu/data", m.imu_to_msg(T, m.ImuSample(t, np.full(3, k), np.ones(3))), m.t_to_ns(t))
-            o = m.Odom(t, "map", "base_link", np.full(3, k), np.array([0, 0, 0, 1.0]), *np.zeros((2, 3)),
+            w.write("/imu/data", m.imu_to_msg(T, tp.ImuSample(t, np.full(3, k), np.ones(3))), tp.t_to_ns(t))
+            o = tp.Odom(t, "map", "base_link", np.full(3, k), np.array([0, 0, 0, 1.0]), *np.zeros((2, 3)),
                        np.eye(6), np.eye(6))  # fmt: skip
-            w.write_cdr("/odom", cdr.odom_to_cdr(o), m.t_to_ns(t))
+            w.write_cdr("/odom", cdr.odom_to_cdr(o), tp.t_to_ns(t))
 
 
 def test_bag_messages_are_lazy_and_copied_raw(tmp_path):
@@ -309,30 +311,30 @@ def test_bag_message_behaves_like_the_rosbags_message(tmp_path):
     _write(src, n=3)
     with BagReader(src) as r:
         _, ns, msg = next(iter(r.messages(["/odom"])))
-        plain = typestore().deserialize_cdr(msg.__cdr__, m.MSGTYPE_ODOMETRY)
-        assert msg.__msgtype__ == m.MSGTYPE_ODOMETRY
+        plain = typestore().deserialize_cdr(msg.__cdr__, tp.MSGTYPE_ODOMETRY)
+        assert msg.__msgtype__ == tp.MSGTYPE_ODOMETRY
         assert msg.child_frame_id == "base_link" and msg.__cdr__ is None  # decoded on first use
         # (rosbags messages with array fields cannot be compared with ==, so compare their repr)
         assert repr(msg) == repr(plain) and "pose" in dir(msg)
-        assert isinstance(decoded(msg), typestore().types[m.MSGTYPE_ODOMETRY])
+        assert isinstance(decoded(msg), typestore().types[tp.MSGTYPE_ODOMETRY])
         assert repr(pickle.loads(pickle.dumps(msg))) == repr(plain) == repr(copy.deepcopy(msg))
         with pytest.raises(AttributeError):
             _ = msg.no_such_field
         msg.child_frame_id = "changed"  # a modified message is written as modified
         with BagWriter(dst) as w:
-            w.add_topic("/odom", m.MSGTYPE_ODOMETRY)
+            w.add_topic("/odom", tp.MSGTYPE_ODOMETRY)
             w.write("/odom", msg, ns)
     with BagReader(dst) as r:
         assert next(iter(r.messages()))[2].child_frame_id == "changed"
 
 
 def test_corrupt_message_bytes_raise_bag_error_when_decoded(tmp_path):
-    msg = BagMessage(m.MSGTYPE_ODOMETRY, b"\x00\x01\x00\x00\x05", typestore(), tmp_path)
+    msg = BagMessage(tp.MSGTYPE_ODOMETRY, b"\x00\x01\x00\x00\x05", typestore(), tmp_path)
     with pytest.raises(bagmod.BagError, match="corrupt bag data"):
         _ = msg.header
     with pytest.raises(bagmod.BagError, match="not CDR"):
         with BagWriter(tmp_path / "w") as w:
-            w.add_topic("/odom", m.MSGTYPE_ODOMETRY)
+            w.add_topic("/odom", tp.MSGTYPE_ODOMETRY)
             w.write_cdr("/odom", b"xx", 1)
 
 

@@ -19,6 +19,7 @@ from insgps_ros import replay as replay_mod
 from insgps_ros.bag import BagReader, BagWriter
 from insgps_ros.graph import cdr
 from insgps_ros.graph import msgs as m
+from insgps_ros.graph import types as tp
 from insgps_ros.graph.blocks import (
     BLOCK_DECODE,
     Encoder,
@@ -68,7 +69,7 @@ def test_integrate_is_mechanise_step_by_step():
 
 def test_ins_step_block_equals_step():
     t, f, w = _samples(400)
-    samples = [m.ImuSample(float(tk), fk, wk) for tk, fk, wk in zip(t, f, w, strict=True)]
+    samples = [tp.ImuSample(float(tk), fk, wk) for tk, fk, wk in zip(t, f, w, strict=True)]
     samples.insert(150, samples[149])  # a duplicate stamp: dropped by both
     for free in (False, True):
         one, block = InsComponent(2.0, free=free), InsComponent(2.0, free=free)
@@ -93,17 +94,17 @@ def test_ins_step_block_equals_step():
 def test_imu_block_decoder_equals_the_message_decoder():
     t, f, w = _samples(50, t0=1.7e9)
     records = [
-        cdr.imu_to_cdr(m.ImuSample(float(tk), fk, wk, None, "imu_link"))
+        cdr.imu_to_cdr(tp.ImuSample(float(tk), fk, wk, None, "imu_link"))
         for tk, fk, wk in zip(t, f, w, strict=True)
     ]
     ns, fb, wb, frame = imu_block_from_cdr(records)
     for k, rec in enumerate(records):
         s = cdr.imu_from_cdr(rec)
-        assert m.t_to_ns(s.t) == ns[k] and frame == s.frame_id == "imu_link"
+        assert tp.t_to_ns(s.t) == ns[k] and frame == s.frame_id == "imu_link"
         assert np.array_equal(fb[k], s.f_ib_b) and np.array_equal(wb[k], s.w_ib_b)
-    other = cdr.imu_to_cdr(m.ImuSample(1.0, f[0], w[0], None, "imu_lonk"))
+    other = cdr.imu_to_cdr(tp.ImuSample(1.0, f[0], w[0], None, "imu_lonk"))
     assert imu_block_from_cdr([records[0], other]) is None  # two frame ids: per message
-    oriented = cdr.imu_to_cdr(m.ImuSample(1.0, f[0], w[0], np.array([0.0, 0.0, 0.0, 1.0]), "imu_link"))
+    oriented = cdr.imu_to_cdr(tp.ImuSample(1.0, f[0], w[0], np.array([0.0, 0.0, 0.0, 1.0]), "imu_link"))
     assert imu_block_from_cdr([records[0], oriented]) is None
 
 
@@ -112,14 +113,14 @@ def test_imu_samples_from_cdr_are_the_message_decoders_samples(n):
     """A few records one by one, many as a block: the same samples either way."""
     t, f, w = _samples(n, t0=1.7e9)
     records = [
-        cdr.imu_to_cdr(m.ImuSample(float(tk), fk, wk, None, "imu_link"))
+        cdr.imu_to_cdr(tp.ImuSample(float(tk), fk, wk, None, "imu_link"))
         for tk, fk, wk in zip(t, f, w, strict=True)
     ]
     got = imu_samples_from_cdr(records)
     want = [cdr.imu_from_cdr(r) for r in records]
     assert len(got) == n
     for a, b in zip(got, want, strict=True):
-        assert m.t_to_ns(a.t) == m.t_to_ns(b.t) and a.frame_id == b.frame_id == "imu_link"
+        assert tp.t_to_ns(a.t) == tp.t_to_ns(b.t) and a.frame_id == b.frame_id == "imu_link"
         assert np.array_equal(a.f_ib_b, b.f_ib_b) and np.array_equal(a.w_ib_b, b.w_ib_b)
 
 
@@ -131,19 +132,19 @@ def test_templates_and_arrays_equal_the_message_encoders():
         A = RNG.standard_normal((9, 9))
         states.append(FusedState(nav, RNG.standard_normal(3), A @ A.T, 1e-3, frame, 5, "base_link", "map"))
     odom, fix = fused_arrays(states)
-    ns = np.array([m.t_to_ns(s.t) for s in states])
+    ns = np.array([tp.t_to_ns(s.t) for s in states])
     odom_rows = OdomTemplate("map", "base_link").encode(ns, odom)
-    fix_rows = FixTemplate("base_link", m.STATUS_FIX, 5).encode(ns, fix)
+    fix_rows = FixTemplate("base_link", tp.STATUS_FIX, 5).encode(ns, fix)
     for k, s in enumerate(states):
         ref_o, ref_f = s.odom(), s.fix()
         got_o, got_f = cdr.odom_from_cdr(odom_rows[k].tobytes()), cdr.fix_from_cdr(fix_rows[k].tobytes())
         assert len(odom_rows[k]) == len(cdr.odom_to_cdr(ref_o))
         assert len(fix_rows[k]) == len(cdr.fix_to_cdr(ref_f))
-        assert m.t_to_ns(got_o.t) == m.t_to_ns(ref_o.t) and got_o.frame_id == "map"
+        assert tp.t_to_ns(got_o.t) == tp.t_to_ns(ref_o.t) and got_o.frame_id == "map"
         for name in ("position", "orientation_xyzw", "linear", "angular", "pose_cov", "twist_cov"):
             np.testing.assert_allclose(getattr(got_o, name), getattr(ref_o, name), rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose([got_f.lat_rad, got_f.lon_rad], [ref_f.lat_rad, ref_f.lon_rad], atol=1e-15)
-        assert abs(got_f.alt_m - ref_f.alt_m) < 1e-6 and got_f.service == 5 and got_f.status == m.STATUS_FIX
+        assert abs(got_f.alt_m - ref_f.alt_m) < 1e-6 and got_f.service == 5 and got_f.status == tp.STATUS_FIX
         np.testing.assert_allclose(got_f.cov_enu, ref_f.cov_enu, rtol=1e-12, atol=1e-12)
     ins = nav_arrays([s.nav for s in states], np.array([s.w_ib_b for s in states]))
     rows = OdomTemplate("earth", "base_link").encode(ns, ins)
@@ -159,7 +160,7 @@ def test_fused_runs_encode_as_their_states():
     frame = MapFrame.at(1.04, 0.18, 5.0)
     n = 30
     t = [1.7e9 + 0.01 * k for k in range(1, n + 1)]
-    m.STAMPS.remember_many(np.array([m.t_to_ns(x) for x in t]))
+    tp.STAMPS.remember_many(np.array([tp.t_to_ns(x) for x in t]))
     navs = [_state(x) for x in t]
     P = [A @ A.T for A in RNG.standard_normal((3, 9, 9))]
     index = np.repeat([0, 1, 2], 10)
@@ -184,11 +185,11 @@ def test_fused_runs_encode_as_their_states():
 @pytest.mark.parametrize("n", [2000, 5000])
 def test_write_block_writes_what_write_cdr_writes(tmp_path, n):
     t, f, w = _samples(n, t0=100.0)
-    records = [cdr.imu_to_cdr(m.ImuSample(float(tk), fk, wk)) for tk, fk, wk in zip(t, f, w, strict=True)]
-    ns = [m.t_to_ns(float(tk)) for tk in t]
+    records = [cdr.imu_to_cdr(tp.ImuSample(float(tk), fk, wk)) for tk, fk, wk in zip(t, f, w, strict=True)]
+    ns = [tp.t_to_ns(float(tk)) for tk in t]
     for name, block in (("one", False), ("block", True)):
         with BagWriter(tmp_path / name / "bag") as bw:
-            bw.add_topic("/imu/data", m.MSGTYPE_IMU, "sensor")
+            bw.add_topic("/imu/data", tp.MSGTYPE_IMU, "sensor")
             if block:
                 rows = np.frombuffer(b"".join(records), np.uint8).reshape(len(records), -1)
                 for a in range(0, len(rows), 700):
@@ -217,13 +218,13 @@ def _topics(out: Path) -> dict[str, list[tuple[int, np.ndarray | bytes]]]:
     with BagReader(out) as r:
         types = r.topics()
         for topic, ns, msg in r.messages():
-            if types[topic] == m.MSGTYPE_ODOMETRY:
+            if types[topic] == tp.MSGTYPE_ODOMETRY:
                 o = m.odom_from_msg(msg)
                 value = np.r_[o.position, o.linear, o.orientation_xyzw, o.pose_cov.ravel()]
-            elif types[topic] == m.MSGTYPE_NAVSATFIX:
+            elif types[topic] == tp.MSGTYPE_NAVSATFIX:
                 f = m.fix_from_msg(msg)
                 value = np.r_[geodetic_to_ecef(f.lat_rad, f.lon_rad, f.alt_m), np.ravel(f.cov_enu)]
-            elif types[topic] == m.MSGTYPE_IMU:
+            elif types[topic] == tp.MSGTYPE_IMU:
                 i = m.imu_from_msg(msg)
                 value = np.r_[i.f_ib_b, i.w_ib_b] * 1e6  # (biases: compared as positions, scaled)
             else:
@@ -294,8 +295,8 @@ def test_record_blocks_are_the_raw_messages(bag, tmp_path):
     # A bag whose chunks overlap in time is read by rosbags' merge (the fallback), in its order.
     out = tmp_path / "overlap"
     with BagWriter(out) as w:
-        w.add_topic("/a", m.MSGTYPE_IMU, "sensor")
-        rec = cdr.imu_to_cdr(m.ImuSample(1.0, np.zeros(3), np.zeros(3)))
+        w.add_topic("/a", tp.MSGTYPE_IMU, "sensor")
+        rec = cdr.imu_to_cdr(tp.ImuSample(1.0, np.zeros(3), np.zeros(3)))
         big = 4000  # > 1 MiB of records: a chunk per call, the second one's stamps between the first's
         rows = np.frombuffer(rec * big, np.uint8).reshape(big, -1)
         w.write_block("/a", np.arange(big) * 2, rows)
@@ -326,12 +327,12 @@ def test_gate_check_run_accepts_what_check_accepts():
         k = a.check_run(t[i:], finite[i:])
         for j in range(i, i + k):  # the same samples, one by one
             gaps = b.gaps
-            sample = m.ImuSample(float(t[j]), np.zeros(3) if finite[j] else np.full(3, np.nan), np.zeros(3))
+            sample = tp.ImuSample(float(t[j]), np.zeros(3) if finite[j] else np.full(3, np.nan), np.zeros(3))
             assert b.check(sample) == OK and b.gaps == gaps
         assert (a.last_t, a.interval, a.missing, a.gaps) == (b.last_t, b.interval, b.missing, b.gaps)
         i += k
         if i < len(t):  # the one it left: check() for both
-            s = m.ImuSample(float(t[i]), np.zeros(3) if finite[i] else np.full(3, np.nan), np.zeros(3))
+            s = tp.ImuSample(float(t[i]), np.zeros(3) if finite[i] else np.full(3, np.nan), np.zeros(3))
             assert a.check(s) == b.check(s)
             i += 1
     assert a.counts == b.counts and a.gaps > 0 and a.counts["duplicate"] > 0

@@ -35,17 +35,9 @@ from insgps_ros.faults import (
     rewrite,
 )
 from insgps_ros.graph.fusion import FusionComponent
-from insgps_ros.graph.msgs import (
-    COVARIANCE_TYPE_UNKNOWN,
-    STATUS_UNKNOWN,
-    ImuSample,
-    diagnostics_from_msg,
-    fix_from_msg,
-    fix_to_msg,
-    imu_from_msg,
-    imu_to_msg,
-)
+from insgps_ros.graph.msgs import diagnostics_from_msg, fix_from_msg, fix_to_msg, imu_from_msg, imu_to_msg
 from insgps_ros.graph.params import parse
+from insgps_ros.graph.types import COVARIANCE_TYPE_UNKNOWN, STATUS_UNKNOWN, ImuSample
 from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
 
 

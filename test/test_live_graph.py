@@ -28,14 +28,13 @@ from sensor_msgs.msg import NavSatFix
 from insgps_ros.bag import BagReader
 from insgps_ros.demo_live import run_live
 from insgps_ros.graph.msgs import (
-    DIAG_ERROR,
     diagnostics_from_msg,
     odom_from_msg,
     stamp_to_ns,
     stamp_to_t,
-    t_to_ns,
     velocity_from_msg,
 )
+from insgps_ros.graph.types import DIAG_ERROR, t_to_ns
 from insgps_ros.nav.rotation import quat_to_dcm
 from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
 from insgps_ros.report import report_bag

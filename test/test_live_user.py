@@ -30,8 +30,8 @@ from rcl_interfaces.srv import GetParameters, ListParameters, SetParameters
 from sensor_msgs.msg import NavSatFix
 from test_readme import README_FUSION, ROOT
 
-from insgps_ros.graph.msgs import DIAG_WARN
 from insgps_ros.graph.params import FUSION, declared
+from insgps_ros.graph.types import DIAG_WARN
 from insgps_ros.replay import SIM_PARAMS_FILE, simulate_bag
 from insgps_ros.ros.common import DATUM_QOS, OUTPUT_QOS
 

@@ -18,10 +18,6 @@ from insgps_ros.bag import BagReader, BagWriter
 from insgps_ros.cli import main
 from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.msgs import (
-    COVARIANCE_TYPE_UNKNOWN,
-    STATUS_NO_FIX,
-    STATUS_UNKNOWN,
-    GnssFix,
     diagnostics_from_msg,
     fix_from_msg,
     fix_to_msg,
@@ -30,6 +26,7 @@ from insgps_ros.graph.msgs import (
     odom_from_msg,
 )
 from insgps_ros.graph.params import load_params, parse
+from insgps_ros.graph.types import COVARIANCE_TYPE_UNKNOWN, STATUS_NO_FIX, STATUS_UNKNOWN, GnssFix
 from insgps_ros.nav.rotation import dcm_to_euler, quat_to_dcm
 from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
 from insgps_ros.sim.scenario import load_scenario, simulate

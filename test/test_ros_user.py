@@ -20,19 +20,9 @@ from insgps_ros.analysis import Solution
 from insgps_ros.bag import BagReader, BagWriter, typestore
 from insgps_ros.graph.frames import MapFrame
 from insgps_ros.graph.fusion import FusionComponent
-from insgps_ros.graph.msgs import (
-    DIAG_WARN,
-    MSGTYPE_POSE_COV_STAMPED,
-    SERVICE_GPS,
-    MsgTypes,
-    PoseStamped,
-    fix_from_msg,
-    odom_from_msg,
-    pose_to_msg,
-    stamp_to_ns,
-    tf_from_msg,
-)
+from insgps_ros.graph.msgs import MsgTypes, fix_from_msg, odom_from_msg, pose_to_msg, stamp_to_ns, tf_from_msg
 from insgps_ros.graph.params import load_params, parse, rcl_scalar, read_yaml
+from insgps_ros.graph.types import DIAG_WARN, MSGTYPE_POSE_COV_STAMPED, SERVICE_GPS, PoseStamped
 from insgps_ros.nav.earth import geodetic_to_ecef
 from insgps_ros.nav.rotation import quat_to_dcm
 from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag

@@ -43,8 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from insgps_ros.graph.msgs import GnssFix, ImuSample
 from insgps_ros.graph.params import Value, imu_noise
+from insgps_ros.graph.types import GnssFix, ImuSample
 from insgps_ros.nav.alignment import LevelWindow, level_window
 from insgps_ros.nav.earth import OMEGA_IE, C_e_n, C_n_e, geodetic_to_ecef
 from insgps_ros.nav.rotation import euler_to_dcm, quat_mul_small, quat_to_dcm

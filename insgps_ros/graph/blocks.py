@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from insgps_ros.graph.cdr import fix_to_cdr, imu_from_cdr, odom_to_cdr
-from insgps_ros.graph.msgs import COVARIANCE_TYPE_KNOWN, STAMPS, STATUS_FIX, GnssFix, ImuSample, Odom
+from insgps_ros.graph.types import COVARIANCE_TYPE_KNOWN, STAMPS, STATUS_FIX, GnssFix, ImuSample, Odom
 from insgps_ros.nav.earth import OMEGA_IE, C_e_n, ecef_to_geodetic
 from insgps_ros.nav.rotation import dcm_to_quat
 from insgps_ros.nav.strapdown import NavState
@@ -103,7 +103,7 @@ def imu_samples_from_cdr(records: Sequence[bytes | memoryview]) -> list[ImuSampl
     """``sensor_msgs/Imu`` CDR records to samples: one numpy decode (:func:`imu_block_from_cdr`) where it can.
 
     The same samples as :func:`~insgps_ros.graph.cdr.imu_from_cdr` of each
-    record (the stamps remembered in :data:`~insgps_ros.graph.msgs.STAMPS`).
+    record (the stamps remembered in :data:`~insgps_ros.graph.types.STAMPS`).
     Fewer than :data:`BLOCK_DECODE` records are decoded one by one: cheaper, warm
     or cold (``bench/wakeup.py``: 2 records 13 / 287 us one by one, 51 / 491 us as a block).
     """
@@ -350,12 +350,12 @@ class Encoder:
         self._last_ns: tuple[list[float], NDArray] | None = None
 
     def _ns(self, t: list[float]) -> NDArray:
-        """:func:`~insgps_ros.graph.msgs.ts_to_ns` of ``t``, the last one's again if ``t`` is the same.
+        """:func:`~insgps_ros.graph.types.ts_to_ns` of ``t``, the last one's again if ``t`` is the same.
 
         (A host encodes ``/ins/odom``, ``/ins_free/odom`` and the fused outputs
         of the same samples one after the other.)
         """
-        from insgps_ros.graph.msgs import ts_to_ns
+        from insgps_ros.graph.types import ts_to_ns
 
         last = self._last_ns
         if last is not None and last[0] == t:
@@ -431,7 +431,7 @@ class Encoder:
         self, navs: Sequence[NavState], w_ib_b: NDArray, frame_id: str, child_frame_id: str
     ) -> tuple[NDArray, NDArray]:
         """``(stamps_ns, odometry_rows)`` of INS states (``/ins/odom``), rates (N, 3) rad/s."""
-        from insgps_ros.graph.msgs import ts_to_ns
+        from insgps_ros.graph.types import ts_to_ns
 
         ns = ts_to_ns([n.t for n in navs])
         return ns, self._odom(frame_id, child_frame_id).encode(ns, nav_arrays(navs, w_ib_b))

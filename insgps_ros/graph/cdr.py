@@ -1,7 +1,7 @@
 """CDR codecs of the IMU-rate messages: plain data straight to and from ROS 2 serialised bytes.
 
-The field mapping (plain data <-> message objects) is :mod:`insgps_ros.graph.msgs`;
-this module does the same for ``sensor_msgs/Imu``, ``sensor_msgs/NavSatFix`` and
+The field mapping (plain data of :mod:`insgps_ros.graph.types` <-> message objects) is
+:mod:`insgps_ros.graph.msgs`; this module does the same for ``sensor_msgs/Imu``, ``sensor_msgs/NavSatFix`` and
 ``nav_msgs/Odometry`` without message objects: the offline runner and the live
 nodes' IMU-rate paths (raw subscriptions and publishers) use it.
 """
@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from insgps_ros.graph.msgs import (
+from insgps_ros.graph.types import (
     _IDENTITY_XYZW,
     _NS_PER_S,
     _RAD2DEG,

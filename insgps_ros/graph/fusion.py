@@ -43,7 +43,8 @@ from insgps_ros.graph.align import Aligner
 from insgps_ros.graph.frames import MapFrame, OdomFrame, bias_to_imu, nav_to_fix, nav_to_odom, odom_to_nav
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting, fix_problem
 from insgps_ros.graph.ins import STAMP_TOLERANCE, InsComponent, SampleArrays, StateBlock, sample_arrays
-from insgps_ros.graph.msgs import (
+from insgps_ros.graph.params import ParameterError, Value, imu_error_states, imu_noise
+from insgps_ros.graph.types import (
     COVARIANCE_TYPE_DIAGONAL_KNOWN,
     COVARIANCE_TYPE_UNKNOWN,
     DIAG_ERROR,
@@ -58,7 +59,6 @@ from insgps_ros.graph.msgs import (
     PoseStamped,
     Transform,
 )
-from insgps_ros.graph.params import ParameterError, Value, imu_error_states, imu_noise
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
 from insgps_ros.nav.ekf import (
     BA,

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from insgps_ros.graph.msgs import (
+from insgps_ros.graph.types import (
     COVARIANCE_TYPE_DIAGONAL_KNOWN,
     COVARIANCE_TYPE_UNKNOWN,
     SERVICE_GPS,

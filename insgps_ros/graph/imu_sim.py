@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from insgps_ros.graph.frames import MapFrame
-from insgps_ros.graph.msgs import ImuSample, Odom
+from insgps_ros.graph.types import ImuSample, Odom
 from insgps_ros.nav.strapdown import NavState
 from insgps_ros.sim.scenario import SimulatedRun
 

@@ -22,7 +22,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from insgps_ros.graph.msgs import COVARIANCE_TYPE_UNKNOWN, STATUS_FIX, GnssFix, ImuSample
+from insgps_ros.graph.types import COVARIANCE_TYPE_UNKNOWN, STATUS_FIX, GnssFix, ImuSample
 from insgps_ros.nav.rotation import dcm_to_quat, euler_to_dcm, quat_to_dcm
 
 OK, INVALID, DUPLICATE, BACKWARD, LOOP = "ok", "invalid", "duplicate", "backward", "loop"

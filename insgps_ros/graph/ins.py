@@ -23,8 +23,8 @@ from numpy.typing import NDArray
 
 from insgps_ros.graph.frames import nav_to_odom, odom_to_nav
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
-from insgps_ros.graph.msgs import ImuSample, Odom
 from insgps_ros.graph.params import Value
+from insgps_ros.graph.types import ImuSample, Odom
 from insgps_ros.nav.strapdown import NavState, integrate, mechanise
 
 #: Stamps closer than this are the same instant, s (float stamps near Unix time resolve ~0.24 us).

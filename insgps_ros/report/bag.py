@@ -60,7 +60,7 @@ def against_fixes(fused: list, fixes: list, frame: Any, lever_arm_b: Sequence[fl
         ``n``, ``median_h``, ``p95_h``, ``max_h`` (m), ``inside_3sigma`` (fraction,
         NaN if no fix states a covariance); empty without fused output or fixes.
     """
-    from insgps_ros.graph.msgs import COVARIANCE_TYPE_UNKNOWN
+    from insgps_ros.graph.types import COVARIANCE_TYPE_UNKNOWN
     from insgps_ros.nav.earth import geodetic_to_ecef
     from insgps_ros.nav.rotation import quat_to_dcm
 

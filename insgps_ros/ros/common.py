@@ -37,8 +37,9 @@ from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
 
-from insgps_ros.graph.msgs import DIAG_ERROR, DIAG_WARN, MsgTypes, ns_to_t
+from insgps_ros.graph.msgs import MsgTypes
 from insgps_ros.graph.params import ParameterError, Value, check_value
+from insgps_ros.graph.types import DIAG_ERROR, DIAG_WARN, ns_to_t
 from insgps_ros.ros import schema
 from insgps_ros.ros.args import split_ros_args
 from insgps_ros.ros.executor import LeanExecutor

@@ -43,8 +43,8 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
 
     from insgps_ros.graph.cdr import imu_to_cdr, odom_to_cdr
     from insgps_ros.graph.imu_sim import ImuSimComponent
-    from insgps_ros.graph.msgs import ns_to_t, t_to_ns
     from insgps_ros.graph.params import IMU_SIM, ParameterError
+    from insgps_ros.graph.types import ns_to_t, t_to_ns
     from insgps_ros.ros.common import (
         CLOCK_QOS,
         OUTPUT_QOS,
