@@ -18,6 +18,7 @@ import yaml
 
 pytest.importorskip("rclpy")
 
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TwistWithCovarianceStamped
 from live import Listener, NodeProcess
@@ -38,7 +39,7 @@ from insgps_ros.graph.types import DIAG_ERROR, t_to_ns
 from insgps_ros.nav.rotation import quat_to_dcm
 from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
 from insgps_ros.report import report_bag
-from insgps_ros.ros.common import OUTPUT_QOS, SENSOR_QOS
+from insgps_ros.ros.common import OUTPUT_QOS, SENSOR_QOS, START_TIME_QOS, START_TIME_TOPIC
 from insgps_ros.sim.scenario import GNSS_VELOCITY_TOPIC, load_scenario, load_scenario_dict, simulate
 
 pytestmark = pytest.mark.live  # node processes over DDS: make test runs these alone
@@ -266,27 +267,36 @@ def test_live_bringup_publishes_the_simulated_gnss_velocity_and_fuses_it(domain_
 
 
 def test_gps_sim_node_alone_publishes_the_velocities_only_with_a_velocity_receiver(domain_id, tmp_path):
-    """gps_sim_node as its own process (no gnss_velocity_topic: /gps/vel), scenario time zero given."""
+    """gps_sim_node as its own process (no gnss_velocity_topic: /gps/vel), on the test's /sim/start_time.
+
+    The test stands in for imu_sim_node: once the node's publishers are matched it announces scenario
+    time zero (one second ahead) on the latched /sim/start_time, as imu_sim_node does.
+    """
     yaml_path = _shortened("paper_planar", 15.0, tmp_path, velocity_sigma=0.1, outages=[[5.0, 9.0]])
     with Listener(domain_id) as ls:
         ls.listen(GNSS_VELOCITY_TOPIC, TwistWithCovarianceStamped, SENSOR_QOS)
         ls.listen("/gps/fix", NavSatFix, SENSOR_QOS)
-        t0 = float(round(time.time() + 8.0))  # the node starts (and is discovered) meanwhile
-        args = ["--ros-args", "-p", f"scenario:={yaml_path}", "-p", f"sim.start_time:={t0}"]
+        start = ls.publisher(START_TIME_TOPIC, Time, START_TIME_QOS)
+        args = ["--ros-args", "-p", f"scenario:={yaml_path}"]
         with NodeProcess("gps_sim_node", *args, domain_id=domain_id) as node:
-            assert ls.wait_for_publishers(GNSS_VELOCITY_TOPIC, timeout=60), node.output()
-            assert time.time() < t0, "gps_sim_node took too long to start: raise the 8 s"
-            assert node.wait_for_text("scenario finished", timeout=60), node.output()
+            for topic in (GNSS_VELOCITY_TOPIC, "/gps/fix"):
+                assert ls.wait_for_publishers(topic, timeout=60), node.output()
+            assert ls.wait_for_subscribers(start, timeout=60), node.output()
+            t0_ns = time.time_ns() + 1_000_000_000
+            stamp = Time(sec=t0_ns // 1_000_000_000, nanosec=t0_ns % 1_000_000_000)
+            start.publish(stamp)
+            assert node.wait_for_text("scenario finished", timeout=90), node.output()
             ls.wait_quiet(GNSS_VELOCITY_TOPIC, 2.0, timeout=10)
             assert node.interrupt() == 0, node.output()
-        _velocities_match_the_simulator([m for _, m in ls.messages(GNSS_VELOCITY_TOPIC)], yaml_path, t0)
+        received = [m for _, m in ls.messages(GNSS_VELOCITY_TOPIC)]
+        _velocities_match_the_simulator(received, yaml_path, stamp_to_t(stamp))
         assert len(ls.messages("/gps/fix")) >= 15  # NO_FIX epochs inside the outage too
         # A receiver without velocity: no /gps/vel publisher.
         deadline = time.monotonic() + 30.0  # the first node's publisher leaves the graph
         while ls.publishers_info(GNSS_VELOCITY_TOPIC) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert not ls.publishers_info(GNSS_VELOCITY_TOPIC), ls.publishers_info(GNSS_VELOCITY_TOPIC)
-        plain = ["--ros-args", "-p", "scenario:=paper_planar", "-p", f"sim.start_time:={t0}"]
+        plain = ["--ros-args", "-p", "scenario:=paper_planar"]
         with NodeProcess("gps_sim_node", *plain, domain_id=domain_id) as node:
             assert ls.wait_for_publishers("/gps/fix", timeout=60), node.output()
             assert node.wait_for_text("GNSS epochs", timeout=60), node.output()
