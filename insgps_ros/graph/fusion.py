@@ -735,7 +735,8 @@ class FusionComponent:
         self._velocities.append(vel)
         while self._velocities[0].t < vel.t - float(self.values["ins.buffer_length"]):
             self._velocities.popleft()  # no state for that long: nothing to fuse them with
-            self.counters.fixes_too_old += self.aligned
+            if self.aligned:
+                self.counters.fixes_too_old += 1
         return self._take_velocities()
 
     def _take_velocities(self) -> FusionOutput:
