@@ -498,7 +498,7 @@ class _BlockGraph:
         self._free: list[tuple[list[float], NDArray, NDArray, NDArray, NDArray]] = []
         #: Samples the free INS has not integrated yet: once it is initialised it ignores every
         #: correction, so it takes them a write at a time (longer blocks integrate faster).
-        self._free_in: list[tuple[list[ImuSample], SampleArrays | None]] = []
+        self._free_in: list[tuple[Sequence[ImuSample], SampleArrays | None]] = []
         self._unwritten = 0  # IMU samples processed since the last write
 
     def add_records(self, block: RecordBlock, a: int, e: int, kinds: NDArray, copied: dict[str, str]) -> None:
@@ -597,12 +597,17 @@ class _BlockGraph:
         parts, self._free_in = self._free_in, []
         if not parts:
             return
-        samples = [s for p, _ in parts for s in p]
-        arrays = None
-        if all(a is not None for _, a in parts):
-            arrays = SampleArrays(
-                *(np.concatenate([getattr(a, k) for _, a in parts]) for k in ("t", "f", "w", "finite"))
-            )
+        samples, arrays = parts[0]
+        if len(parts) > 1:
+            lengths = [len(s) for s, _ in parts]
+            part = np.repeat(np.arange(len(parts)), lengths).tolist()
+            index = np.concatenate([np.arange(n) for n in lengths]).tolist()
+            samples = Rows(lambda p, i: parts[p][0][i], part, index)  # (made where the INS reads one)
+            arrays = None
+            if all(a is not None for _, a in parts):
+                arrays = SampleArrays(
+                    *(np.concatenate([getattr(a, k) for _, a in parts]) for k in ("t", "f", "w", "finite"))
+                )
         free = self.ins_free.step_block(samples, arrays)
         if len(free):
             self._free.append(free.arrays())
