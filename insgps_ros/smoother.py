@@ -134,7 +134,7 @@ from insgps_ros.nav.ekf import BA, BG, N_INS_STATES, ErrorStateEKF, correct_nav,
 from insgps_ros.nav.imu_model import compensate
 from insgps_ros.nav.loosely_coupled import FilterConfig
 from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm
-from insgps_ros.nav.strapdown import NavState, mechanise
+from insgps_ros.nav.strapdown import NavState, integrate, mechanise
 
 if TYPE_CHECKING:
     from insgps_ros.bag import BagWriter
@@ -542,14 +542,16 @@ class _Samples:
         self.t = np.empty(256)
         self.x = np.empty((256, 18))  # r, v, C (row-major), raw angular rate
 
-    def append(self, nav: NavState, w_raw: NDArray) -> None:
-        if self.n == len(self.t):
-            self.t = np.concatenate([self.t, np.empty(self.n)])
-            self.x = np.concatenate([self.x, np.empty((self.n, 18))])
-        self.t[self.n] = nav.t
-        row = self.x[self.n]
-        row[0:3], row[3:6], row[6:15], row[15:18] = nav.r_e, nav.v_e, nav.C_b_e.reshape(9), w_raw
-        self.n += 1
+    def extend(self, t: NDArray, r_e: NDArray, v_e: NDArray, C_b_e: NDArray, w_raw: NDArray) -> None:
+        """Append states given as arrays: t (N,), r_e (N, 3), v_e (N, 3), C_b_e (N, 3, 3), raw rate (N, 3)."""
+        n, m = self.n, len(t)
+        while n + m > len(self.t):
+            self.t = np.concatenate([self.t, np.empty(len(self.t))])
+            self.x = np.concatenate([self.x, np.empty((len(self.x), 18))])
+        self.t[n : n + m] = t
+        x = self.x[n : n + m]
+        x[:, 0:3], x[:, 3:6], x[:, 6:15], x[:, 15:18] = r_e, v_e, C_b_e.reshape(-1, 9), w_raw
+        self.n = n + m
 
     def nav(self, i: int) -> NavState:
         row = self.x[i]
@@ -580,6 +582,8 @@ class _Pass:
         self.t = np.array(records["t"])
         self._linked = np.array(smoothed["linked"])
         self.samples = _Samples()
+        #: The interval's samples not integrated yet, raw ``(t, f_ib_b, w_ib_b)`` (:meth:`_integrate`).
+        self._pending: list[tuple[float, NDArray, NDArray]] = []
         self.k = -1
         self.nav: NavState | None = None  # latest re-integrated state
         self.b_a = np.zeros(3)
@@ -644,6 +648,7 @@ class _Pass:
         ekf.Phi_since = np.eye(self.n)
         self._phi_ref = ekf.Phi_since
         self.samples.clear()
+        self._pending.clear()
         self._nodes = [(float(self.t[k]), np.zeros(self.n), P[:_N_NAV, :_N_NAV].copy())]
         if self.linked(k):
             tri, nxt = self.tri, self.R[k + 1]
@@ -663,19 +668,54 @@ class _Pass:
         return not self.linked(self.k)
 
     def step(self, s: ImuSample) -> SmoothedState | None:
-        """Integrate one sample; returns its output in the tail, else buffers it."""
+        """Integrate one sample and return its output in the tail; inside an interval, buffer it
+        (:meth:`finish` integrates the interval at once)."""
         assert self.nav is not None
+        if not self.tail:
+            self._pending.append((s.t, s.f_ib_b, s.w_ib_b))
+            return None
         f = compensate(np.asarray(s.f_ib_b, float), self.b_a, self.s_a)
         w_raw = np.asarray(s.w_ib_b, float)
         w = compensate(w_raw, self.b_g, self.s_g) if self.G_g is None else self.G_g @ (w_raw - self.b_g)
         self.ekf.predict(self.nav, f, s.t - self.nav.t, w)
         self.nav = mechanise(self.nav, f, w, s.t)
-        if self.tail:
-            P = self.ekf.P[:_N_NAV, :_N_NAV].copy()
-            return SmoothedState(s.t, self.nav, self.b_a, self.b_g, w, P)
-        self.samples.append(self.nav, w_raw)
-        self._node_if_flushed()
-        return None
+        P = self.ekf.P[:_N_NAV, :_N_NAV].copy()
+        return SmoothedState(s.t, self.nav, self.b_a, self.b_g, w, P)
+
+    def _integrate(self) -> None:
+        """The buffered samples of the interval: integrated in one call, the covariance propagated
+        with them (a :meth:`~ErrorStateEKF.predict_many` per propagation interval: the smoothed
+        correction and covariance at each propagation, :meth:`_node_if_flushed`)."""
+        pending, self._pending = self._pending, []
+        if not pending:
+            return
+        assert self.nav is not None
+        nav, ekf = self.nav, self.ekf
+        t = np.array([x[0] for x in pending])
+        f_raw = np.array([x[1] for x in pending], float)
+        w_raw = np.array([x[2] for x in pending], float)
+        f = compensate(f_raw, self.b_a, self.s_a)
+        w = compensate(w_raw, self.b_g, self.s_g) if self.G_g is None else (w_raw - self.b_g) @ self.G_g.T
+        r, v, C = integrate(nav, t, f, w)
+        C_prev = np.concatenate([nav.C_b_e[None], C[:-1]])
+        r_prev = np.concatenate([nav.r_e[None], r[:-1]])
+        tau = np.diff(t, prepend=nav.t).tolist()
+        # The samples that close a propagation interval (as predict_many counts: from the epoch, whose
+        # flush left nothing accumulated).
+        ends, acc = [], 0.0
+        for j, tj in enumerate(tau):
+            acc += tj
+            if acc >= ekf.propagation_interval:
+                ends.append(j + 1)
+                acc = 0.0
+        a = 0
+        for b in [*ends, len(t)]:
+            if b > a:
+                ekf.predict_many(C_prev[a:b], r_prev[a:b], f[a:b], tau[a:b], w[a:b])
+                self.samples.extend(t[a:b], r[a:b], v[a:b], C[a:b], w_raw[a:b])
+                self._node_if_flushed()
+            a = b
+        self.nav = NavState(float(t[-1]), r[-1], v[-1], C[-1])
 
     def _node_if_flushed(self) -> None:
         """After a propagation of the covariance: the smoothed correction and covariance there."""
@@ -693,6 +733,7 @@ class _Pass:
 
     def finish(self) -> Iterator[SmoothedState]:
         """The last buffered sample is at epoch ``k + 1``: emit the interval, start the next one."""
+        self._integrate()
         self.ekf.flush()  # as the forward filter before its update at t_{k+1}
         self._node_if_flushed()
         k, m = self.k, self.samples.n
@@ -743,6 +784,7 @@ class _Pass:
 
     def abandon(self) -> Iterator[SmoothedState]:
         """The samples ended inside an interval: emit what is buffered, unsmoothed beyond the epoch."""
+        self._integrate()
         for i in range(self.samples.n):
             nav = self.samples.nav(i)
             P = self.ekf.P[:_N_NAV, :_N_NAV].copy()
