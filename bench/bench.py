@@ -96,6 +96,7 @@ class Config:
     live: tuple[tuple[float, str, float | None], ...] = LIVE_RUNS
     live_duration: float = LIVE_DURATION
     replay_repeats: int = 3  # (a) in this many fresh processes: the least CPU time is reported (as timeit)
+    smooth: bool = True  # (a) once more with the smoother (``insgps replay --smooth``)
 
     @classmethod
     def offline(cls, work: Path, repeats: int = 3) -> Config:
@@ -155,12 +156,12 @@ def _env() -> dict[str, str]:
 # --------------------------------------------------------------------------- (a), (c): replay
 
 
-def child_replay(bag: str, out: str, params: str) -> dict[str, Any]:
+def child_replay(bag: str, out: str, params: str, smooth: bool = False) -> dict[str, Any]:
     """Replay in this (fresh) process; what :func:`replay_in_subprocess` reads back."""
     from insgps_ros.replay import replay_bag
 
     t0, c0 = time.perf_counter(), time.process_time()
-    s = replay_bag(bag, out, params)
+    s = replay_bag(bag, out, params, smooth=smooth)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {
         "wall_s": wall,
@@ -186,8 +187,9 @@ def peak_rss_mb() -> float:
     return rss / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)
 
 
-def replay_in_subprocess(bag: Path, out: Path, keep: bool = False) -> dict[str, Any]:
-    """Replay ``bag`` into ``out`` in a fresh Python process; wall/CPU time, samples, peak RSS."""
+def replay_in_subprocess(bag: Path, out: Path, keep: bool = False, smooth: bool = False) -> dict[str, Any]:
+    """Replay ``bag`` into ``out`` in a fresh Python process (``insgps replay --smooth`` with ``smooth``);
+    wall/CPU time, samples, peak RSS."""
     from insgps_ros.replay import SIM_PARAMS_FILE
 
     if out.exists():
@@ -199,6 +201,7 @@ def replay_in_subprocess(bag: Path, out: Path, keep: bool = False) -> dict[str, 
         str(bag),
         str(out),
         str(bag / SIM_PARAMS_FILE),
+        *(["--smooth"] if smooth else []),
     ]
     proc = subprocess.run(cmd, check=True, capture_output=True, text=True, env=_env())
     result = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -525,6 +528,9 @@ def run(config: Config, log: Any = print) -> dict[str, Any]:
         rows = path_rows(out)
         results["accuracy"] = {"rms_h_m": truth_rms(out, rows), "epochs": len(rows), "status": "no reference"}
     shutil.rmtree(out, ignore_errors=True)
+    if config.smooth:
+        log("(a) and with --smooth")
+        results["replay_smooth"] = replay_in_subprocess(bag, out, smooth=True)
 
     results["timing"] = {}
     for rate, duration in config.timing.items():
@@ -607,6 +613,12 @@ def format_table(res: dict[str, Any]) -> str:
         cpus = ", ".join(f"{c:.1f}" for c in a["cpu_s_all"])
         walls = ", ".join(f"{c:.1f}" for c in a["wall_s_all"])
         lines.append(f"    {a['runs']} runs, the one of least CPU time shown; CPU {cpus} s, wall {walls} s")
+    if "replay_smooth" in res:
+        sm = res["replay_smooth"]
+        lines.append(
+            f"    with --smooth: CPU {sm['cpu_s']:.1f} s, {sm['cpu_s'] / a['cpu_s']:.2f}x the forward "
+            f"replay's, {sm['realtime_factor_cpu']:.1f}x real time"
+        )
     if res["timing"]:
         lines += [
             "",
@@ -703,9 +715,10 @@ def main(argv: list[str] | None = None) -> int:
         help="replay and record the reference paths (with the code before an optimisation)",
     )
     p.add_argument("--child-replay", nargs=3, metavar=("BAG", "OUT", "PARAMS"), help=argparse.SUPPRESS)
+    p.add_argument("--smooth", action="store_true", help=argparse.SUPPRESS)  # (with --child-replay)
     args = p.parse_args(argv)
     if args.child_replay:
-        print(json.dumps(child_replay(*args.child_replay)))
+        print(json.dumps(child_replay(*args.child_replay, smooth=args.smooth)))
         return 0
     if args.write_reference:
         for duration in REFERENCE_DURATIONS:

@@ -57,6 +57,8 @@ def test_bench_functions_and_table(tiny, tmp_path, monkeypatch):
     assert replay["bag_duration_s"] == pytest.approx(20.0, abs=0.05)
     assert replay["realtime_factor"] > 1.0 and 50.0 < replay["peak_rss_mb"] < 1000.0
     assert replay["written"]["/odometry/filtered"] > 1000
+    smoothed = bench.replay_in_subprocess(tiny, tmp_path / "smoothed", smooth=True)
+    assert smoothed["written"]["/odometry/smoothed"] > 1000 and not (tmp_path / "smoothed").exists()
     rows = bench.path_rows(tmp_path / "out")
     assert 10 <= len(rows) <= 20 and all(len(r) == 7 for r in rows)
     assert bench.truth_rms(tmp_path / "out", rows) < 20.0
@@ -75,6 +77,7 @@ def test_bench_functions_and_table(tiny, tmp_path, monkeypatch):
         "scenario": bench.SCENARIO,
         "seed": bench.SEED,
         "replay": replay,
+        "replay_smooth": smoothed,
         "timing": timing,
         "memory": {"20": replay["peak_rss_mb"], "3600": replay["peak_rss_mb"]},
         "accuracy": {"status": "no reference", "rms_h_m": 1.0},
@@ -91,7 +94,8 @@ def test_bench_functions_and_table(tiny, tmp_path, monkeypatch):
         ],
     }
     table = bench.format_table(results)
-    for text in ("(a) offline replay", "x real time", "(b) ins + fusion", "400 Hz", "(c) peak RSS", "60 min"):
+    want = ("(a) offline replay", "x real time", "with --smooth: CPU", "(b) ins + fusion", "400 Hz", "60 min")
+    for text in want:
         assert text in table
     assert "spin_period 0.02 s (default): 4.5 % (target <= 5 %: met); zero loss: met" in table
 
