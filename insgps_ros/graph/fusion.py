@@ -1,6 +1,6 @@
 """ROS-free logic of ``fusion_node``: the loosely coupled EKF and the closed loop.
 
-Inputs (``on_*`` methods, plain data from :mod:`insgps_ros.graph.msgs`):
+Inputs (``on_*`` methods, plain data of :mod:`insgps_ros.graph.types`):
 ``/imu/data``, ``/gps/fix`` and, with ``ins.mode: external``, ``/ins/odom``.
 With ``ins.mode: internal`` the fusion hosts an :class:`InsComponent` itself
 and applies its corrections in-process. Every method returns a
