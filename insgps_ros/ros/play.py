@@ -59,6 +59,10 @@ NODE_NAME = "insgps_play"
 DISCOVERY_SETTLE = 1.0
 #: At the end, seconds for the reliable publishers' messages to be acknowledged.
 ACK_TIMEOUT = 5.0
+#: Then, seconds the participant stays before it is destroyed, for the best-effort messages still on
+#: their way: a reader takes a shared-memory sample from the writer's segment, and a player that
+#: closed at once lost its last message (one fix in 4 of 8 runs of test_play's remap test).
+LINGER = 0.5
 #: rmw's infinite duration (``RMW_DURATION_INFINITE``), ns.
 _INFINITE_NS = 2**63 - 1
 
@@ -305,6 +309,7 @@ def play(
                             _note(
                                 err, f"warning: reliable messages not acknowledged within {ACK_TIMEOUT:g} s"
                             )
+                        time.sleep(LINGER)
                     except KeyboardInterrupt:
                         pass
                     finally:
