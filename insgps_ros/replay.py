@@ -28,7 +28,7 @@ from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter, RecordBlo
 from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
 from insgps_ros.graph.cdr import diagnostics_to_cdr, fix_to_cdr, imu_from_cdr, imu_to_cdr, odom_to_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
-from insgps_ros.graph.fusion import EpochRecord, FusedRun, FusedState, FusionComponent, FusionOutput, InsRun
+from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.history import Rows
 from insgps_ros.graph.imu_sim import ImuSimComponent
@@ -44,6 +44,7 @@ from insgps_ros.graph.msgs import (
     velocity_from_msg,
     velocity_to_msg,
 )
+from insgps_ros.graph.outputs import EpochRecord, FusedRun, FusedState, FusionOutput, InsRun
 from insgps_ros.graph.params import FUSION, INS, imu_error_states, load_params
 from insgps_ros.graph.types import (
     MSGTYPE_DIAGNOSTIC_ARRAY,

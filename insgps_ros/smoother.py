@@ -127,8 +127,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from insgps_ros.graph.fusion import EpochRecord
 from insgps_ros.graph.ins import STAMP_TOLERANCE
+from insgps_ros.graph.outputs import EpochRecord
 from insgps_ros.graph.types import MSGTYPE_NAVSATFIX, MSGTYPE_ODOMETRY, ImuSample
 from insgps_ros.nav.ekf import BA, BG, N_INS_STATES, ErrorStateEKF, correct_nav, gyro_compensation
 from insgps_ros.nav.imu_model import compensate
@@ -913,8 +913,8 @@ def smooth_into_bag(
     """
     from insgps_ros.bag import BagReader
     from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
-    from insgps_ros.graph.fusion import FusedRun
     from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
+    from insgps_ros.graph.outputs import FusedRun
     from insgps_ros.graph.types import SERVICE_GPS
 
     if len(store) == 0:

@@ -32,8 +32,8 @@ from insgps_ros.graph.blocks import (
     nav_arrays,
 )
 from insgps_ros.graph.frames import MapFrame, nav_to_odom
-from insgps_ros.graph.fusion import FusedRun, FusedState, InsRun
 from insgps_ros.graph.ins import InsComponent
+from insgps_ros.graph.outputs import FusedRun, FusedState, InsRun
 from insgps_ros.nav import strapdown
 from insgps_ros.nav.earth import geodetic_to_ecef
 from insgps_ros.nav.rotation import euler_to_dcm

@@ -12,12 +12,12 @@ import pytest
 from insgps_ros import smoother
 from insgps_ros.bag import BagReader, BagWriter
 from insgps_ros.cli import main
-from insgps_ros.graph.fusion import EpochRecord
 from insgps_ros.graph.msgs import fix_from_msg, odom_from_msg
+from insgps_ros.graph.outputs import EpochRecord
 from insgps_ros.nav.strapdown import NavState
 from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
 from insgps_ros.report import smoothing_comparison, solutions_from_bag
-from insgps_ros.report.consistency import _consistency
+from insgps_ros.report.consistency import nees_stats
 from insgps_ros.smoother import EpochStore, bytes_per_epoch, bytes_per_hour, rts_backward
 
 AFTER = 30.0  # convergence of the forward filter, s (as the report)
@@ -241,7 +241,7 @@ def _stats(out: Path, lever) -> tuple[dict, dict]:
         s.t = s.t - t0
     outages = tuple((a - t0, c - t0) for a, c in b.outages)
     cmp = smoothing_comparison(b.solutions["fused"], b.solutions["smoothed"], outages, AFTER)
-    return cmp, _consistency(b.solutions["smoothed"], AFTER)
+    return cmp, nees_stats(b.solutions["smoothed"], AFTER)
 
 
 def test_straight_run_spilled_to_disk(tmp_path, monkeypatch):

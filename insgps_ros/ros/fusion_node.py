@@ -42,9 +42,10 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
 
     from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
     from insgps_ros.graph.cdr import fix_from_cdr, fix_to_cdr, imu_to_cdr, odom_from_cdr, odom_to_cdr
-    from insgps_ros.graph.fusion import FusionComponent, FusionOutput
+    from insgps_ros.graph.fusion import FusionComponent
     from insgps_ros.graph.inputs import StampSkew
     from insgps_ros.graph.msgs import diagnostics_to_msg, pose_from_msg, tf_to_msg, velocity_from_msg
+    from insgps_ros.graph.outputs import FusionOutput
     from insgps_ros.graph.params import FUSION, ParameterError, check_value
     from insgps_ros.graph.types import ns_to_t
     from insgps_ros.ros import schema
