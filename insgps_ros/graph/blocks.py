@@ -27,17 +27,24 @@ import numpy as np
 from numpy.typing import NDArray
 
 from insgps_ros.graph.cdr import fix_to_cdr, imu_from_cdr, odom_to_cdr
-from insgps_ros.graph.types import COVARIANCE_TYPE_KNOWN, STAMPS, STATUS_FIX, GnssFix, ImuSample, Odom
+from insgps_ros.graph.types import (
+    COVARIANCE_TYPE_KNOWN,
+    NS_PER_S,
+    RAD2DEG,
+    STAMPS,
+    STATUS_FIX,
+    GnssFix,
+    ImuSample,
+    Odom,
+)
 from insgps_ros.nav.earth import OMEGA_IE, C_e_n, ecef_to_geodetic
 from insgps_ros.nav.rotation import dcm_to_quat
 from insgps_ros.nav.strapdown import NavState
 
 if TYPE_CHECKING:
     from insgps_ros.graph.frames import MapFrame
-    from insgps_ros.graph.fusion import FusedRun, FusedState
+    from insgps_ros.graph.outputs import FusedRun, FusedState
 
-_NS_PER_S = 1_000_000_000
-_RAD2DEG = 180.0 / np.pi
 #: From this many IMU records on, :func:`imu_samples_from_cdr` decodes them as one numpy block.
 BLOCK_DECODE = 8
 
@@ -94,7 +101,7 @@ def imu_block_from_cdr(
         return None  # an orientation is given: per message
     sec = raw[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
     nsec = raw[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
-    ns = sec * _NS_PER_S + nsec
+    ns = sec * NS_PER_S + nsec
     frame_id = bytes(raw[0, 16 : 15 + n_str]).decode()
     return ns, np.ascontiguousarray(vals[:, 25:28]), np.ascontiguousarray(vals[:, 13:16]), frame_id
 
@@ -135,7 +142,7 @@ class _Template:
         rows = np.empty((n, self.size), np.uint8)
         rows[:] = self.bytes
         ns = np.asarray(ns, np.int64)
-        sec, nsec = np.divmod(ns, _NS_PER_S)
+        sec, nsec = np.divmod(ns, NS_PER_S)
         rows[:, 4:8] = sec.astype("<i4").view(np.uint8).reshape(n, 4)
         rows[:, 8:12] = nsec.astype("<u4").view(np.uint8).reshape(n, 4)
         return rows
@@ -330,8 +337,8 @@ def _fused_values(frame: MapFrame, c: _FusedColumns) -> tuple[NDArray, NDArray]:
     lat, lon, alt = ecef_to_geodetic(r)
     Cn = C_e_n(lat, lon)
     fix = np.empty((n, 12))
-    fix[:, 0] = lat * _RAD2DEG
-    fix[:, 1] = lon * _RAD2DEG
+    fix[:, 0] = lat * RAD2DEG
+    fix[:, 1] = lon * RAD2DEG
     fix[:, 2] = alt
     fix[:, 3:12] = (Cn @ P[:, 0:3, 0:3] @ np.swapaxes(Cn, 1, 2)).reshape(n, 9)
     return odom, fix
@@ -384,7 +391,7 @@ class Encoder:
         ``states``: :class:`~insgps_ros.graph.fusion.FusedState` and
         :class:`~insgps_ros.graph.fusion.FusedRun` items in stamp order.
         """
-        from insgps_ros.graph.fusion import FusedRun
+        from insgps_ros.graph.outputs import FusedRun
 
         # Pieces of one map frame, service and frame ids: runs as they are, states a sequence at a time.
         groups: list[tuple[tuple, FusedState | FusedRun, list[_FusedColumns]]] = []

@@ -18,12 +18,12 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from insgps_ros.graph.types import (
-    _IDENTITY_XYZW,
-    _NS_PER_S,
-    _RAD2DEG,
+    IDENTITY_XYZW,
     MSGTYPE_IMU,
     MSGTYPE_NAVSATFIX,
     MSGTYPE_ODOMETRY,
+    NS_PER_S,
+    RAD2DEG,
     STAMPS,
     DiagStatus,
     GnssFix,
@@ -116,7 +116,7 @@ def _cdr_array(a: Any, n: int) -> bytes:
 
 
 def _stamp(t: float) -> tuple[int, int]:
-    return divmod(t_to_ns(t), _NS_PER_S)
+    return divmod(t_to_ns(t), NS_PER_S)
 
 
 def imu_to_cdr(
@@ -129,7 +129,7 @@ def imu_to_cdr(
     """:func:`imu_to_msg` straight to CDR bytes (``sensor_msgs/Imu``); same arguments."""
     parts, pos = _cdr_header(*_stamp(s.t), str(s.frame_id))
     if s.orientation_xyzw is None:
-        q, ocov = _IDENTITY_XYZW, _NO_ORIENTATION_COV
+        q, ocov = IDENTITY_XYZW, _NO_ORIENTATION_COV
     else:
         q, ocov = _floats(s.orientation_xyzw), _cdr_cov(orientation_cov, 9)
     parts += (
@@ -154,7 +154,7 @@ def fix_to_cdr(fix: GnssFix) -> bytes:
         _PAD[pad2],
         struct.pack("<H", int(fix.service)),
         _PAD[-pos % 8],
-        _D3.pack(float(fix.lat_rad) * _RAD2DEG, float(fix.lon_rad) * _RAD2DEG, float(fix.alt_m)),
+        _D3.pack(float(fix.lat_rad) * RAD2DEG, float(fix.lon_rad) * RAD2DEG, float(fix.alt_m)),
         _cdr_cov(fix.cov_enu, 9),
         struct.pack("<B", int(fix.cov_type)),
     )
@@ -274,7 +274,7 @@ def _cdr_begin(data: bytes | memoryview) -> tuple[int, str, int]:
     if n < 1:
         raise ValueError("bad CDR string")
     frame_id = bytes(data[16 : 15 + n]).decode()
-    return sec * _NS_PER_S + nanosec, frame_id, 12 + n
+    return sec * NS_PER_S + nanosec, frame_id, 12 + n
 
 
 def imu_from_cdr(data: bytes | memoryview) -> ImuSample:
@@ -311,8 +311,8 @@ def fix_from_cdr(data: bytes | memoryview) -> GnssFix:
     (cov_type,) = struct.unpack_from("<B", data, 4 + pos + 96)
     return GnssFix(
         t=STAMPS.remember(ns),
-        lat_rad=v[0] / _RAD2DEG,
-        lon_rad=v[1] / _RAD2DEG,
+        lat_rad=v[0] / RAD2DEG,
+        lon_rad=v[1] / RAD2DEG,
         alt_m=v[2],
         cov_enu=np.array(v[3:12]).reshape(3, 3),
         cov_type=cov_type,

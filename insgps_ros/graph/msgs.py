@@ -35,9 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from insgps_ros.graph.cdr import fix_from_cdr, imu_from_cdr, odom_from_cdr
 from insgps_ros.graph.types import (
-    _IDENTITY_XYZW,
-    _NS_PER_S,
-    _RAD2DEG,
+    IDENTITY_XYZW,
     MSGTYPE_DIAGNOSTIC_ARRAY,
     MSGTYPE_IMU,
     MSGTYPE_NAVSATFIX,
@@ -45,6 +43,8 @@ from insgps_ros.graph.types import (
     MSGTYPE_POSE_COV_STAMPED,
     MSGTYPE_TF,
     MSGTYPE_TWIST_COV_STAMPED,
+    NS_PER_S,
+    RAD2DEG,
     STAMPS,
     DiagStatus,
     GnssFix,
@@ -221,7 +221,7 @@ def stamp_to_ns(stamp: Any) -> int:
     int
         Time, ns.
     """
-    return int(stamp.sec) * _NS_PER_S + int(stamp.nanosec)
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
 
 
 def ns_to_stamp(types: MsgTypes, ns: int) -> Any:
@@ -238,7 +238,7 @@ def ns_to_stamp(types: MsgTypes, ns: int) -> Any:
     -------
     builtin_interfaces.msg.Time
     """
-    sec, nanosec = divmod(int(ns), _NS_PER_S)
+    sec, nanosec = divmod(int(ns), NS_PER_S)
     return types.Time(sec=sec, nanosec=nanosec)
 
 
@@ -371,7 +371,7 @@ def imu_to_msg(
     sensor_msgs.msg.Imu
     """
     if s.orientation_xyzw is None:
-        q = _IDENTITY_XYZW
+        q = IDENTITY_XYZW
         ocov = np.zeros(9)
         ocov[0] = -1.0
     else:
@@ -413,8 +413,8 @@ def fix_from_msg(msg: Any) -> GnssFix:
             pass
     return GnssFix(
         t=stamp_to_t(msg.header.stamp),
-        lat_rad=float(msg.latitude) / _RAD2DEG,
-        lon_rad=float(msg.longitude) / _RAD2DEG,
+        lat_rad=float(msg.latitude) / RAD2DEG,
+        lon_rad=float(msg.longitude) / RAD2DEG,
         alt_m=float(msg.altitude),
         cov_enu=_square(msg.position_covariance, 3),
         cov_type=int(msg.position_covariance_type),
@@ -444,8 +444,8 @@ def fix_to_msg(types: MsgTypes, fix: GnssFix) -> Any:
     return types.NavSatFix(
         header=_header(types, fix.t, fix.frame_id),
         status=types.NavSatStatus(status=int(fix.status), service=int(fix.service)),
-        latitude=float(fix.lat_rad) * _RAD2DEG,
-        longitude=float(fix.lon_rad) * _RAD2DEG,
+        latitude=float(fix.lat_rad) * RAD2DEG,
+        longitude=float(fix.lon_rad) * RAD2DEG,
         altitude=float(fix.alt_m),
         position_covariance=_flat(fix.cov_enu, 9),
         position_covariance_type=int(fix.cov_type),

@@ -119,9 +119,9 @@ DIAG_WARN = 1
 DIAG_ERROR = 2
 DIAG_STALE = 3
 
-_NS_PER_S = 1_000_000_000
-_RAD2DEG = 180.0 / math.pi
-_IDENTITY_XYZW = (0.0, 0.0, 0.0, 1.0)
+NS_PER_S = 1_000_000_000
+RAD2DEG = 180.0 / math.pi
+IDENTITY_XYZW = (0.0, 0.0, 0.0, 1.0)
 
 
 # --------------------------------------------------------------------------- time
@@ -152,7 +152,7 @@ class StampBook:
 
     def remember_many(self, ns: NDArray) -> list[float]:
         """:meth:`remember` of many stamps (int64 ns array): their float times, the same floats."""
-        sec, rem = np.divmod(np.asarray(ns, np.int64), _NS_PER_S)
+        sec, rem = np.divmod(np.asarray(ns, np.int64), NS_PER_S)
         ts = (sec.astype(float) + rem / 1e9).tolist()  # (ns_to_t's operations, element by element)
         new = self._new
         new.update(zip(ts, ns.tolist(), strict=True))
@@ -196,7 +196,7 @@ def t_to_ns(t: float) -> int:
         raise ValueError(f"time stamp must be finite, got {t}")
     sec = math.floor(t)
     # t - floor(t) is exact in binary floating point, so no precision is lost for large t.
-    return sec * _NS_PER_S + round((t - sec) * 1e9)
+    return sec * NS_PER_S + round((t - sec) * 1e9)
 
 
 def ts_to_ns(ts: Sequence[float]) -> NDArray:
@@ -220,7 +220,7 @@ def ns_to_t(ns: int) -> float:
     float
         Time, s (nearest float to ``ns`` * 1e-9 up to one rounding).
     """
-    sec, rem = divmod(int(ns), _NS_PER_S)
+    sec, rem = divmod(int(ns), NS_PER_S)
     return sec + rem / 1e9
 
 

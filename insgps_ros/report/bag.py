@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from insgps_ros.analysis import Solution
-from insgps_ros.report.consistency import _consistency
+from insgps_ros.report.consistency import nees_stats
 from insgps_ros.report.errors import plot_errors
 from insgps_ros.report.smoothing import plot_smoothing, smoothing_comparison
 from insgps_ros.report.trajectory import plot_trajectories
@@ -239,7 +239,7 @@ def report_bag(
         for key, sol in shifted.items():
             stats[key] = error_stats(sol, outages, after=after)
         if "smoothed" in shifted:
-            stats["smoothed"] |= _consistency(shifted["smoothed"], after)
+            stats["smoothed"] |= nees_stats(shifted["smoothed"], after)
             stats["smoothing"] = smoothing_comparison(shifted["fused"], shifted["smoothed"], outages, after)
     truth_enu = b.truth_enu if b.truth_enu is not None else np.zeros((0, 3))
     label = name.replace("_", " ")

@@ -99,7 +99,7 @@ def plot_nees(
 # ------------------------------------------------------------------------------------------------
 # Forward filter and smoother side by side
 # ------------------------------------------------------------------------------------------------
-def _consistency(sol: Solution, after: float) -> dict[str, float]:
+def nees_stats(sol: Solution, after: float) -> dict[str, float]:
     """Horizontal NEES statistics over ``t >= after`` (as :func:`insgps_ros.analysis.error_stats`)."""
     from insgps_ros.analysis import horizontal_nees
     from insgps_ros.nav.ekf import chi2_threshold

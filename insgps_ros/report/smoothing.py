@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from insgps_ros.analysis import Solution
-from insgps_ros.report.consistency import _consistency
+from insgps_ros.report.consistency import nees_stats
 from insgps_ros.report.style import (
     SIGMA,
     STYLES,
@@ -43,13 +43,13 @@ def smoothing_comparison(
         ``rms_ratio`` (smoothed / forward), and per outage ``start``, ``end``,
         ``max_h`` and ``rms_h`` as ``[forward, smoothed]`` with their ratios.
     """
-    fwd_nees = _consistency(forward, after)["nees_h_mean"] if forward.cov_enu is not None else float("nan")
+    fwd_nees = nees_stats(forward, after)["nees_h_mean"] if forward.cov_enu is not None else float("nan")
     sel_f, sel_s = forward.t >= after, smoothed.t >= after
     rms = [rms_of(horizontal_of(forward)[sel_f]), rms_of(horizontal_of(smoothed)[sel_s])]
     out: dict[str, Any] = {
         "rms_h": rms,
         "rms_ratio": rms[1] / rms[0] if rms[0] > 0 else float("nan"),
-        "nees_h_mean": [fwd_nees, _consistency(smoothed, after)["nees_h_mean"]],
+        "nees_h_mean": [fwd_nees, nees_stats(smoothed, after)["nees_h_mean"]],
         "outages": [],
     }
     for a, b in outages:
