@@ -56,8 +56,8 @@ from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from insgps_ros.bag.common import BagError, msg_types, one_line, typestore
 from insgps_ros.graph.cdr import MSG_TO_CDR
-from insgps_ros.graph.msgs import MsgTypes
 
 __all__ = [
     "QOS_LATCHED",
@@ -98,27 +98,6 @@ QOS_LATCHED = QOS_RELIABLE._replace(depth=1, durability=QosDurability.TRANSIENT_
 QOS_TF = QOS_RELIABLE._replace(depth=100)
 
 _QOS_BY_NAME = {"sensor": QOS_SENSOR, "reliable": QOS_RELIABLE, "latched": QOS_LATCHED, "tf": QOS_TF}
-
-
-class BagError(Exception):
-    """Unusable bag input or output; ``str(err)`` is one line for the user."""
-
-
-def _one_line(text: object, limit: int = 300) -> str:
-    s = " ".join(str(text).split())
-    return s if len(s) <= limit else s[: limit - 3] + "..."
-
-
-@cache
-def typestore() -> Typestore:
-    """The shared ROS 2 Jazzy rosbags typestore (cached)."""
-    return get_typestore(Stores.ROS2_JAZZY)
-
-
-@cache
-def msg_types() -> MsgTypes:
-    """Message factory over :func:`typestore`, for :mod:`insgps_ros.graph.msgs`."""
-    return MsgTypes.from_typestore(typestore())
 
 
 # --------------------------------------------------------------------------- writer
@@ -423,7 +402,7 @@ class BagWriter:
                 writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
             writer.open()
         except Exception as exc:
-            raise BagError(f"{self.path}: cannot create bag: {_one_line(exc)}") from exc
+            raise BagError(f"{self.path}: cannot create bag: {one_line(exc)}") from exc
         self._writer = writer
         self._mcap = _direct_mcap(writer)
         self._sigint.install()
@@ -449,7 +428,7 @@ class BagWriter:
         except Exception as exc:
             with suppress(Exception):
                 writer.abort()
-            raise BagError(f"{self.path}: could not finish bag: {_one_line(exc)}") from exc
+            raise BagError(f"{self.path}: could not finish bag: {one_line(exc)}") from exc
         finally:
             self._sigint.uninstall()
             self._sigint.release()
@@ -556,7 +535,7 @@ class BagWriter:
             try:
                 data = self.typestore.serialize_cdr(msg, conn.msgtype)
             except Exception as exc:
-                raise BagError(f"cannot serialise {conn.msgtype} for {topic}: {_one_line(exc)}") from exc
+                raise BagError(f"cannot serialise {conn.msgtype} for {topic}: {one_line(exc)}") from exc
         self._append(topic, conn, int(stamp_ns), data)
 
     def write_cdr(self, topic: str, data: bytes | memoryview, stamp_ns: int) -> None:
@@ -746,7 +725,7 @@ class BagReader:
         except BagError:
             raise
         except Exception as exc:
-            detail = _one_line(exc)
+            detail = one_line(exc)
             if "end magic" in detail:
                 detail = f"truncated or unfinished MCAP file ({detail}); `mcap recover` may salvage it"
             raise BagError(f"{p}: unreadable bag: {detail}") from exc
@@ -951,7 +930,7 @@ class BagReader:
         except BagError:
             raise
         except Exception as exc:
-            raise BagError(f"{self.path}: corrupt bag data: {_one_line(exc)}") from exc
+            raise BagError(f"{self.path}: corrupt bag data: {one_line(exc)}") from exc
 
     def _iter(self, reader: Reader, conns: list[Connection]) -> Iterator[tuple[str, int, BagMessage]]:
         ts, path = self.typestore, self.path
@@ -1251,7 +1230,7 @@ class BagMessage:
             try:
                 msg = self._typestore.deserialize_cdr(self._data, self.__msgtype__)
             except Exception as exc:
-                raise BagError(f"{self._path}: corrupt bag data: {_one_line(exc)}") from exc
+                raise BagError(f"{self._path}: corrupt bag data: {one_line(exc)}") from exc
             object.__setattr__(self, "_msg", msg)
         return msg
 
