@@ -331,7 +331,7 @@ def test_output_rate_decimates_the_fused_outputs(bag, tmp_path):
 
 def test_record_blocks_are_the_raw_messages(bag, tmp_path):
     """The chunk reader (and its fallback) yields the messages of ``raw_messages``, in the same order."""
-    from insgps_ros.bag import _grouped_blocks
+    from insgps_ros.bag.blocks import grouped_blocks
 
     def flat(blocks):
         return [(b.topics[b.topic[i]], int(b.ns[i]), b.record(i)) for b in blocks for i in range(len(b))]
@@ -339,7 +339,7 @@ def test_record_blocks_are_the_raw_messages(bag, tmp_path):
     with BagReader(bag) as r:
         want = [(t, k, bytes(d)) for t, k, d in r.raw_messages()]
         assert flat(r.record_blocks()) == want
-        assert flat(_grouped_blocks(r.raw_messages(), 333)) == want
+        assert flat(grouped_blocks(r.raw_messages(), 333)) == want
         only = [x for x in want if x[0] == "/gps/fix"]
         assert flat(r.record_blocks(["/gps/fix"])) == only
         block = next(iter(r.record_blocks()))
@@ -363,9 +363,9 @@ def test_record_blocks_are_the_raw_messages(bag, tmp_path):
 
 def _chunks_overlap(r: BagReader) -> bool:
     """True if the bag's chunks overlap in time (the chunk reader then leaves it to rosbags)."""
-    from insgps_ros.bag import _single_mcap
+    from insgps_ros.bag.blocks import single_mcap
 
-    return _single_mcap(r.messages().reader) is None
+    return single_mcap(r.messages().reader) is None
 
 
 def test_gate_check_run_accepts_what_check_accepts():
