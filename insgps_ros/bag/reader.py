@@ -1,0 +1,289 @@
+"""Read a rosbag2 bag (MCAP or SQLite3 storage, CDR) message by message or a block at a time."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from types import TracebackType
+
+from rosbags.interfaces import Connection, MessageDefinitionFormat, Qos
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+from insgps_ros.bag.blocks import RecordBlock, chunk_blocks, grouped_blocks, single_mcap
+from insgps_ros.bag.common import BagError, one_line, typestore
+from insgps_ros.bag.message import BagMessage
+
+__all__ = ["BagReader"]
+
+
+class BagReader:
+    """Read a rosbag2 bag message by message, in log-time order.
+
+    Opens on construction; use as a context manager (or call :meth:`close`).
+
+    Parameters
+    ----------
+    path : str or Path
+        rosbag2 directory (with ``metadata.yaml``; MCAP or SQLite3 storage,
+        optionally zstd-compressed) or a single ``.mcap`` / ``.db3`` file.
+
+    Raises
+    ------
+    BagError
+        Missing path, a directory that is not a bag, unreadable metadata, or a
+        truncated/corrupt storage file. A truncated MCAP file (no footer) is
+        rejected when opening: nothing is read from it (use ``mcap recover``
+        to salvage its messages).
+
+    Attributes
+    ----------
+    path : Path
+        Bag path.
+    typestore : rosbags.typesys.store.Typestore
+        Typestore messages are deserialised with (the shared Jazzy one; a
+        private copy extended from the bag's embedded definitions when the
+        bag holds types Jazzy does not know).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        p = self.path
+        if not p.exists():
+            raise BagError(f"{p}: no such file or directory")
+        if p.is_dir() and not (p / "metadata.yaml").is_file():
+            raise BagError(f"{p}: not a rosbag2 bag (no metadata.yaml)")
+        try:
+            reader = Reader(p)
+            reader.open()
+        except BagError:
+            raise
+        except Exception as exc:
+            detail = one_line(exc)
+            if "end magic" in detail:
+                detail = f"truncated or unfinished MCAP file ({detail}); `mcap recover` may salvage it"
+            raise BagError(f"{p}: unreadable bag: {detail}") from exc
+        self._reader: Reader | None = reader
+        self.typestore = typestore()
+        self._ensure_types()
+
+    def _ensure_types(self) -> None:
+        """Register message types the bag embeds but Jazzy lacks (private typestore)."""
+        missing = [c for c in self._conns() if c.msgtype not in self.typestore.types]
+        if not missing:
+            return
+        ts = get_typestore(Stores.ROS2_JAZZY)
+        for c in missing:
+            try:
+                if c.msgdef.format == MessageDefinitionFormat.MSG:
+                    ts.register(get_types_from_msg(c.msgdef.data, c.msgtype))
+                elif c.msgdef.format == MessageDefinitionFormat.IDL:
+                    sep = "=" * 80 + "\n"
+                    for part in c.msgdef.data.split(sep):
+                        if part.startswith("IDL: "):
+                            part = part.split("\n", 1)[1]
+                        if part.strip():
+                            ts.register(get_types_from_idl(part))
+            except Exception:
+                continue  # reported by messages() when the topic is read
+        self.typestore = ts
+
+    # -- lifecycle
+
+    def close(self) -> None:
+        """Close the bag. Idempotent."""
+        reader, self._reader = self._reader, None
+        if reader is not None:
+            reader.close()
+
+    def __enter__(self) -> BagReader:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> bool:
+        self.close()
+        return False
+
+    def _open_reader(self) -> Reader:
+        if self._reader is None:
+            raise BagError(f"{self.path}: bag reader is closed")
+        return self._reader
+
+    def _conns(self) -> list[Connection]:
+        return self._open_reader().connections
+
+    # -- metadata
+
+    def topics(self) -> dict[str, str]:
+        """Topic name -> ROS 2 type name (e.g. ``sensor_msgs/msg/Imu``)."""
+        out: dict[str, str] = {}
+        for c in self._conns():
+            out.setdefault(c.topic, c.msgtype)
+        return out
+
+    def require_topic(self, name: str) -> str:
+        """Type of topic ``name``; BagError naming the topics present if it is absent."""
+        topics = self.topics()
+        if name not in topics:
+            present = ", ".join(sorted(topics)) or "none"
+            raise BagError(f"{self.path}: no topic {name} (topics: {present})")
+        return topics[name]
+
+    def offered_qos(self, topic: str) -> list[Qos]:
+        """The QoS profiles the recorded publishers of ``topic`` offered (rosbag2 ``offered_qos_profiles``).
+
+        Empty when the recorder stored none (e.g. bags converted from ROS 1).
+
+        Raises
+        ------
+        BagError
+            Topic not in the bag.
+        """
+        self.require_topic(topic)
+        out: list[Qos] = []
+        for c in self._conns():
+            if c.topic == topic:
+                out.extend(getattr(c.ext, "offered_qos_profiles", None) or [])
+        return out
+
+    def message_count(self, topic: str | None = None) -> int:
+        """Number of messages of ``topic`` (all topics if None), from the metadata.
+
+        Raises
+        ------
+        BagError
+            Topic not in the bag.
+        """
+        if topic is None:
+            return int(self._open_reader().message_count)
+        self.require_topic(topic)
+        return sum(int(c.msgcount) for c in self._conns() if c.topic == topic)
+
+    @property
+    def start_ns(self) -> int:
+        """Log time of the first message, ns (0 for an empty bag)."""
+        r = self._open_reader()
+        return int(r.start_time) if r.message_count else 0
+
+    @property
+    def end_ns(self) -> int:
+        """Log time of the last message, ns (0 for an empty bag)."""
+        r = self._open_reader()
+        return int(r.end_time) - 1 if r.message_count else 0
+
+    # -- messages
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, BagMessage]]:
+        """Yield ``(topic, stamp_ns, msg)`` in log-time order; ``msg`` deserialises (CDR) on first use.
+
+        Parameters
+        ----------
+        topics : iterable of str, optional
+            Topics to read; all if None. Every one must be in the bag.
+
+        Yields
+        ------
+        topic : str
+            Topic name.
+        stamp_ns : int
+            Log (receive/record) time, ns. The measurement time is the header stamp.
+        msg : BagMessage
+            The message: attribute access like rosbags and rclpy messages,
+            deserialised only when first used (see :class:`BagMessage`).
+
+        Raises
+        ------
+        BagError
+            Unknown topic (before anything is yielded), or corrupt data met
+            while reading (messages before it have been yielded). A message
+            whose CDR bytes are corrupt raises BagError when it is decoded.
+        """
+        reader = self._open_reader()
+        if topics is None:
+            conns = list(reader.connections)
+        else:
+            wanted = set(topics)
+            for name in sorted(wanted):
+                self.require_topic(name)
+            conns = [c for c in reader.connections if c.topic in wanted]
+        if not conns:
+            return iter(())
+        for c in conns:
+            if c.msgtype not in self.typestore.types:
+                raise BagError(f"{self.path}: topic {c.topic} has unknown message type {c.msgtype}")
+        return _Messages(self._iter(reader, conns), reader, conns)
+
+    def raw_messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """:meth:`messages` as ``(topic, stamp_ns, cdr_bytes)``: no message objects (the offline host's loop).
+
+        Raises
+        ------
+        BagError
+            As :meth:`messages`.
+        """
+        it = self.messages(topics)
+        if not isinstance(it, _Messages):
+            return
+        with self._corrupt_data():
+            for conn, stamp_ns, data in it.reader.messages(connections=it.conns):
+                yield conn.topic, stamp_ns, data
+
+    def record_blocks(self, topics: Iterable[str] | None = None) -> Iterator[RecordBlock]:
+        """:meth:`raw_messages` a block of consecutive messages at a time (:class:`RecordBlock`).
+
+        From a one-file MCAP bag whose chunks do not overlap in time (what
+        ``ros2 bag record`` and :class:`BagWriter` write) a block is a chunk,
+        decompressed and indexed in one pass, without an object per message;
+        from any other bag, a thousand messages of :meth:`raw_messages`. The
+        messages and their order are those of :meth:`raw_messages`.
+
+        Raises
+        ------
+        BagError
+            As :meth:`messages`.
+        """
+        it = self.messages(topics)
+        if not isinstance(it, _Messages):
+            return
+        storage = single_mcap(it.reader)
+        if storage is None:
+            yield from grouped_blocks(self.raw_messages(topics))
+            return
+        with self._corrupt_data():
+            yield from chunk_blocks(storage, {c.topic for c in it.conns})
+
+    @contextmanager
+    def _corrupt_data(self) -> Iterator[None]:
+        """Any error reading the messages (but a BagError) as one BagError line: corrupt bag data."""
+        try:
+            yield
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(f"{self.path}: corrupt bag data: {one_line(exc)}") from exc
+
+    def _iter(self, reader: Reader, conns: list[Connection]) -> Iterator[tuple[str, int, BagMessage]]:
+        ts, path = self.typestore, self.path
+        with self._corrupt_data():
+            for conn, stamp_ns, data in reader.messages(connections=conns):
+                yield conn.topic, stamp_ns, BagMessage(conn.msgtype, data, ts, path)
+
+
+class _Messages:
+    """The iterator :meth:`BagReader.messages` returns, with the reader and connections behind it."""
+
+    def __init__(
+        self, it: Iterator[tuple[str, int, BagMessage]], reader: Reader, conns: list[Connection]
+    ) -> None:
+        self.it, self.reader, self.conns = it, reader, conns
+
+    def __iter__(self) -> Iterator[tuple[str, int, BagMessage]]:
+        return self.it
+
+    def __next__(self) -> tuple[str, int, BagMessage]:
+        return next(self.it)
