@@ -19,6 +19,7 @@ import pytest
 
 from insgps_ros import bag as bagmod
 from insgps_ros.bag import BagMessage, BagReader, BagWriter, decoded, msg_types, typestore
+from insgps_ros.bag import writer as bag_writer
 from insgps_ros.graph import cdr
 from insgps_ros.graph import msgs as m
 from insgps_ros.graph import types as tp
@@ -346,7 +347,7 @@ def test_direct_mcap_append_writes_what_rosbags_writes(tmp_path, monkeypatch):
     """The fast record append and rosbags' Writer.write give the same MCAP file (beyond 1 MiB chunks)."""
     fast, slow = tmp_path / "fast" / "bag", tmp_path / "rosbags" / "bag"  # same name: same metadata
     _write(fast, n=1500)
-    monkeypatch.setattr(bagmod, "_direct_mcap", lambda writer: None)
+    monkeypatch.setattr(bag_writer, "direct_mcap", lambda writer: None)  # where BagWriter.open looks
     _write(slow, n=1500)
     a, b = (next(p.glob("*.mcap")).read_bytes() for p in (fast, slow))
     assert len(a) > 1 << 20 and a == b
