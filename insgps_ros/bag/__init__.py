@@ -4,13 +4,13 @@ A thin layer over the ``rosbags`` library for the offline bag runner. Messages
 are streamed one at a time (the writer buffers at most one ~1 MiB MCAP chunk);
 nothing here builds whole-bag arrays. Time stamps in this layer are int
 nanoseconds (``stamp_ns``, the rosbag2 log time); the plain data of
-:mod:`insgps_ros.graph.msgs` use float seconds.
+:mod:`insgps_ros.graph.types` use float seconds.
 
 Speed (issue 5): :meth:`BagReader.messages` yields :class:`BagMessage` objects
 that keep the CDR bytes and deserialise only when an attribute is first read;
 :meth:`BagWriter.write` copies such an untouched message as its bytes, and
 serialises IMU, NavSatFix and Odometry messages with the encoders of
-:mod:`insgps_ros.graph.msgs`; :meth:`BagWriter.write_cdr` takes bytes made by
+:mod:`insgps_ros.graph.cdr`; :meth:`BagWriter.write_cdr` takes bytes made by
 ``imu_to_cdr``/``fix_to_cdr``/``odom_to_cdr``. Records are appended to rosbags'
 MCAP chunk directly (same file as rosbags writes, checked by the tests).
 

@@ -277,7 +277,7 @@ class BagWriter:
         A :class:`BagMessage` read from a bag and not decoded is copied as its
         raw bytes. ``sensor_msgs/Imu``, ``sensor_msgs/NavSatFix`` and
         ``nav_msgs/Odometry`` messages of the typestore are serialised by the
-        encoders of :mod:`insgps_ros.graph.msgs` (same bytes, several times
+        encoders of :mod:`insgps_ros.graph.cdr` (same bytes, several times
         faster); any other message by rosbags.
 
         Parameters
