@@ -16,11 +16,11 @@ What it measures, on the 20-minute ``harbour_patrol`` scenario (seed 0):
 
 and checks that the replayed path equals the reference path of
 ``bench/reference/`` (recorded with the code before the speed work:
-``--write-reference``) and its accuracy
-against the ground truth. It prints a table and writes ``bench/results.json``.
+``--write-reference``; its input is checked by a fingerprint, :func:`input_fingerprint`)
+and its accuracy against the ground truth. It prints a table and writes ``bench/results.json``.
 
-Bags are simulated once into ``bench/out/`` (git-ignored) and reused; the
-output bags are deleted after each measurement.
+Bags are simulated into ``bench/out/`` (git-ignored) and reused while the package's
+sources stay the same; the output bags are deleted after each measurement.
 
 Usage::
 
@@ -122,13 +122,29 @@ def scenario_file(work: Path, rate: float) -> str:
     return str(path)
 
 
+def sources_digest() -> str:
+    """SHA-256 of the package's sources, configuration and numpy version: what a simulation depends on."""
+    h = hashlib.sha256(np.__version__.encode())
+    package = ROOT / "insgps_ros"
+    files = [*package.rglob("*.py"), *package.rglob("*.yaml"), *(ROOT / "config").rglob("*.yaml")]
+    for path in sorted(files):
+        h.update(str(path.relative_to(ROOT)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
 def simulated_bag(work: Path, duration: float, rate: float = 100.0) -> Path:
-    """The simulated bag of ``duration`` s at ``rate`` Hz, made once in a subprocess and then reused."""
+    """The simulated bag of ``duration`` s at ``rate`` Hz, made in a subprocess, reused while the code stays.
+
+    The bag is simulated anew when the package's sources or numpy changed since it was made
+    (:func:`sources_digest`): a cached bag of an older simulator once became a reference's input.
+    """
     from insgps_ros.replay import SIM_PARAMS_FILE
 
     bag = work / f"{SCENARIO}_{rate:g}hz_{duration:g}s_seed{SEED}"
     stamp = bag / "bench_input.json"
     want = {"scenario": SCENARIO, "rate": rate, "duration": duration, "seed": SEED}
+    want["sources"] = sources_digest()
     if stamp.is_file() and json.loads(stamp.read_text()) == want and (bag / SIM_PARAMS_FILE).is_file():
         return bag
     if bag.exists():
@@ -381,17 +397,50 @@ def truth_rms(out_bag: Path, rows: list[list[float]]) -> float:
     return float(math.sqrt(np.mean(d2))) if d2 else math.nan
 
 
-def input_digest(bag: Path) -> str:
-    """SHA-256 over the CDR bytes of the bag's /imu/data and /gps/fix (is it the reference's input?)."""
-    from rosbags.rosbag2 import Reader
+#: Input fingerprints agree when every column sum does to this (relative; absolute 1e-6): a newer numpy
+#: may move the simulation's last bits, a change of the simulation moves the sums by far more.
+FINGERPRINT_RTOL = 1e-9
 
-    h = hashlib.sha256()
-    with Reader(bag) as r:
-        conns = [c for c in r.connections if c.topic in ("/imu/data", "/gps/fix")]
-        for _, ns, data in r.messages(connections=conns):
-            h.update(ns.to_bytes(8, "little", signed=True))
-            h.update(data)
-    return h.hexdigest()
+
+def input_fingerprint(bag: Path) -> dict[str, Any]:
+    """Counts and column sums of the bag's ``/imu/data`` and ``/gps/fix`` (is it the reference's input?).
+
+    ``imu``: ``[t (s), f_ib_b (m/s^2, 3), w_ib_b (rad/s, 3)]``; ``fix``: ``[t (s), lat, lon (rad),
+    alt (m), status, ENU variances (m^2, 3)]``; each with ``count``, ``sum`` and ``sum_sq`` of the columns.
+    """
+    from insgps_ros.bag import BagReader
+    from insgps_ros.graph.cdr import fix_from_cdr, imu_from_cdr
+
+    imu, fix = [], []
+    with BagReader(bag) as r:
+        for topic, _, data in r.raw_messages(["/imu/data", "/gps/fix"]):
+            if topic == "/imu/data":
+                s = imu_from_cdr(data)
+                imu.append([s.t, *s.f_ib_b, *s.w_ib_b])
+            else:
+                g = fix_from_cdr(data)
+                fix.append([g.t, g.lat_rad, g.lon_rad, g.alt_m, g.status, *np.diag(g.cov_enu)])
+
+    def columns(rows: list[list[float]]) -> dict[str, Any]:
+        a = np.nan_to_num(np.array(rows, float).reshape(len(rows), -1))
+        return {"count": len(rows), "sum": a.sum(axis=0).tolist(), "sum_sq": (a * a).sum(axis=0).tolist()}
+
+    return {"imu": columns(imu), "fix": columns(fix)}
+
+
+def input_difference(mine: dict[str, Any], ref: dict[str, Any]) -> str | None:
+    """Where two :func:`input_fingerprint` differ (None: the same input, to :data:`FINGERPRINT_RTOL`)."""
+    for topic in ("imu", "fix"):
+        a, b = mine[topic], ref[topic]
+        if a["count"] != b["count"]:
+            return f"{topic}: {a['count']} messages, the reference's {b['count']}"
+        for key in ("sum", "sum_sq"):
+            x, y = np.array(a[key]), np.array(b[key])
+            bad = ~np.isclose(x, y, rtol=FINGERPRINT_RTOL, atol=1e-6)
+            if bad.any():
+                k = int(np.argmax(bad))
+                return f"{topic} column {k} {key}: {x[k]:.12g}, the reference's {y[k]:.12g}"
+    return None
 
 
 def reference_file(duration: float) -> Path:
@@ -399,7 +448,7 @@ def reference_file(duration: float) -> Path:
     return REFERENCE_DIR / f"{SCENARIO}_seed{SEED}_{duration:g}s.json"
 
 
-def compare_reference(out_bag: Path, digest: str, reference: Path) -> dict[str, Any]:
+def compare_reference(out_bag: Path, fingerprint: dict[str, Any], reference: Path) -> dict[str, Any]:
     """Deviation of the replayed path from the reference path, and both accuracies against the truth."""
     rows = path_rows(out_bag)
     result: dict[str, Any] = {"rms_h_m": truth_rms(out_bag, rows), "epochs": len(rows)}
@@ -408,8 +457,12 @@ def compare_reference(out_bag: Path, digest: str, reference: Path) -> dict[str, 
         return result
     ref = json.loads(reference.read_text())
     result["reference_rms_h_m"] = ref["rms_h_m"]
-    if ref["input_sha256"] != digest:
-        result["status"] = "input differs from the reference's (simulation changed): path not compared"
+    differs = input_difference(fingerprint, ref["input"]) if "input" in ref else "it has no input fingerprint"
+    if differs:
+        result["status"] = (
+            f"INPUT DIFFERS from the reference's ({differs}): the simulation changed; "
+            "re-record it with bench.py --write-reference"
+        )
         return result
     mine = {r[0]: np.array(r[1:]) for r in rows}
     common = [r for r in ref["rows"] if r[0] in mine]
@@ -430,14 +483,14 @@ def compare_reference(out_bag: Path, digest: str, reference: Path) -> dict[str, 
     return result
 
 
-def write_reference(out_bag: Path, digest: str, reference: Path) -> None:
+def write_reference(out_bag: Path, fingerprint: dict[str, Any], reference: Path) -> None:
     """Record ``out_bag``'s path as the reference (run with the code before an optimisation)."""
     rows = path_rows(out_bag)
     doc = {
         "what": f"/odometry/filtered of replay_bag on {SCENARIO} seed {SEED}, at whole seconds: "
         "[t, x, y, z (map, m), vx, vy, vz (base_link, m/s)]; topics: the same of /ins/odom and "
         "/ins_free/odom (earth, base_link), /gps/filtered [t, x, y, z (ECEF of lat, lon, alt, m)]",
-        "input_sha256": digest,
+        "input": fingerprint,
         "rms_h_m": truth_rms(out_bag, rows),
         "rows": [[round(x, 9) for x in r] for r in rows],
         "topics": {t: [[round(x, 9) for x in r] for r in path_rows(out_bag, t)] for t in REFERENCE_TOPICS},
@@ -450,12 +503,12 @@ def record_reference(work: Path, duration: float) -> Path:
     """Simulate, replay and record the reference path of ``duration`` s; returns the file."""
     from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag
 
-    bag = simulated_bag(work, duration)
+    bag = simulated_bag(work, duration)  # anew if the code changed since it was cached
     out = work / "reference_out"
     shutil.rmtree(out, ignore_errors=True)
     replay_bag(bag, out, bag / SIM_PARAMS_FILE)
     path = reference_file(duration)
-    write_reference(out, input_digest(bag), path)
+    write_reference(out, input_fingerprint(bag), path)
     shutil.rmtree(out, ignore_errors=True)
     print(f"wrote {path}")
     return path
@@ -521,9 +574,9 @@ def run(config: Config, log: Any = print) -> dict[str, Any]:
     replay["cpu_s_all"] = [r["cpu_s"] for r in runs]
     replay["wall_s_all"] = [r["wall_s"] for r in runs]
     results["replay"] = replay
-    digest = input_digest(bag)
     if config.compare_reference:
-        results["accuracy"] = compare_reference(out, digest, reference_file(config.replay_duration))
+        fingerprint = input_fingerprint(bag)
+        results["accuracy"] = compare_reference(out, fingerprint, reference_file(config.replay_duration))
     else:
         rows = path_rows(out)
         results["accuracy"] = {"rms_h_m": truth_rms(out, rows), "epochs": len(rows), "status": "no reference"}

@@ -9,6 +9,7 @@ end to end against the reference path recorded before the optimisations.
 from __future__ import annotations
 
 import copy
+import json
 import math
 import pickle
 import sys
@@ -119,6 +120,22 @@ def test_child_replay_entry_point(tmp_path):
     assert (out / "metadata.yaml").is_file()
 
 
+def test_input_fingerprint_tells_a_changed_simulation_from_rounding(tiny):
+    """The reference's input check: last-bit noise passes, a changed simulation does not."""
+    mine = bench.input_fingerprint(tiny)
+    assert mine["imu"]["count"] == 2000 and mine["fix"]["count"] > 10
+    assert bench.input_difference(mine, mine) is None
+    rounded = json.loads(json.dumps(mine))
+    rounded["imu"]["sum"] = [x * (1 + 1e-13) for x in rounded["imu"]["sum"]]
+    assert bench.input_difference(rounded, mine) is None
+    changed = json.loads(json.dumps(mine))
+    changed["imu"]["sum"][1] += 0.01  # one more 0.01 m/s^2 on one sample of f_x
+    assert "imu column 1 sum" in bench.input_difference(changed, mine)
+    changed = json.loads(json.dumps(mine))
+    changed["fix"]["count"] -= 1
+    assert bench.input_difference(changed, mine).startswith("fix:")
+
+
 def test_replay_matches_the_reference_path(tmp_path):
     """Accuracy is unchanged by the optimisations: the path equals the one recorded before them."""
     duration = 120.0
@@ -127,9 +144,8 @@ def test_replay_matches_the_reference_path(tmp_path):
     bag = bench.simulated_bag(tmp_path, duration)
     out = tmp_path / "out"
     replay_bag(bag, out, bag / SIM_PARAMS_FILE)
-    result = bench.compare_reference(out, bench.input_digest(bag), ref)
-    if result["status"].startswith("input differs"):
-        pytest.skip("the simulation changed since the reference was recorded: " + result["status"])
+    result = bench.compare_reference(out, bench.input_fingerprint(bag), ref)
+    assert result["status"].startswith("same path"), result["status"]
     assert result["compared_epochs"] == result["reference_epochs"] > 100, result
     assert result["max_dp_m"] < 1e-3 and result["max_dv_m_s"] < 1e-4, result
     assert result["rms_h_m"] == pytest.approx(result["reference_rms_h_m"], abs=1e-4)
