@@ -33,7 +33,7 @@ eq. 14.7-14.10). Errors are *estimate minus truth*, ``psi`` as in
   zero, GNSS part kept), still with covariance ``P_k^+``.
 * Propagation from the corrected nominal: ``e_{k+1} = Phi_{k+1} e~_k + w_k``,
   so ``x_{k+1}^- = Phi_{k+1} x~_k`` and ``P_{k+1}^- = Phi_{k+1} P_k^+
-  Phi_{k+1}^T + Q_k`` (both recorded, :class:`~insgps_ros.graph.fusion.EpochRecord`).
+  Phi_{k+1}^T + Q_k`` (both recorded, :class:`~insgps_ros.graph.outputs.EpochRecord`).
 
 Backward pass, from ``s~_N = x~_N``, ``P^s_N = P_N^+`` at the last epoch::
 
@@ -260,8 +260,9 @@ class _Tri:
 class EpochStore:
     """The forward pass's epochs, compact, spilled to disk beyond ``max_in_memory``.
 
-    Callable with an :class:`~insgps_ros.graph.fusion.EpochRecord`: set it (or a
-    function calling it) as :attr:`FusionComponent.recorder`. Use as a context
+    Callable with an :class:`~insgps_ros.graph.outputs.EpochRecord`: set it (or a
+    function calling it) as
+    :attr:`~insgps_ros.graph.fusion.FusionComponent.recorder`. Use as a context
     manager, or call :meth:`close`, to remove the temporary files.
 
     Parameters
