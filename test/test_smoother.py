@@ -19,6 +19,7 @@ from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
 from insgps_ros.report import smoothing_comparison, solutions_from_bag
 from insgps_ros.report.consistency import nees_stats
 from insgps_ros.smoother import EpochStore, bytes_per_epoch, bytes_per_hour, rts_backward
+from insgps_ros.smoother.layout import Tri
 
 AFTER = 30.0  # convergence of the forward filter, s (as the report)
 #: Horizontal NEES band for one short run. Its time average is a noisy statistic (the errors are
@@ -130,7 +131,7 @@ def test_backward_pass_equals_the_total_state_rts_smoother_for_a_linear_system(t
         records.append(store.records())
         sm = rts_backward(records[0], store.allocate_smoothed())
         s = np.array(sm["s"])
-        tri = smoother._Tri(n)
+        tri = Tri(n)
         P_s = np.array([tri.unpack(p) for p in sm["P"]])
     total = np.hstack([np.array(nominals) - s[:, :na], s[:, na:]])
     x0 = np.zeros(n)

@@ -135,6 +135,16 @@ from insgps_ros.nav.imu_model import compensate
 from insgps_ros.nav.loosely_coupled import FilterConfig
 from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm
 from insgps_ros.nav.strapdown import NavState, integrate, mechanise
+from insgps_ros.smoother.layout import (
+    Tri,
+    bytes_per_epoch,
+    bytes_per_hour,
+    gm_states,
+    has_scale_states,
+    record_dtype,
+    scale_states,
+    smoothed_dtype,
+)
 
 if TYPE_CHECKING:
     from insgps_ros.bag import BagWriter
@@ -166,97 +176,6 @@ _N_NAV = 9  # [dr, dv, psi]: the part of the covariance the outputs carry
 # ------------------------------------------------------------------------------------------------
 # Compact storage of the forward pass
 # ------------------------------------------------------------------------------------------------
-def _n_tri(n: int) -> int:
-    return n * (n + 1) // 2
-
-
-def scale_states(n: int) -> int:
-    """Scale-factor (and gyro misalignment) states in an ``n``-state filter: 0, 6 or 12.
-
-    15 + (3 GNSS) + (6 scale factors (+ 6 gyro misalignments)): the counts are distinct.
-    """
-    return {21: 6, 24: 6, 27: 12, 30: 12}.get(n, 0)
-
-
-def has_scale_states(n: int) -> bool:
-    """True for the state counts with scale-factor states (15 + 6, or 15 + 3 GNSS + 6; + 6 misalignment)."""
-    return scale_states(n) > 0
-
-
-def gm_states(dtype: np.dtype) -> int:
-    """Gauss-Markov bias states (the last six, ``ErrorStateEKF.GA``/``GG``) of a record layout: 0 or 6."""
-    return 6 if dtype.names is not None and "gm_states" in dtype.names else 0
-
-
-def record_dtype(n: int, n_gm: int = 0) -> np.dtype:
-    """One forward epoch, packed (``n`` error states; covariances as upper triangles).
-
-    With scale-factor states (:func:`has_scale_states`) also the scale-factor
-    estimates the INS used (``s_a``, ``s_g``, fractions).
-    """
-    m = _n_tri(n)
-    scale = [("s_a", "f8", 3), ("s_g", "f8", 3)] if has_scale_states(n - n_gm) else []
-    if scale_states(n - n_gm) == 12:
-        scale.append(("m_g", "f8", 6))
-    if n_gm:
-        scale.append(("gm_states", "i1"))  # marker: the last six states are Gauss-Markov biases
-    return np.dtype(
-        [
-            *scale,
-            ("t", "f8"),
-            ("segment", "i8"),
-            ("r", "f8", 3),
-            ("v", "f8", 3),
-            ("C", "f8", (3, 3)),
-            ("b_a", "f8", 3),
-            ("b_g", "f8", 3),
-            ("x_minus", "f8", n),
-            ("x_plus", "f8", n),
-            ("P_minus", "f8", m),
-            ("P_plus", "f8", m),
-            ("Phi", "f8", (n, n)),
-        ]
-    )
-
-
-def smoothed_dtype(n: int) -> np.dtype:
-    """One smoothed epoch: ``s~_k``, ``d_next = s_{k+1} - x_{k+1}^-``, ``P^s_k``, and ``linked``.
-
-    ``linked`` is false where epoch ``k + 1`` does not follow from ``k`` (the end of
-    a segment; ``d_next`` is 0 there).
-    """
-    return np.dtype(
-        [("t", "f8"), ("s", "f8", n), ("d_next", "f8", n), ("P", "f8", _n_tri(n)), ("linked", "?")]
-    )
-
-
-def bytes_per_epoch(n: int = 18) -> int:
-    """Disk bytes per epoch, forward record plus backward result."""
-    return record_dtype(n).itemsize + smoothed_dtype(n).itemsize
-
-
-def bytes_per_hour(gnss_rate_hz: float = 1.0, n: int = 18) -> float:
-    """Disk bytes per hour of data: one epoch per accepted fix, independent of the IMU rate."""
-    return 3600.0 * gnss_rate_hz * bytes_per_epoch(n)
-
-
-class _Tri:
-    """Packing of symmetric ``n x n`` matrices as their upper triangles."""
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-        self.iu = np.triu_indices(n)
-
-    def pack(self, P: NDArray) -> NDArray:
-        return P[self.iu]
-
-    def unpack(self, p: NDArray) -> NDArray:
-        P = np.empty((self.n, self.n))
-        P[self.iu] = p
-        P.T[self.iu] = p
-        return P
-
-
 class EpochStore:
     """The forward pass's epochs, compact, spilled to disk beyond ``max_in_memory``.
 
@@ -298,7 +217,7 @@ class EpochStore:
         self._count = 0
         self._dir: Path | None = None
         self._file: Any = None
-        self._tri: _Tri | None = None
+        self._tri: Tri | None = None
         self._records: NDArray | None = None
         self._cleanup: weakref.finalize | None = None
 
@@ -313,7 +232,7 @@ class EpochStore:
         if self.n is None:
             self.n = n
             self.n_gm = n_gm
-            self._tri = _Tri(n)
+            self._tri = Tri(n)
             self._buf = np.zeros(self.max_in_memory, record_dtype(n, n_gm))
         elif n != self.n:
             raise ValueError(f"EpochStore: epoch with {n} states after epochs with {self.n}")
@@ -477,7 +396,7 @@ def rts_backward(records: NDArray, out: NDArray | None = None) -> NDArray:
         out = np.zeros(N, smoothed_dtype(n))
     if N == 0:
         return out
-    tri = _Tri(n)
+    tri = Tri(n)
     s_t = np.zeros(n)
     P_s = np.zeros((n, n))
     for k in range(N - 1, -1, -1):
@@ -569,7 +488,7 @@ class _Pass:
         self.R, self.S = records, smoothed
         self.N = len(records)
         self.n = records.dtype["x_plus"].shape[0]
-        self.tri = _Tri(self.n)
+        self.tri = Tri(self.n)
         self.ekf = ErrorStateEKF(
             config.noise,
             np.zeros(N_INS_STATES),
