@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from insgps_ros import smoother
 from insgps_ros.bag import BagReader, BagWriter
 from insgps_ros.cli import main
 from insgps_ros.graph.msgs import fix_from_msg, odom_from_msg
@@ -19,6 +18,7 @@ from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
 from insgps_ros.report import smoothing_comparison, solutions_from_bag
 from insgps_ros.report.consistency import nees_stats
 from insgps_ros.smoother import EpochStore, bytes_per_epoch, bytes_per_hour, rts_backward
+from insgps_ros.smoother import store as epoch_store
 from insgps_ros.smoother.layout import Tri
 
 AFTER = 30.0  # convergence of the forward filter, s (as the report)
@@ -249,7 +249,7 @@ def test_straight_run_spilled_to_disk(tmp_path, monkeypatch):
     scenario = tmp_path / "straight_run.yaml"
     scenario.write_text(STRAIGHT)
     bag = simulate_bag(scenario, tmp_path / "bag", seed=4)
-    monkeypatch.setattr(smoother, "MAX_IN_MEMORY", 25)  # 90 epochs: three spills
+    monkeypatch.setattr(epoch_store, "MAX_IN_MEMORY", 25)  # 90 epochs: three spills (EpochStore reads it)
     summary = _replay(bag, tmp_path / "out", smooth=True)
     assert summary.written["/odometry/smoothed"] == summary.written["/odometry/filtered"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".insgps_smooth_")]
