@@ -52,9 +52,10 @@ system this is exactly the RTS smoother of the total state
 (``test/test_smoother.py`` checks it against one).
 
 With scale-factor (and gyro misalignment) states the feedback ``u_k`` also
-holds them (they are fed back to the INS like the biases, :func:`_x_tilde`), each
-record carries the estimates the INS used, and the re-integration compensates the
-IMU with the smoothed ones (``(x - b) / (1 + s)``, or ``(I + M_g)^-1`` for the gyros).
+holds them (they are fed back to the INS like the biases,
+:func:`~insgps_ros.smoother.rts.x_tilde`), each record carries the estimates the
+INS used, and the re-integration compensates the IMU with the smoothed ones
+(``(x - b) / (1 + s)``, or ``(I + M_g)^-1`` for the gyros).
 
 Between epochs (IMU rate)
 -------------------------
@@ -141,6 +142,7 @@ from insgps_ros.smoother.layout import (
     scale_states,
     smoothed_dtype,
 )
+from insgps_ros.smoother.rts import Q_CONSISTENCY, gain, rts_backward, smoothed_cov, x_tilde
 from insgps_ros.smoother.store import MAX_IN_MEMORY, EpochStore
 
 if TYPE_CHECKING:
@@ -149,6 +151,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "MAX_IN_MEMORY",
+    "Q_CONSISTENCY",
     "SMOOTHED_TOPICS",
     "EpochStore",
     "SmoothedState",
@@ -157,6 +160,7 @@ __all__ = [
     "record_dtype",
     "rts_backward",
     "smooth_into_bag",
+    "smoothed_dtype",
     "smoothed_states",
 ]
 
@@ -167,106 +171,6 @@ SMOOTHED_TOPICS: dict[str, tuple[str, str]] = {
 }
 _TOL = STAMP_TOLERANCE
 _N_NAV = 9  # [dr, dv, psi]: the part of the covariance the outputs carry
-
-
-# ------------------------------------------------------------------------------------------------
-# Backward pass
-# ------------------------------------------------------------------------------------------------
-def _gain(P_pred: NDArray, Phi: NDArray, P: NDArray) -> NDArray:
-    """``C = P Phi^T P_pred^-1`` by a solve, ``P_pred`` scaled to unit diagonal first (P symmetric)."""
-    d = np.sqrt(np.diag(P_pred))
-    R = P_pred / np.outer(d, d)
-    Ct = np.linalg.solve(R, (Phi @ P) / d[:, None]) / d[:, None]
-    return Ct.T
-
-
-def _smoothed_cov(P: NDArray, Phi: NDArray, C: NDArray, P_pred: NDArray, P_s_next: NDArray) -> NDArray:
-    """``P + C (P^s_next - P_pred) C^T`` as ``(I - C Phi) P (I - C Phi)^T + C (Q + P^s_next) C^T``."""
-    Q = P_pred - Phi @ P @ Phi.T
-    IC = np.eye(len(P)) - C @ Phi
-    P_s = IC @ P @ IC.T + C @ (0.5 * (Q + Q.T) + P_s_next) @ C.T
-    return 0.5 * (P_s + P_s.T)
-
-
-def _x_tilde(x_plus: NDArray, n_gm: int = 0) -> NDArray:
-    """The error estimate of the corrected nominal: ``x^+`` with the fed-back INS part zeroed.
-
-    The scale-factor states (the last six, if any) are fed back too.
-    """
-    x = np.array(x_plus, dtype=float)
-    x[:N_INS_STATES] = 0.0
-    k = scale_states(len(x) - n_gm) + n_gm  # (the Gauss-Markov bias states, last, are fed back too)
-    if k:
-        x[-k:] = 0.0
-    return x
-
-
-#: Smallest eigenvalue of ``Q_k`` scaled by the prediction's sigmas below which two epochs are not
-#: taken to follow from each other (on the test runs it is 3e-9 to 3e-8; an update or reset the
-#: forward filter did not record makes it strongly negative).
-Q_CONSISTENCY = -1e-6
-
-
-def _follows(Q: NDArray, P_pred: NDArray) -> bool:
-    """True if ``Q = P_{k+1}^- - Phi P_k^+ Phi^T`` is a process noise (positive semi-definite)."""
-    d = np.sqrt(np.diag(P_pred))
-    return bool(np.linalg.eigvalsh(Q / np.outer(d, d))[0] >= Q_CONSISTENCY)
-
-
-def rts_backward(records: NDArray, out: NDArray | None = None) -> NDArray:
-    """The backward (RTS) pass over the forward epochs (module docstring).
-
-    Parameters
-    ----------
-    records : ndarray of :func:`record_dtype`
-        The forward epochs in time order (:meth:`EpochStore.records`).
-    out : ndarray of :func:`smoothed_dtype`, optional
-        Where to write (:meth:`EpochStore.allocate_smoothed`); allocated if None.
-
-    Returns
-    -------
-    ndarray of :func:`smoothed_dtype`
-        Per epoch ``s`` = ``s~_k`` (smoothed error of the corrected nominal),
-        ``d_next`` = ``s_{k+1} - x_{k+1}^-``, ``P`` = ``P^s_k`` (upper triangle) and
-        ``linked``. Two epochs are not linked across a change of segment, or
-        when ``P_{k+1}^-`` is not ``Phi P_k^+ Phi^T`` plus a process noise
-        (something changed the filter between them without a record): each
-        part is then smoothed on its own rather than wrongly.
-    """
-    N = len(records)
-    n = records.dtype["x_plus"].shape[0]
-    n_gm = gm_states(records.dtype)
-    if out is None:
-        out = np.zeros(N, smoothed_dtype(n))
-    if N == 0:
-        return out
-    tri = Tri(n)
-    s_t = np.zeros(n)
-    P_s = np.zeros((n, n))
-    for k in range(N - 1, -1, -1):
-        cur = records[k]
-        x_t = _x_tilde(cur["x_plus"], n_gm)
-        P_plus = tri.unpack(cur["P_plus"])
-        linked = k < N - 1 and records[k + 1]["segment"] == cur["segment"]
-        if linked:
-            nxt = records[k + 1]
-            Phi = np.array(nxt["Phi"])
-            P_minus = tri.unpack(nxt["P_minus"])
-            linked = _follows(P_minus - Phi @ P_plus @ Phi.T, P_minus)
-        if not linked:
-            d_next = np.zeros(n)
-            s_t, P_s = x_t, P_plus
-        else:
-            s_next = s_t.copy()
-            s_next[:N_INS_STATES] += nxt["x_plus"][:N_INS_STATES]  # back to the pre-feedback nominal
-            d_next = s_next - nxt["x_minus"]
-            C = _gain(P_minus, Phi, P_plus)
-            s_t = x_t + C @ d_next
-            P_s = _smoothed_cov(P_plus, Phi, C, P_minus, P_s)
-        row = out[k]
-        row["t"], row["s"], row["d_next"], row["P"] = cur["t"], s_t, d_next, tri.pack(P_s)
-        row["linked"] = linked
-    return out
 
 
 # ------------------------------------------------------------------------------------------------
@@ -422,7 +326,7 @@ class _Pass:
                 tri.unpack(self.S[k + 1]["P"]),
                 np.array(self.S[k]["d_next"]),
                 # s~_k - x~_k = C_k d_next
-                np.array(self.S[k]["s"]) - _x_tilde(self.R[k]["x_plus"], self.n_gm),
+                np.array(self.S[k]["s"]) - x_tilde(self.R[k]["x_plus"], self.n_gm),
             )
         return SmoothedState(nav.t, nav, b_a, b_g, w_raw - b_g, P[:_N_NAV, :_N_NAV].copy())
 
@@ -490,8 +394,8 @@ class _Pass:
         Pp = ekf.P
         Phi, P_minus, P_s_next, d_next, ds = self._interval
         B = np.linalg.solve(A.T, Phi.T).T  # Phi(t_{k+1}, t)
-        C = _gain(P_minus, B, Pp)
-        P_s = _smoothed_cov(Pp, B, C, P_minus, P_s_next)
+        C = gain(P_minus, B, Pp)
+        P_s = smoothed_cov(Pp, B, C, P_minus, P_s_next)
         t = float(self.samples.t[self.samples.n - 1])
         self._nodes.append((t, C @ d_next - A @ ds, P_s[:_N_NAV, :_N_NAV]))
 
