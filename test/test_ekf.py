@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from insgps_ros.nav import earth
+from insgps_ros.nav.chi2 import chi2_threshold
 from insgps_ros.nav.ekf import (
     BA,
     BG,
@@ -15,7 +16,6 @@ from insgps_ros.nav.ekf import (
     PSI,
     ErrorStateEKF,
     GnssErrorProcess,
-    chi2_threshold,
     ins_noise_density,
     position_measurement,
     process_noise,

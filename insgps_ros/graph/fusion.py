@@ -60,6 +60,7 @@ from insgps_ros.graph.types import (
     Odom,
     PoseStamped,
 )
+from insgps_ros.nav.chi2 import chi2_threshold
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
 from insgps_ros.nav.ekf import (
     BA,
@@ -69,7 +70,6 @@ from insgps_ros.nav.ekf import (
     PSI,
     ErrorStateEKF,
     GnssErrorProcess,
-    chi2_threshold,
     gyro_compensation,
     velocity_measurement,
 )

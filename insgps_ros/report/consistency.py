@@ -102,7 +102,7 @@ def plot_nees(
 def nees_stats(sol: Solution, after: float) -> dict[str, float]:
     """Horizontal NEES statistics over ``t >= after`` (as :func:`insgps_ros.analysis.error_stats`)."""
     from insgps_ros.analysis import horizontal_nees
-    from insgps_ros.nav.ekf import chi2_threshold
+    from insgps_ros.nav.chi2 import chi2_threshold
 
     nees = horizontal_nees(sol)[sol.t >= after]
     if not len(nees):
