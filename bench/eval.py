@@ -53,7 +53,7 @@ from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
 from insgps_ros.nav.earth import C_e_n, ecef_to_enu, ecef_to_geodetic
-from insgps_ros.nav.ekf import DR
+from insgps_ros.nav.error_model import DR
 from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm
 from insgps_ros.nav.strapdown import NavState, mechanise
 from insgps_ros.sim.scenario import SimulatedRun, load_scenario, matching_parameters, simulate
@@ -343,7 +343,7 @@ def gnss_draw_chi2(run: SimulatedRun, t0: float, t1: float, window: float = GNSS
 
 def _scale_estimates(fc: FusionComponent) -> tuple[np.ndarray, ...]:
     """The filter's scale-factor estimates (accelerometer, gyro; fractions) and gyro misalignments
-    (six, rad, at ``insgps_ros.nav.ekf.MISALIGNMENT``), zero without the states."""
+    (six, rad, at ``insgps_ros.nav.error_model.MISALIGNMENT``), zero without the states."""
     out = []
     for name, n in (("s_a", 3), ("s_g", 3), ("m_g", 6)):
         v = getattr(fc, name, None)

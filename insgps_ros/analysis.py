@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from insgps_ros.nav.chi2 import chi2_threshold
 from insgps_ros.nav.earth import C_e_n, ecef_to_enu, ecef_to_geodetic, geodetic_to_ecef
-from insgps_ros.nav.ekf import DR, GnssErrorProcess
+from insgps_ros.nav.error_model import DR, GnssErrorProcess
 from insgps_ros.nav.loosely_coupled import FilterConfig, LooselyCoupled
 from insgps_ros.nav.strapdown import integrate
 from insgps_ros.sim.scenario import Scenario, SimulatedRun

@@ -22,7 +22,7 @@ fixed-interval smoothing"; Groves, *Principles of GNSS, Inertial, and
 Multisensor Integrated Navigation Systems*, 2nd ed., 2013: Kalman filter-based
 smoothing in ch. 3, closed-loop correction of the INS in section 14.1,
 eq. 14.7-14.10). Errors are *estimate minus truth*, ``psi`` as in
-:mod:`insgps_ros.nav.ekf`.
+:mod:`insgps_ros.nav.error_model`.
 
 * ``e_k``: error of the nominal the filter held at epoch ``k`` before the
   feedback (``nav_k``, biases ``b_k``) and of the GNSS error states. The
@@ -130,7 +130,8 @@ from numpy.typing import NDArray
 from insgps_ros.graph.ins import STAMP_TOLERANCE
 from insgps_ros.graph.outputs import EpochRecord
 from insgps_ros.graph.types import MSGTYPE_NAVSATFIX, MSGTYPE_ODOMETRY, ImuSample
-from insgps_ros.nav.ekf import BA, BG, N_INS_STATES, ErrorStateEKF, correct_nav, gyro_compensation
+from insgps_ros.nav.ekf import ErrorStateEKF, correct_nav
+from insgps_ros.nav.error_model import BA, BG, N_INS_STATES, gyro_compensation
 from insgps_ros.nav.imu_model import compensate
 from insgps_ros.nav.loosely_coupled import FilterConfig
 from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm

@@ -16,14 +16,8 @@ import pytest
 from insgps_ros.graph.ins import InsComponent
 from insgps_ros.graph.params import ParameterError, imu_error_states, parse
 from insgps_ros.graph.types import ImuSample
-from insgps_ros.nav.ekf import (
-    DV,
-    PSI,
-    ErrorStateEKF,
-    GnssErrorProcess,
-    bias_instability_density,
-    ins_noise_density,
-)
+from insgps_ros.nav.ekf import ErrorStateEKF
+from insgps_ros.nav.error_model import DV, PSI, GnssErrorProcess, bias_instability_density, ins_noise_density
 from insgps_ros.nav.imu_model import (
     DEG_PER_H,
     PPM,
@@ -211,7 +205,7 @@ def test_gyro_misalignment_states_model_the_off_diagonal_errors():
     """filter.gyro_misalignment: six more states; F predicts the attitude error of a misaligned gyro."""
     from insgps_ros.graph.fusion import FusionComponent
     from insgps_ros.nav.earth import C_n_e, geodetic_to_ecef
-    from insgps_ros.nav.ekf import MISALIGNMENT, gyro_compensation
+    from insgps_ros.nav.error_model import MISALIGNMENT, gyro_compensation
     from insgps_ros.nav.rotation import dcm_to_rotvec, euler_to_dcm
     from insgps_ros.nav.strapdown import mechanise
 

@@ -7,21 +7,19 @@ import pytest
 
 from insgps_ros.nav import earth
 from insgps_ros.nav.chi2 import chi2_threshold
-from insgps_ros.nav.ekf import (
+from insgps_ros.nav.ekf import ErrorStateEKF, position_measurement, velocity_measurement
+from insgps_ros.nav.error_model import (
     BA,
     BG,
     DR,
     DV,
     EPS,
     PSI,
-    ErrorStateEKF,
     GnssErrorProcess,
     ins_noise_density,
-    position_measurement,
     process_noise,
     system_matrix,
     transition_matrix,
-    velocity_measurement,
 )
 from insgps_ros.nav.imu_model import ImuNoise
 from insgps_ros.nav.loosely_coupled import FilterConfig, LooselyCoupled

@@ -7,7 +7,7 @@ import pytest
 from scipy.linalg import expm
 
 from insgps_ros.nav import earth
-from insgps_ros.nav.ekf import BA, BG, DR, DV, PSI, system_matrix, transition_matrix
+from insgps_ros.nav.error_model import BA, BG, DR, DV, PSI, system_matrix, transition_matrix
 from insgps_ros.nav.rotation import dcm_to_rotvec, euler_to_dcm, rotvec_to_dcm, skew
 from insgps_ros.nav.strapdown import (
     NavState,

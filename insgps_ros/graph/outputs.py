@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from insgps_ros.graph.frames import MapFrame, nav_to_fix
 from insgps_ros.graph.types import DiagStatus, GnssFix, ImuSample, Odom, Transform
-from insgps_ros.nav.ekf import DR
+from insgps_ros.nav.error_model import DR
 from insgps_ros.nav.strapdown import NavState
 
 

@@ -245,7 +245,7 @@ class ImuErrorStates:
         (accelerometer, gyro; Groves section 14.2.7, exact discretisation eq. 14.90),
         whose variance saturates at ``sigma^2``, instead of as extra random-walk
         noise of the bias states, which over-bounds it over spans beyond the
-        correlation time (:func:`insgps_ros.nav.ekf.bias_instability_density`).
+        correlation time (:func:`insgps_ros.nav.error_model.bias_instability_density`).
     """
 
     scale_factors: bool = False
