@@ -7,7 +7,7 @@ import pytest
 
 from insgps_ros.nav import earth
 from insgps_ros.nav.chi2 import chi2_threshold
-from insgps_ros.nav.ekf import ErrorStateEKF, position_measurement, velocity_measurement
+from insgps_ros.nav.ekf import ErrorStateEKF
 from insgps_ros.nav.error_model import (
     BA,
     BG,
@@ -23,6 +23,7 @@ from insgps_ros.nav.error_model import (
 )
 from insgps_ros.nav.imu_model import ImuNoise
 from insgps_ros.nav.loosely_coupled import FilterConfig, LooselyCoupled
+from insgps_ros.nav.measurements import position_measurement, velocity_measurement
 from insgps_ros.nav.rotation import dcm_to_rotvec, euler_to_dcm, rotvec_to_dcm, skew
 from insgps_ros.nav.strapdown import NavState
 from insgps_ros.sim.scenario import level

@@ -62,10 +62,11 @@ from insgps_ros.graph.types import (
 )
 from insgps_ros.nav.chi2 import chi2_threshold
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
-from insgps_ros.nav.ekf import ErrorStateEKF, velocity_measurement
+from insgps_ros.nav.ekf import ErrorStateEKF
 from insgps_ros.nav.error_model import BA, BG, DR, DV, PSI, GnssErrorProcess, gyro_compensation
 from insgps_ros.nav.imu_model import compensate
 from insgps_ros.nav.loosely_coupled import FilterConfig, fuse_position, white_gnss_covariance_e
+from insgps_ros.nav.measurements import velocity_measurement
 from insgps_ros.nav.rotation import dcm_to_euler, dcm_to_rotvec, euler_to_dcm, quat_to_dcm
 from insgps_ros.nav.strapdown import NavState, mechanise
 

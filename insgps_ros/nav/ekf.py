@@ -5,7 +5,7 @@ its system model ``F``, ``Phi``, ``Q``: :mod:`insgps_ros.nav.error_model`,
 Groves section 14.2). It propagates the covariance (:meth:`ErrorStateEKF.predict`,
 Groves eq. 3.14-3.15), adds the error of bridging IMU gaps
 (:meth:`ErrorStateEKF.add_imu_gap`), and updates with a measurement ``z``, ``H``
-(:func:`position_measurement`, :func:`velocity_measurement`) in the Joseph form
+(:mod:`insgps_ros.nav.measurements`) in the Joseph form
 (:meth:`ErrorStateEKF.update`, Groves eq. 3.21-3.25: ``K`` gain, ``P``
 covariance) behind a chi-square innovation gate (:mod:`insgps_ros.nav.chi2`).
 
@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from insgps_ros.nav.chi2 import chi2_threshold
-from insgps_ros.nav.earth import OMEGA_IE_E, C_n_e, ecef_to_geodetic, gravity_gradient_ecef
+from insgps_ros.nav.earth import C_n_e, ecef_to_geodetic, gravity_gradient_ecef
 from insgps_ros.nav.error_model import (
     BA,
     BG,
@@ -44,10 +44,9 @@ from insgps_ros.nav.error_model import (
     transition_matrix,
 )
 from insgps_ros.nav.imu_model import ImuErrorStates, ImuNoise
-from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm, skew
+from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm
 from insgps_ros.nav.strapdown import NavState
 
-_OMEGA_IE_SKEW = skew(OMEGA_IE_E)
 _I3 = np.eye(3)
 
 
@@ -73,70 +72,6 @@ class UpdateResult:
     accepted: bool
 
 
-
-
-def position_measurement(nav: NavState, lever_arm_b: NDArray, r_gnss_e: NDArray) -> tuple[NDArray, NDArray]:
-    """Measurement ``z`` and matrix ``H`` for a GNSS position fix (paper eq. 14-15; Groves eq. 14.104).
-
-    ``z = r_hat_ant - r_gnss`` with ``r_hat_ant = r_hat + C_hat l_b``, and
-    ``z = dr - [(C l) x] psi - eps + w``.
-
-    Parameters
-    ----------
-    nav : NavState
-        INS solution at the fix time.
-    lever_arm_b : ndarray, shape (3,)
-        IMU origin to antenna, body frame, m.
-    r_gnss_e : ndarray, shape (3,)
-        Measured antenna ECEF position, m.
-
-    Returns
-    -------
-    z : ndarray, shape (3,)
-    H : ndarray, shape (3, 18)
-        Columns for the 15 INS states and the 3 GNSS error states.
-    """
-    l_e = nav.C_b_e @ lever_arm_b
-    z = nav.r_e + l_e - r_gnss_e
-    H = np.zeros((3, N_INS_STATES + 3))
-    H[:, DR] = _I3
-    H[:, PSI] = -skew(l_e)
-    H[:, EPS] = -_I3
-    return z, H
-
-
-def velocity_measurement(
-    nav: NavState, w_ib_b: NDArray, lever_arm_b: NDArray, v_gnss_e: NDArray
-) -> tuple[NDArray, NDArray]:
-    """Measurement ``z`` and ``H`` for a GNSS velocity (Groves eq. 14.105 with the lever arm).
-
-    ``v_hat_ant = v_hat + C_hat (w_ib_b x l_b) - Omega_ie C_hat l_b``.
-
-    Parameters
-    ----------
-    nav : NavState
-        INS solution at the measurement time.
-    w_ib_b : ndarray, shape (3,)
-        Bias-corrected angular rate, rad/s.
-    lever_arm_b : ndarray, shape (3,)
-        IMU origin to antenna, body frame, m.
-    v_gnss_e : ndarray, shape (3,)
-        Measured antenna ECEF velocity, m/s.
-
-    Returns
-    -------
-    z : ndarray, shape (3,)
-    H : ndarray, shape (3, 18)
-    """
-    rot_e = nav.C_b_e @ np.cross(w_ib_b, lever_arm_b)
-    l_e = nav.C_b_e @ lever_arm_b
-    z = nav.v_e + rot_e - _OMEGA_IE_SKEW @ l_e - v_gnss_e
-    H = np.zeros((3, N_INS_STATES + 3))
-    H[:, DV] = _I3
-    # d(C_hat x)/d psi = -[(C_hat x) x] for each lever-arm term (exact to first order in psi).
-    H[:, PSI] = -skew(rot_e) + _OMEGA_IE_SKEW @ skew(l_e)
-    H[:, BG] = nav.C_b_e @ skew(lever_arm_b)
-    return z, H
 
 
 def gap_input_matrix(F: NDArray, gap: float) -> NDArray:
@@ -764,8 +699,9 @@ class ErrorStateEKF:
         """``H`` laid out for this filter's states.
 
         ``H`` with ``n`` columns is taken as it is; otherwise its columns are the
-        15 INS states and, if present, the 3 GNSS states (:func:`position_measurement`'s
-        layout): those the filter has are kept, the scale-factor columns are zero.
+        15 INS states and, if present, the 3 GNSS states (the layout of
+        :mod:`insgps_ros.nav.measurements`): those the filter has are kept, the
+        scale-factor columns are zero.
         """
         if H.shape[1] == self.n:
             return H

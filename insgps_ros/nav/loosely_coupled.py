@@ -15,9 +15,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from insgps_ros.nav.earth import C_n_e, ecef_to_geodetic, geodetic_to_ecef, normal_gravity
-from insgps_ros.nav.ekf import ErrorStateEKF, UpdateResult, position_measurement
+from insgps_ros.nav.ekf import ErrorStateEKF, UpdateResult
 from insgps_ros.nav.error_model import BA, BG, DR, DV, PSI, GnssErrorProcess
 from insgps_ros.nav.imu_model import ImuErrorStates, ImuNoise, compensate
+from insgps_ros.nav.measurements import position_measurement
 from insgps_ros.nav.strapdown import NavState, mechanise
 
 
