@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from insgps_ros.nav.alignment import level, level_window
-from insgps_ros.nav.ekf import MotionHistory, gap_covariance
 from insgps_ros.nav.error_model import DV, PSI, system_matrix_e
+from insgps_ros.nav.imu_gaps import MotionHistory, gap_covariance
 from insgps_ros.nav.rotation import rotvec_to_dcm
 from insgps_ros.nav.track import TrackPoint, YawTracker, fit_heading, fit_track
 
