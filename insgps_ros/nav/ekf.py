@@ -1,103 +1,53 @@
-"""Loosely coupled INS/GNSS error-state Kalman filter in ECEF (paper eq. 7-19; Groves ch. 14).
+"""Loosely coupled INS/GNSS error-state Kalman filter in ECEF: the filter (paper eq. 11-19; Groves ch. 14).
 
-Error state (paper eq. 7; Groves section 14.2 with the paper's ordering)::
-
-    x = [dr_e, dv_e, psi_e, db_a, db_g, (eps_e), (ds_a, ds_g, (dm_g))]   15 (+3) (+6 (+6)) states
-
-Every error is *estimate minus truth*: ``dr = r_hat - r``, ``dv = v_hat - v``,
-``db = b_hat - b``, and the attitude error ``psi`` (rad, resolved in ECEF) is
-defined by ``C_hat_b_e = exp([psi x]) C_b_e``. The optional states ``eps_e``
-are the time-correlated part of the GNSS position error (first-order
-Gauss-Markov, Groves section 14.2.7 "state augmentation"); receivers' errors
-are correlated over tens of seconds, and treating them as white makes the
-filter overconfident. The optional states ``ds_a, ds_g`` (``ImuErrorStates.scale_factors``)
-are the accelerometer and gyro scale-factor errors, estimate minus truth, as
-fractions: the IMU is compensated as ``f = (f_meas - b_a) / (1 + s_a)`` per axis,
-so ``df = -db_a - diag(f) ds_a`` (Groves 2nd ed. section 14.2.6, sensor model
-eq. 4.16-4.17). They come last, so the GNSS states stay at ``EPS``; with them
-the INS part has 21 states. ``dm_g`` (``ImuErrorStates.gyro_misalignment``) are
-the six off-diagonal elements of the gyro error matrix ``M_g`` (misalignment,
-:data:`MISALIGNMENT`), compensated with ``(I + M_g)^-1``: 27 INS states.
-
-The in-run biases are random walks (Kalibr ``*_random_walk``) plus, optionally,
-a first-order Gauss-Markov instability, carried in the bias process noise
-(:func:`bias_instability_density`).
-
-Naming after Groves: ``F`` system matrix (:func:`system_matrix`,
-:func:`scale_factor_coupling`), ``Phi`` transition matrix
-(:func:`transition_matrix`), ``Q`` process noise (:func:`process_noise`,
-:func:`ins_noise_density`), ``H`` measurement matrix
-(:func:`position_measurement`), ``K`` gain and ``P`` covariance
-(:meth:`ErrorStateEKF.update`).
+:class:`ErrorStateEKF` carries the error state and its covariance (the state and
+its system model ``F``, ``Phi``, ``Q``: :mod:`insgps_ros.nav.error_model`,
+Groves section 14.2). It propagates the covariance (:meth:`ErrorStateEKF.predict`,
+Groves eq. 3.14-3.15), adds the error of bridging IMU gaps
+(:meth:`ErrorStateEKF.add_imu_gap`), and updates with a measurement ``z``, ``H``
+(:mod:`insgps_ros.nav.measurements`) in the Joseph form
+(:meth:`ErrorStateEKF.update`, Groves eq. 3.21-3.25: ``K`` gain, ``P``
+covariance) behind a chi-square innovation gate (:mod:`insgps_ros.nav.chi2`).
 
 The filter is closed-loop (paper fig. 3): after every measurement update the
 INS-error states are fed back into the navigation solution and the IMU bias
-estimates (:meth:`ErrorStateEKF.correct`) and reset to zero, so only the
-covariance is propagated between updates.
+estimates (:meth:`ErrorStateEKF.correct`, :func:`correct_nav`; Groves eq.
+14.7-14.10) and reset to zero, so only the covariance is propagated between
+updates.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from insgps_ros.nav.earth import OMEGA_IE_E, C_n_e, ecef_to_geodetic, gravity_gradient_ecef
+from insgps_ros.nav.chi2 import chi2_threshold
+from insgps_ros.nav.earth import C_n_e, ecef_to_geodetic, gravity_gradient_ecef
+from insgps_ros.nav.error_model import (
+    BA,
+    BG,
+    DR,
+    DV,
+    EPS,
+    F_CONSTANT,
+    MISALIGNMENT,
+    N_INS_STATES,
+    PSI,
+    GnssErrorProcess,
+    bias_instability_density,
+    ins_noise_density,
+    scale_factor_coupling,
+    transition_matrix,
+)
+from insgps_ros.nav.imu_gaps import MotionHistory, gap_covariance
 from insgps_ros.nav.imu_model import ImuErrorStates, ImuNoise
-from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm, skew
+from insgps_ros.nav.rotation import rotvec_to_dcm
 from insgps_ros.nav.strapdown import NavState
 
-DR, DV, PSI, BA, BG, EPS = (slice(3 * i, 3 * i + 3) for i in range(6))
-N_INS_STATES = 15
-#: Scale-factor states (accelerometer, gyro), after the INS and GNSS states when enabled.
-N_SCALE_STATES = 6
-#: Row and column of the gyro error matrix for each misalignment state (the off-diagonal elements).
-MISALIGNMENT = (np.array([0, 0, 1, 1, 2, 2]), np.array([1, 2, 0, 2, 0, 1]))
-
-
-def gyro_compensation(s_g: NDArray, m_g: NDArray | None) -> NDArray:
-    """``(I + M_g)^-1``, which takes ``w_meas - b_g`` to the angular rate (Groves eq. 4.17 inverted).
-
-    Parameters
-    ----------
-    s_g : ndarray, shape (3,)
-        Gyro scale-factor estimates (diagonal of ``M_g``), fractions.
-    m_g : ndarray, shape (6,) or None
-        Misalignment estimates (off-diagonal of ``M_g`` at :data:`MISALIGNMENT`), rad.
-    """
-    M = np.diag(np.asarray(s_g, float))
-    if m_g is not None:
-        M[MISALIGNMENT] = m_g
-    return np.linalg.inv(np.eye(3) + M)
-
-
-_OMEGA_IE_SKEW = skew(OMEGA_IE_E)
 _I3 = np.eye(3)
-#: The constant blocks of the INS system matrix (:func:`system_matrix_e`, Groves eq. 14.48-14.49).
-_F_CONSTANT = np.zeros((N_INS_STATES, N_INS_STATES))
-_F_CONSTANT[DR, DV] = _I3
-_F_CONSTANT[DV, DV] = -2.0 * _OMEGA_IE_SKEW
-_F_CONSTANT[PSI, PSI] = -_OMEGA_IE_SKEW
-
-
-@dataclass(frozen=True)
-class GnssErrorProcess:
-    """First-order Gauss-Markov model of the correlated GNSS position error.
-
-    Attributes
-    ----------
-    sigma_enu : tuple of float
-        Steady-state 1-sigma per East, North, Up axis, m.
-    correlation_time : float
-        Correlation time, s.
-    """
-
-    sigma_enu: tuple[float, float, float]
-    correlation_time: float
 
 
 @dataclass(frozen=True)
@@ -122,386 +72,6 @@ class UpdateResult:
     accepted: bool
 
 
-@lru_cache(maxsize=16)
-def chi2_threshold(probability: float, dof: int) -> float:
-    """Chi-square gate threshold for the given acceptance probability and degrees of freedom.
-
-    ``scipy.stats.chi2.ppf(probability, dof)`` to about 1e-13 (tested), without
-    scipy.stats (1.6 s to import: the live nodes would pay it at start, or at their
-    first fix): the regularised incomplete gamma function inverted by bisection.
-    """
-    if not 0.0 < probability < 1.0 or dof < 1:
-        raise ValueError(f"chi2_threshold needs 0 < probability < 1 and dof >= 1, got {probability}, {dof}")
-    a = 0.5 * dof
-    upper = probability > 0.5  # bisect on the smaller tail, for its relative precision
-    target = 1.0 - probability if upper else probability
-
-    def below_quantile(x: float) -> bool:
-        value = _gamma_tail(a, 0.5 * x, upper)
-        return value > target if upper else value < target
-
-    lo, hi = 0.0, max(1.0, 2.0 * dof)
-    while below_quantile(hi):
-        lo, hi = hi, 2.0 * hi
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if below_quantile(mid):
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo <= 1e-15 * hi:
-            break
-    return 0.5 * (lo + hi)
-
-
-def _gamma_tail(a: float, x: float, upper: bool) -> float:
-    """Regularised incomplete gamma: ``Q(a, x)`` (upper) or ``P(a, x)`` (Numerical Recipes 6.2)."""
-    if x <= 0.0:
-        return 1.0 if upper else 0.0
-    log_front = -x + a * math.log(x) - math.lgamma(a)
-    if x < a + 1.0:  # series for P
-        term = total = 1.0 / a
-        n = a
-        for _ in range(10_000):
-            n += 1.0
-            term *= x / n
-            total += term
-            if abs(term) < abs(total) * 1e-17:
-                break
-        p = total * math.exp(log_front)
-        return 1.0 - p if upper else p
-    # continued fraction for Q (modified Lentz)
-    tiny = 1e-300
-    b = x + 1.0 - a
-    c = 1.0 / tiny
-    d = 1.0 / b
-    h = d
-    for i in range(1, 10_000):
-        an = -i * (i - a)
-        b += 2.0
-        d = an * d + b
-        d = d if abs(d) > tiny else tiny
-        c = b + an / c
-        c = c if abs(c) > tiny else tiny
-        d = 1.0 / d
-        delta = d * c
-        h *= delta
-        if abs(delta - 1.0) < 1e-17:
-            break
-    q = math.exp(log_front) * h
-    return q if upper else 1.0 - q
-
-
-def system_matrix(C_b_e: NDArray, f_ib_b: NDArray, r_e: NDArray) -> NDArray:
-    """Continuous-time system matrix ``F`` of the INS errors (paper eq. 8-10; Groves eq. 14.48).
-
-    Parameters
-    ----------
-    C_b_e : ndarray, shape (3, 3)
-        Estimated attitude, body to ECEF.
-    f_ib_b : ndarray, shape (3,)
-        Bias-corrected specific force, body frame, m/s^2.
-    r_e : ndarray, shape (3,)
-        Estimated ECEF position, m.
-
-    Returns
-    -------
-    F : ndarray, shape (15, 15)
-    """
-    return system_matrix_e(C_b_e, C_b_e @ f_ib_b, r_e)
-
-
-def system_matrix_e(C_b_e: NDArray, f_ib_e: NDArray, r_e: NDArray) -> NDArray:
-    """:func:`system_matrix` with the specific force already resolved in ECEF (m/s^2)."""
-    F = _F_CONSTANT.copy()
-    F[DV, DR] = gravity_gradient_ecef(r_e)
-    fx, fy, fz = np.asarray(f_ib_e, float).tolist()
-    F[DV, PSI] = ((0.0, fz, -fy), (-fz, 0.0, fx), (fy, -fx, 0.0))  # -[f x]
-    F[DV, BA] = F[PSI, BG] = -C_b_e
-    return F
-
-
-def scale_factor_coupling(C_f_b: NDArray, C_w_b: NDArray) -> tuple[NDArray, NDArray]:
-    """Columns of ``F`` for the scale-factor states (Groves 2nd ed. section 14.2.6; eq. 14.48 extended).
-
-    With ``f = (f_meas - b_a) / (1 + s_a)``, a scale-factor error ``ds_a`` enters
-    the velocity-error equation as ``dv_dot = ... - C_b_e diag(f_ib_b) ds_a``, and
-    ``ds_g`` the attitude-error equation as ``psi_dot = ... - C_b_e diag(w_ib_b) ds_g``.
-
-    Parameters
-    ----------
-    C_f_b : ndarray, shape (3, 3)
-        ``C_b_e diag(f_ib_b)`` (mean over the propagation interval), m/s^2.
-    C_w_b : ndarray, shape (3, 3)
-        ``C_b_e diag(w_ib_b)``, rad/s.
-
-    Returns
-    -------
-    F_v_sa, F_psi_sg : ndarray, shape (3, 3)
-        ``d(dv_dot)/d(ds_a)`` and ``d(psi_dot)/d(ds_g)``.
-    """
-    return -C_f_b, -C_w_b
-
-
-def transition_matrix(F: NDArray, tau: float) -> NDArray:
-    """Second-order transition matrix ``Phi = I + F tau + (F tau)^2 / 2`` (Groves eq. 14.72)."""
-    Ft = F * tau
-    return np.eye(len(F)) + Ft + 0.5 * (Ft @ Ft)
-
-
-def process_noise(Phi: NDArray, Q_c: NDArray, tau: float) -> NDArray:
-    """Discrete process noise, trapezoidal ``Q = (Phi Q_c Phi^T + Q_c) tau / 2`` (Groves eq. 14.81).
-
-    ``Q_c`` is the noise density in state space, ``G Q_c' G^T``.
-    """
-    return 0.5 * tau * (Phi @ Q_c @ Phi.T + Q_c)
-
-
-def ins_noise_density(noise: ImuNoise) -> NDArray:
-    """``G Q_c G^T`` for the 15 INS states (Groves eq. 14.80), per second.
-
-    White specific-force and rate noise enter through ``-C_b_e``; the noise is
-    isotropic, so ``C Q C^T`` reduces to a diagonal independent of attitude.
-    Biases are random walks.
-    """
-    q = np.concatenate(
-        [
-            np.zeros(3),
-            np.full(3, noise.accelerometer_noise_density**2),
-            np.full(3, noise.gyroscope_noise_density**2),
-            np.full(3, noise.accelerometer_random_walk**2),
-            np.full(3, noise.gyroscope_random_walk**2),
-        ]
-    )
-    return np.diag(q)
-
-
-def position_measurement(nav: NavState, lever_arm_b: NDArray, r_gnss_e: NDArray) -> tuple[NDArray, NDArray]:
-    """Measurement ``z`` and matrix ``H`` for a GNSS position fix (paper eq. 14-15; Groves eq. 14.104).
-
-    ``z = r_hat_ant - r_gnss`` with ``r_hat_ant = r_hat + C_hat l_b``, and
-    ``z = dr - [(C l) x] psi - eps + w``.
-
-    Parameters
-    ----------
-    nav : NavState
-        INS solution at the fix time.
-    lever_arm_b : ndarray, shape (3,)
-        IMU origin to antenna, body frame, m.
-    r_gnss_e : ndarray, shape (3,)
-        Measured antenna ECEF position, m.
-
-    Returns
-    -------
-    z : ndarray, shape (3,)
-    H : ndarray, shape (3, 18)
-        Columns for the 15 INS states and the 3 GNSS error states.
-    """
-    l_e = nav.C_b_e @ lever_arm_b
-    z = nav.r_e + l_e - r_gnss_e
-    H = np.zeros((3, N_INS_STATES + 3))
-    H[:, DR] = _I3
-    H[:, PSI] = -skew(l_e)
-    H[:, EPS] = -_I3
-    return z, H
-
-
-def velocity_measurement(
-    nav: NavState, w_ib_b: NDArray, lever_arm_b: NDArray, v_gnss_e: NDArray
-) -> tuple[NDArray, NDArray]:
-    """Measurement ``z`` and ``H`` for a GNSS velocity (Groves eq. 14.105 with the lever arm).
-
-    ``v_hat_ant = v_hat + C_hat (w_ib_b x l_b) - Omega_ie C_hat l_b``.
-
-    Parameters
-    ----------
-    nav : NavState
-        INS solution at the measurement time.
-    w_ib_b : ndarray, shape (3,)
-        Bias-corrected angular rate, rad/s.
-    lever_arm_b : ndarray, shape (3,)
-        IMU origin to antenna, body frame, m.
-    v_gnss_e : ndarray, shape (3,)
-        Measured antenna ECEF velocity, m/s.
-
-    Returns
-    -------
-    z : ndarray, shape (3,)
-    H : ndarray, shape (3, 18)
-    """
-    rot_e = nav.C_b_e @ np.cross(w_ib_b, lever_arm_b)
-    l_e = nav.C_b_e @ lever_arm_b
-    z = nav.v_e + rot_e - _OMEGA_IE_SKEW @ l_e - v_gnss_e
-    H = np.zeros((3, N_INS_STATES + 3))
-    H[:, DV] = _I3
-    # d(C_hat x)/d psi = -[(C_hat x) x] for each lever-arm term (exact to first order in psi).
-    H[:, PSI] = -skew(rot_e) + _OMEGA_IE_SKEW @ skew(l_e)
-    H[:, BG] = nav.C_b_e @ skew(lever_arm_b)
-    return z, H
-
-
-def gap_input_matrix(F: NDArray, gap: float) -> NDArray:
-    """``Gamma``: how a constant error of the IMU input over a gap reaches the INS errors.
-
-    Over an IMU gap of ``gap`` seconds the INS integrates one sample (the one
-    after the gap) in place of the missing ones. The error of that bridge,
-    ``u = [df_e, dw_e]`` (specific force m/s^2 and angular rate rad/s, ECEF),
-    enters like the bias states do (Groves eq. 14.48: ``dv_dot = ... + df``,
-    ``psi_dot = ... + dw``), ``dx_dot = F dx + G u`` with ``G`` the 15x6 matrix
-    of identity blocks at ``dv`` and ``psi``. Held constant over the gap it gives
-    ``dx(gap) = Gamma u`` with the discrete input matrix (Groves eq. 3.36 with
-    the series of ``Phi``, eq. 14.72)::
-
-        Gamma = integral_0^gap Phi(s) ds G = (gap I + F gap^2 / 2 + F^2 gap^3 / 6) G
-
-    so ``dpsi = dw gap``, ``dv = df gap - [f x] dw gap^2 / 2`` and
-    ``dr = df gap^2 / 2 - [f x] dw gap^3 / 6`` to the orders that matter.
-
-    Parameters
-    ----------
-    F : ndarray, shape (15, 15)
-        System matrix at the gap (:func:`system_matrix_e`).
-    gap : float
-        Length of the gap, s.
-
-    Returns
-    -------
-    Gamma : ndarray, shape (15, 6)
-    """
-    G = np.zeros((N_INS_STATES, 6))
-    G[DV, 0:3] = _I3
-    G[PSI, 3:6] = _I3
-    Ft = F * gap
-    return gap * (G + (Ft @ G) / 2.0 + (Ft @ (Ft @ G)) / 6.0)
-
-
-class MotionHistory:
-    """Recent specific force and angular rate (ECEF), to size the error of bridging an IMU gap.
-
-    Fed at the covariance-propagation rate with interval means (the rate as the
-    attitudes at the interval's start and end: it is made from them only when a
-    gap asks, not at every propagation). Over a gap of
-    ``gap`` seconds the INS integrates the one sample after the gap in place of
-    the missing ones, so its input is wrong by ``e(s) = x_end - x(s)`` (``x``:
-    the specific force ``f`` or the rate ``w``, ``s`` from the start of the gap).
-    The INS errors at the end of the gap are integrals of that error (Groves
-    eq. 14.48 over the gap, ``F`` constant)::
-
-        A_x = int_0^gap e_x ds,  B_x = int_0^gap int_0^s e_x,  C_w = int_0^gap int_0^s int_0^u e_w
-        dpsi = A_w,   dv = A_f + F_vpsi B_w,   dr = B_f + F_vpsi C_w      (F_vpsi = -[f_e x])
-
-    :meth:`bridge_covariance` takes the covariance of each of ``A_f, B_f, A_w, B_w,
-    C_w`` empirically from the motion seen before the gap (every window of the
-    history that long, its last value standing for the bridging sample; the
-    correlations between them are left out, see there) and maps it to the 15
-    INS states. Waves (an oscillating rate) give a large attitude error
-    with a velocity error of its own, a steady turn almost none; a constant input
-    error would tie velocity to attitude (``dv = F_vpsi dpsi gap / 2``), which an
-    oscillating error does not do.
-
-    Parameters
-    ----------
-    span : float
-        History kept, s.
-    """
-
-    def __init__(self, span: float = 30.0) -> None:
-        self.span = span
-        self._t: deque[float] = deque()  # end of each interval, s (from 0 at the first)
-        self._tau: deque[float] = deque()
-        self._x: deque[tuple[NDArray, NDArray, NDArray]] = deque()  # f_e, C_b_e at the start and end
-        self._clock = 0.0
-
-    def add(self, tau: float, f_e: NDArray, C_start: NDArray, C_end: NDArray) -> None:
-        """One interval of ``tau`` s: mean specific force ``f_e`` (ECEF, m/s^2), attitude (body to ECEF)
-        at its start and at its end (the arrays are kept, not copied: not to be changed after)."""
-        self._clock += tau
-        self._t.append(self._clock)
-        self._tau.append(tau)
-        self._x.append((f_e, C_start, C_end))
-        while self._t and self._t[0] < self._clock - self.span:
-            self._t.popleft()
-            self._tau.popleft()
-            self._x.popleft()
-
-    def clear(self) -> None:
-        """Forget the motion (the filter restarted)."""
-        self._t.clear()
-        self._tau.clear()
-        self._x.clear()
-
-    def bridge_covariance(self, gap: float, F: NDArray) -> NDArray | None:
-        """Covariance (15x15) the bridge of a ``gap`` s gap adds to the INS errors, or None.
-
-        Windows as long as the gap are taken from the history (at most as long
-        as the history; a longer gap scales the integrals by powers of the
-        ratio). None with less than a second of history.
-
-        Parameters
-        ----------
-        gap : float
-            Length of the gap, s.
-        F : ndarray, shape (15, 15)
-            System matrix at the gap (its ``dv/psi`` block is used).
-        """
-        n = len(self._t)
-        if n < 3 or self._t[-1] - self._t[0] < 1.0:
-            return None
-        tau = np.array(self._tau)
-        # [f_e, w_e] per interval, the mean rate from the attitudes (ECEF, rad/s).
-        x = np.array(
-            [
-                np.concatenate([f, dcm_to_rotvec(C1 @ C0.T) / t])
-                for (f, C0, C1), t in zip(self._x, self._tau, strict=True)
-            ]
-        )
-        span = float(tau.sum())
-        lag = min(gap, 0.5 * span)
-        m = max(1, round(lag / float(np.median(tau))))
-        if m >= n:
-            return None
-        samples = []
-        for j in range(m, n):  # window j-m+1 .. j, bridged with x[j]
-            tw = tau[j - m + 1 : j + 1, None]
-            e = x[j] - x[j - m + 1 : j + 1]
-            A = np.cumsum(tw * e, axis=0)  # angle / velocity error along the window
-            B = np.cumsum(tw * (A - 0.5 * tw * e), axis=0)  # trapezoid of A
-            C = np.sum(tw * (B - 0.5 * tw * (A - 0.5 * tw * e)), axis=0)
-            samples.append(np.concatenate([A[-1, :3], B[-1, :3], A[-1, 3:], B[-1, 3:], C[3:]]))
-        S = np.array(samples)
-        # Scale a window shorter than the gap: the k-th integral grows with (gap / lag)^k.
-        r = gap / (m * float(np.median(tau)))
-        S = S * np.repeat([r, r * r, r, r * r, r**3], 3)
-        cov = (S.T @ S) / len(S)
-        # Keep only the covariance within each integral: the history's few independent windows give
-        # noisy cross-correlations, which would let the first fix after the gap turn a velocity
-        # error into a tilt of the wrong axis. Without them the tilt comes from the velocity growth.
-        mask = np.kron(np.eye(5), np.ones((3, 3)))
-        cov = cov * mask
-        F_vpsi = F[DV, PSI]
-        M = np.zeros((N_INS_STATES, 15))
-        M[DR, 3:6] = _I3
-        M[DR, 12:15] = F_vpsi
-        M[DV, 0:3] = _I3
-        M[DV, 9:12] = F_vpsi
-        M[PSI, 6:9] = _I3
-        return M @ cov @ M.T
-
-
-def gap_covariance(F: NDArray, Sigma_u: NDArray, gap: float) -> NDArray:
-    """Covariance an IMU gap adds to the 15 INS error states: ``Gamma Sigma_u Gamma^T``.
-
-    Parameters
-    ----------
-    F : ndarray, shape (15, 15)
-        System matrix at the gap.
-    Sigma_u : ndarray, shape (6, 6)
-        Covariance of a constant bridge error ``[df_e, dw_e]`` (the white noise of the bridging sample).
-    gap : float
-        Length of the gap, s.
-    """
-    Gamma = gap_input_matrix(F, gap)
-    return Gamma @ Sigma_u @ Gamma.T
 
 
 def correct_nav(nav: NavState, dx: NDArray) -> NavState:
@@ -562,7 +132,8 @@ class ErrorStateEKF:
         #: Slices of the accelerometer and gyro scale-factor states (empty without them).
         self.SA = slice(n_base, n_base + 3 if self.n_scale else n_base)
         self.SG = slice(self.SA.stop, self.SA.stop + 3 if self.n_scale else n_base)
-        #: Slice of the gyro misalignment states (off-diagonal of the gyro matrix, :data:`MISALIGNMENT`).
+        #: Slice of the gyro misalignment states (off-diagonal of the gyro matrix,
+        #: :data:`~insgps_ros.nav.error_model.MISALIGNMENT`).
         self.MG = slice(self.SG.stop, self.n - self.n_gm)
         #: Slices of the Gauss-Markov bias states (accelerometer, gyro; empty without them):
         #: the bias error is ``x[BA] + x[GA]`` (``x[BG] + x[GG]``).
@@ -768,7 +339,7 @@ class ErrorStateEKF:
             :attr:`P` after each interval (a new array each).
         """
         K, n = len(tau), self.n
-        F = np.repeat(_F_CONSTANT[None], K, axis=0)
+        F = np.repeat(F_CONSTANT[None], K, axis=0)
         F[:, DV, DR] = gravity_gradient_ecef(r_e)
         fx, fy, fz = f_e[:, 0], f_e[:, 1], f_e[:, 2]
         F[:, 3, 7], F[:, 3, 8], F[:, 4, 8] = fz, -fy, fx  # F[DV, PSI] = -[f x]
@@ -856,9 +427,10 @@ class ErrorStateEKF:
         """Grow the covariance for an IMU gap of ``gap`` s just propagated over.
 
         The bridge error comes from the motion seen before the gap
-        (:meth:`MotionHistory.bridge_covariance`); ``noise`` (6x6, the white
-        noise of the one bridging sample, specific force and rate) adds
-        :func:`gap_covariance`. Call after the :meth:`predict` that spans the gap.
+        (:meth:`insgps_ros.nav.imu_gaps.MotionHistory.bridge_covariance`); ``noise``
+        (6x6, the white noise of the one bridging sample, specific force and rate)
+        adds :func:`insgps_ros.nav.imu_gaps.gap_covariance`. Call after the
+        :meth:`predict` that spans the gap.
         """
         self.flush()
         Q = self.motion.bridge_covariance(gap, self.F)
@@ -950,7 +522,10 @@ class ErrorStateEKF:
         return s_a, s_g
 
     def correct_misalignment(self, m_g: NDArray) -> NDArray:
-        """Feed the gyro misalignment estimate back (six elements, :data:`MISALIGNMENT`) and reset it."""
+        """Feed the gyro misalignment estimate back and reset it.
+
+        Six elements, at :data:`~insgps_ros.nav.error_model.MISALIGNMENT` of the gyro matrix, rad.
+        """
         if self.n_scale != 12:
             return m_g
         m_g = m_g - self.x[self.MG]
@@ -961,8 +536,9 @@ class ErrorStateEKF:
         """``H`` laid out for this filter's states.
 
         ``H`` with ``n`` columns is taken as it is; otherwise its columns are the
-        15 INS states and, if present, the 3 GNSS states (:func:`position_measurement`'s
-        layout): those the filter has are kept, the scale-factor columns are zero.
+        15 INS states and, if present, the 3 GNSS states (the layout of
+        :mod:`insgps_ros.nav.measurements`): those the filter has are kept, the
+        scale-factor columns are zero.
         """
         if H.shape[1] == self.n:
             return H
@@ -979,32 +555,3 @@ class ErrorStateEKF:
         m[:N_INS_STATES] = True
         m[self.SA.start : self.n] = True
         return m
-
-
-def bias_instability_density(Q_c: NDArray, error_states: ImuErrorStates) -> NDArray:
-    """``Q_c`` (15 x 15) with the Gauss-Markov bias instability added to the bias random walks.
-
-    The in-run bias is a random walk plus a first-order Gauss-Markov process of
-    steady-state sigma ``s`` and correlation time ``T`` (Groves section 14.2.7,
-    eq. 14.90). The filter holds the bias estimate constant between updates
-    (it is fed to the INS as a constant), so the Gauss-Markov part is carried
-    as extra driving noise of the bias error, PSD ``2 s^2 / T`` (the increment
-    variance ``2 s^2 (1 - exp(-tau / T))`` of the process to first order in
-    ``tau / T``). Over spans beyond ``T`` this over-bounds the Gauss-Markov
-    part (whose variance saturates at ``s^2``): honest, never overconfident.
-
-    Parameters
-    ----------
-    Q_c : ndarray, shape (15, 15)
-        :func:`ins_noise_density`, per second.
-    error_states : ImuErrorStates
-
-    Returns
-    -------
-    ndarray, shape (15, 15)
-    """
-    q_a, q_g = error_states.gauss_markov_density()
-    Q_c = Q_c.copy()
-    Q_c[BA, BA] += q_a * _I3
-    Q_c[BG, BG] += q_g * _I3
-    return Q_c

@@ -22,7 +22,7 @@ fixed-interval smoothing"; Groves, *Principles of GNSS, Inertial, and
 Multisensor Integrated Navigation Systems*, 2nd ed., 2013: Kalman filter-based
 smoothing in ch. 3, closed-loop correction of the INS in section 14.1,
 eq. 14.7-14.10). Errors are *estimate minus truth*, ``psi`` as in
-:mod:`insgps_ros.nav.ekf`.
+:mod:`insgps_ros.nav.error_model`.
 
 * ``e_k``: error of the nominal the filter held at epoch ``k`` before the
   feedback (``nav_k``, biases ``b_k``) and of the GNSS error states. The

@@ -20,7 +20,8 @@ from numpy.typing import NDArray
 
 from insgps_ros.graph.ins import STAMP_TOLERANCE
 from insgps_ros.graph.types import ImuSample
-from insgps_ros.nav.ekf import BA, BG, N_INS_STATES, ErrorStateEKF, correct_nav, gyro_compensation
+from insgps_ros.nav.ekf import ErrorStateEKF, correct_nav
+from insgps_ros.nav.error_model import BA, BG, N_INS_STATES, gyro_compensation
 from insgps_ros.nav.imu_model import compensate
 from insgps_ros.nav.loosely_coupled import FilterConfig
 from insgps_ros.nav.rotation import dcm_to_rotvec, rotvec_to_dcm

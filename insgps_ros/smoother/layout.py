@@ -5,7 +5,7 @@ One forward epoch (:func:`record_dtype`: what
 :class:`~insgps_ros.graph.outputs.EpochRecord`) and one smoothed epoch
 (:func:`smoothed_dtype`: what :func:`~insgps_ros.smoother.rts.rts_backward`
 writes) are numpy structured dtypes, float64, in the units and ECEF frame of
-:mod:`insgps_ros.nav.ekf` (m, m/s, rad; biases m/s^2 and rad/s). Symmetric
+:mod:`insgps_ros.nav.error_model` (m, m/s, rad; biases m/s^2 and rad/s). Symmetric
 covariances are stored as their upper triangles (:class:`Tri`). The error-state
 count of a layout tells which optional states it has (:func:`scale_states`,
 :func:`gm_states`); :func:`bytes_per_epoch` and :func:`bytes_per_hour` give the

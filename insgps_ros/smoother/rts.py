@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from insgps_ros.nav.ekf import N_INS_STATES
+from insgps_ros.nav.error_model import N_INS_STATES
 from insgps_ros.smoother.layout import Tri, gm_states, scale_states, smoothed_dtype
 
 __all__ = ["Q_CONSISTENCY", "gain", "rts_backward", "smoothed_cov", "x_tilde"]
@@ -32,7 +32,7 @@ def gain(P_pred: NDArray, Phi: NDArray, P: NDArray) -> NDArray:
     ----------
     P_pred : ndarray, shape (n, n)
         The forward prediction at the next epoch, ``P_{k+1}^-`` (positive
-        diagonal), in the error-state units of :mod:`insgps_ros.nav.ekf`.
+        diagonal), in the error-state units of :mod:`insgps_ros.nav.error_model`.
     Phi : ndarray, shape (n, n)
         Transition to the next epoch: ``Phi_{k+1}``, or ``B = Phi(t_{k+1}, t)``.
     P : ndarray, shape (n, n)
@@ -59,7 +59,7 @@ def smoothed_cov(P: NDArray, Phi: NDArray, C: NDArray, P_pred: NDArray, P_s_next
     ----------
     P : ndarray, shape (n, n)
         The forward covariance at the earlier time, ``P_k^+`` (or ``Pp``), in the
-        error-state units of :mod:`insgps_ros.nav.ekf`.
+        error-state units of :mod:`insgps_ros.nav.error_model`.
     Phi : ndarray, shape (n, n)
         Transition to the next epoch, ``Phi_{k+1}`` (or ``B``).
     C : ndarray, shape (n, n)
@@ -84,7 +84,7 @@ def x_tilde(x_plus: NDArray, n_gm: int = 0) -> NDArray:
     """The error estimate of the corrected nominal, ``x~_k = x_k^+ - u_k``: ``x^+``, fed-back part zeroed.
 
     The feedback ``u_k`` holds the INS states (the first
-    :data:`~insgps_ros.nav.ekf.N_INS_STATES`), the scale-factor (and gyro
+    :data:`~insgps_ros.nav.error_model.N_INS_STATES`), the scale-factor (and gyro
     misalignment) states and the Gauss-Markov bias states (the last ones, if
     any); the GNSS error states are kept (:mod:`insgps_ros.smoother`).
 

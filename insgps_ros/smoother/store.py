@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from insgps_ros.graph.ins import STAMP_TOLERANCE
 from insgps_ros.graph.outputs import EpochRecord
-from insgps_ros.nav.ekf import N_INS_STATES
+from insgps_ros.nav.error_model import N_INS_STATES
 from insgps_ros.smoother.layout import Tri, has_scale_states, record_dtype, scale_states, smoothed_dtype
 
 __all__ = ["MAX_IN_MEMORY", "EpochStore"]
