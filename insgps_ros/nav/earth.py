@@ -18,6 +18,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from insgps_ros.nav.rotation import skew
+
 #: Semi-major axis, m (WGS-84).
 R_0 = 6378137.0
 #: Flattening (WGS-84).
@@ -34,6 +36,8 @@ MU = 3.986004418e14
 J2 = 1.082627e-3
 #: Earth-rate vector in ECEF, rad/s.
 OMEGA_IE_E = np.array([0.0, 0.0, OMEGA_IE])
+#: Earth-rate skew-symmetric matrix Omega_ie^e = [OMEGA_IE_E x], rad/s.
+OMEGA_IE_SKEW = skew(OMEGA_IE_E)
 _XY = np.array([1.0, 1.0, 0.0])
 _I3 = np.eye(3)
 

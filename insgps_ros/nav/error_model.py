@@ -43,9 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from insgps_ros.nav.earth import OMEGA_IE_E, gravity_gradient_ecef
+from insgps_ros.nav.earth import OMEGA_IE_SKEW, gravity_gradient_ecef
 from insgps_ros.nav.imu_model import ImuErrorStates, ImuNoise
-from insgps_ros.nav.rotation import skew
 
 #: Slices of the error state: position (m), velocity (m/s) and attitude (rad) errors, resolved in ECEF;
 #: accelerometer (m/s^2) and gyro (rad/s) bias errors, body frame; correlated GNSS position error (m, ECEF).
@@ -74,15 +73,14 @@ def gyro_compensation(s_g: NDArray, m_g: NDArray | None) -> NDArray:
     return np.linalg.inv(np.eye(3) + M)
 
 
-_OMEGA_IE_SKEW = skew(OMEGA_IE_E)
 _I3 = np.eye(3)
 #: The constant blocks of the INS system matrix ``F`` (15x15; Groves eq. 14.48-14.49):
 #: ``dr_dot = dv``, ``dv_dot = -2 Omega_ie dv``, ``psi_dot = -Omega_ie psi``. :func:`system_matrix_e`
 #: and :class:`insgps_ros.nav.ekf.ErrorStateEKF` add the blocks that depend on the motion.
 F_CONSTANT = np.zeros((N_INS_STATES, N_INS_STATES))
 F_CONSTANT[DR, DV] = _I3
-F_CONSTANT[DV, DV] = -2.0 * _OMEGA_IE_SKEW
-F_CONSTANT[PSI, PSI] = -_OMEGA_IE_SKEW
+F_CONSTANT[DV, DV] = -2.0 * OMEGA_IE_SKEW
+F_CONSTANT[PSI, PSI] = -OMEGA_IE_SKEW
 
 
 @dataclass(frozen=True)

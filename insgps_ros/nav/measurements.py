@@ -15,12 +15,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from insgps_ros.nav.earth import OMEGA_IE_E
+from insgps_ros.nav.earth import OMEGA_IE_SKEW
 from insgps_ros.nav.error_model import BG, DR, DV, EPS, N_INS_STATES, PSI
 from insgps_ros.nav.rotation import skew
 from insgps_ros.nav.strapdown import NavState
 
-_OMEGA_IE_SKEW = skew(OMEGA_IE_E)
 _I3 = np.eye(3)
 
 
@@ -79,10 +78,10 @@ def velocity_measurement(
     """
     rot_e = nav.C_b_e @ np.cross(w_ib_b, lever_arm_b)
     l_e = nav.C_b_e @ lever_arm_b
-    z = nav.v_e + rot_e - _OMEGA_IE_SKEW @ l_e - v_gnss_e
+    z = nav.v_e + rot_e - OMEGA_IE_SKEW @ l_e - v_gnss_e
     H = np.zeros((3, N_INS_STATES + 3))
     H[:, DV] = _I3
     # d(C_hat x)/d psi = -[(C_hat x) x] for each lever-arm term (exact to first order in psi).
-    H[:, PSI] = -skew(rot_e) + _OMEGA_IE_SKEW @ skew(l_e)
+    H[:, PSI] = -skew(rot_e) + OMEGA_IE_SKEW @ skew(l_e)
     H[:, BG] = nav.C_b_e @ skew(lever_arm_b)
     return z, H

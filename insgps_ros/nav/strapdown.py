@@ -32,10 +32,9 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from insgps_ros.nav.earth import _J2_TERM, MU, OMEGA_IE, OMEGA_IE_E, gravity_ecef
+from insgps_ros.nav.earth import _J2_TERM, MU, OMEGA_IE, OMEGA_IE_SKEW, gravity_ecef
 from insgps_ros.nav.rotation import dcm_to_rotvec, skew
 
-_OMEGA_IE_SKEW = skew(OMEGA_IE_E)
 #: :func:`integrate` steps fewer samples than this in floats, more with numpy (the faster side of each).
 BLOCK_INTEGRATE = 80
 #: Longest piece :func:`_advance_block` takes at once (its scan is log2 of it deep).
@@ -496,8 +495,8 @@ def inverse_mechanise(
     w_ib_b = alpha / tau[:, None]
     # Invert eq. 5.36 for the resolved specific force, then eq. 5.84 for the body one.
     _, C_avg = body_rotation(alpha)
-    C_bar = C_old @ C_avg - 0.5 * tau[:, None, None] * (_OMEGA_IE_SKEW @ C_old)
+    C_bar = C_old @ C_avg - 0.5 * tau[:, None, None] * (OMEGA_IE_SKEW @ C_old)
     dv = np.diff(v_e, axis=0) / tau[:, None]
-    f_ib_e = dv - gravity_ecef(r_e[:-1]) + 2.0 * v_e[:-1] @ _OMEGA_IE_SKEW.T
+    f_ib_e = dv - gravity_ecef(r_e[:-1]) + 2.0 * v_e[:-1] @ OMEGA_IE_SKEW.T
     f_ib_b = np.linalg.solve(C_bar, f_ib_e[..., None])[..., 0]
     return f_ib_b, w_ib_b
