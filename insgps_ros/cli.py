@@ -417,6 +417,36 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------------------------------------
+# reindex
+# ------------------------------------------------------------------------------------------------
+def _reindex_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "bag", type=Path, help="rosbag2 MCAP directory (or .mcap file) whose writer did not finish it"
+    )
+
+
+@command(
+    "reindex",
+    "rebuild the MCAP summary and metadata.yaml of a bag whose writer was killed (ros2 bag reindex)",
+    _reindex_args,
+)
+def cmd_reindex(args: argparse.Namespace) -> int:
+    """``insgps reindex BAG``: one line per MCAP file, and the metadata.yaml written."""
+    from insgps_ros.bag import BagError
+    from insgps_ros.bag.reindex import reindex
+
+    try:
+        done = reindex(args.bag)
+    except BagError as e:
+        raise CliError(str(e)) from None
+    for r in done:
+        print(r.line())
+    if args.bag.is_dir():
+        print(f"wrote {args.bag / 'metadata.yaml'}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------
 # record
 # ------------------------------------------------------------------------------------------------
 def _record_args(p: argparse.ArgumentParser) -> None:

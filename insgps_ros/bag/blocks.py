@@ -95,7 +95,7 @@ def single_mcap(reader: Reader) -> Any:
         if storage.metadata.compression_mode:
             return None  # (message or file compression)
         storage = storages[0]
-    if type(storage) is not _mcap.McapReader or not storage.chunks or storage.bio is None:
+    if not isinstance(storage, _mcap.McapReader) or not storage.chunks or storage.bio is None:
         return None
     chunks = sorted(storage.chunks, key=lambda c: c.chunk_start_offset)
     for a, b in pairwise(chunks):

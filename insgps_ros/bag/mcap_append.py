@@ -21,12 +21,21 @@ from rosbags.rosbag2 import CompressionMode, Writer
 from rosbags.rosbag2 import storage_mcap as _mcap
 from rosbags.rosbag2.storage_mcap import McapWriter
 
-__all__ = ["MCAP_CHUNK_SIZE", "ChunkBuffer", "append_mcap", "direct_mcap", "mcap_block_dtype"]
+__all__ = [
+    "CHUNK_SPAN_NS",
+    "MCAP_CHUNK_SIZE",
+    "ChunkBuffer",
+    "append_mcap",
+    "direct_mcap",
+    "mcap_block_dtype",
+]
 
 #: MCAP Message record: opcode, record length, channel id, sequence, log time, publish time.
 _MCAP_MESSAGE = struct.Struct("<BQHIQQ")
 #: rosbags closes an MCAP chunk once it holds more than this many bytes (McapWriter.write).
 MCAP_CHUNK_SIZE = 1 << 20
+#: ... and once it spans this much log time, ns: a killed writer loses at most the open chunk.
+CHUNK_SPAN_NS = 1_000_000_000
 
 
 def direct_mcap(writer: Writer) -> McapWriter | None:
@@ -212,7 +221,7 @@ def append_mcap(writer: Writer, storage: McapWriter, cid: int, ns: int, data: by
         writer.min_timestamp = ns
     if ns > writer.max_timestamp:
         writer.max_timestamp = ns
-    if bio.tell() > MCAP_CHUNK_SIZE:
+    if bio.tell() > MCAP_CHUNK_SIZE or chunk.message_end_time - chunk.message_start_time >= CHUNK_SPAN_NS:
         storage.close_chunk()
 
 

@@ -6,16 +6,141 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from types import TracebackType
+from typing import ClassVar
 
-from rosbags.interfaces import Connection, MessageDefinitionFormat, Qos
+from rosbags.interfaces import Connection, ConnectionExtRosbag2, MessageDefinitionFormat, Qos
 from rosbags.rosbag2 import Reader
+from rosbags.rosbag2 import storage_mcap as _mcap
+from rosbags.rosbag2.reader import DirectoryReader
+from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
 from insgps_ros.bag.blocks import RecordBlock, chunk_blocks, grouped_blocks, single_mcap
 from insgps_ros.bag.common import BagError, one_line, typestore
 from insgps_ros.bag.message import BagMessage
+from insgps_ros.bag.scan import McapScan, ScanError, scan_mcap
 
 __all__ = ["BagReader"]
+
+
+class _McapReader(_mcap.McapReader):
+    """rosbags' MCAP reader that reads a file without a (readable) summary from its data section.
+
+    When rosbags' own opening fails (no footer: the writer was killed; a file cut
+    short, even in its summary; a damaged summary), the data section is read up to
+    its first damaged byte (:func:`~insgps_ros.bag.scan.scan_mcap`) and the intact
+    chunks are read in place. :attr:`damage` then says what was found.
+    """
+
+    damage: McapScan | None = None
+
+    def _open(self) -> None:
+        try:
+            super()._open()
+        except Exception as exc:
+            assert self.bio is not None
+            try:
+                scan = scan_mcap(self.path, self.bio)
+            except ScanError:
+                raise exc from None
+            self._from_scan(scan)
+
+    def _from_scan(self, scan: McapScan) -> None:
+        self.damage = scan
+        self.data_end = scan.end
+        self.schemas = dict(scan.schemas)
+        self.channels = dict(scan.channels)
+        self.chunks = [c.info() for c in scan.chunks]
+        counts = scan.counts
+        by_name = {s.name: s for s in self.schemas.values()}
+        self.connections = [
+            Connection(
+                cid,
+                ch.topic,
+                ch.schema,
+                _mcap.get_msgdef(by_name.get(ch.schema)),
+                "",
+                counts.get(cid, 0),
+                ConnectionExtRosbag2(ch.message_encoding, _mcap.get_qos(ch.metadata)),
+                self,
+            )
+            for cid, ch in self.channels.items()
+        ]
+        n = scan.message_count
+        self.statistics = _mcap.Statistics(
+            n,
+            len(self.schemas),
+            len(self.channels),
+            0,
+            0,
+            len(self.chunks),
+            scan.start_ns,
+            scan.end_ns,
+            counts,
+        )
+        self.metadata = self.metadata._replace(
+            duration=scan.end_ns - scan.start_ns + 1 if n else 0,
+            start_time=scan.start_ns if n else _mcap.MAXSIZE,
+            end_time=scan.end_ns + 1 if n else 0,
+            message_count=n,
+        )
+
+
+class _DirectoryReader(DirectoryReader):
+    """rosbags' directory reader over :class:`_McapReader`; a damaged file's topics and counts are its own.
+
+    ``metadata.yaml`` of a bag whose writer was killed is out of date (it was written
+    as the chunks closed); the topics, counts and times are then those of the files.
+    :attr:`expected` keeps what ``metadata.yaml`` said: the message count and end
+    time (ns) the bag had when it was last written.
+    """
+
+    STORAGE_PLUGINS: ClassVar = {"mcap": _McapReader, "sqlite3": Sqlite3Reader}
+    expected: tuple[int, int] | None = None
+
+    def open(self) -> None:
+        super().open()
+        if not any(getattr(s, "damage", None) is not None for s in self.storages):
+            return
+        self.expected = (int(self.metadata.message_count), int(self.metadata.end_time))
+        digests = {(c.topic, c.msgtype): c.digest for c in self.connections}
+        merged: list[tuple[Connection, int]] = []  # (first connection of a topic, type and QoS; count)
+        for storage in self.storages:
+            for c in storage.connections:
+                k = next(
+                    (
+                        k
+                        for k, (o, _) in enumerate(merged)
+                        if (o.topic, o.msgtype, o.ext) == (c.topic, c.msgtype, c.ext)
+                    ),
+                    -1,
+                )
+                if k < 0:
+                    merged.append((c, int(c.msgcount)))
+                else:
+                    merged[k] = (merged[k][0], merged[k][1] + int(c.msgcount))
+        self.connections = [
+            Connection(
+                k + 1, c.topic, c.msgtype, c.msgdef, digests.get((c.topic, c.msgtype), ""), n, c.ext, self
+            )
+            for k, (c, n) in enumerate(merged)
+        ]
+        n = sum(count for _, count in merged)
+        meta = [s.metadata for s in self.storages if s.metadata.message_count]
+        start = min((m.start_time for m in meta), default=_mcap.MAXSIZE)
+        end = max((m.end_time for m in meta), default=0)
+        self.metadata = self.metadata._replace(
+            message_count=n,
+            start_time=start if n else _mcap.MAXSIZE,
+            end_time=end if n else 0,
+            duration=end - start if n else 0,
+        )
+
+
+class _Reader(Reader):
+    """rosbags' reader over :class:`_DirectoryReader` and :class:`_McapReader`."""
+
+    STORAGE_PLUGINS: ClassVar = {"dir": _DirectoryReader, ".mcap": _McapReader, ".db3": Sqlite3Reader}
 
 
 class BagReader:
@@ -34,8 +159,8 @@ class BagReader:
     BagError
         Missing path, a directory that is not a bag, unreadable metadata, or a
         truncated/corrupt storage file. A truncated MCAP file (no footer) is
-        rejected when opening: nothing is read from it (use ``mcap recover``
-        to salvage its messages).
+        is read up to its first damaged byte (its intact chunks), and
+        :attr:`damage` says what was lost.
 
     Attributes
     ----------
@@ -45,6 +170,11 @@ class BagReader:
         Typestore messages are deserialised with (the shared Jazzy one; a
         private copy extended from the bag's embedded definitions when the
         bag holds types Jazzy does not know).
+    damage : str or None
+        One line saying what of the bag is unreadable and what that lost
+        (messages and seconds, as far as the bag tells), when its MCAP file
+        has no readable summary (a killed writer, a truncated copy) or the
+        directory has no ``metadata.yaml``; None for an intact bag.
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -52,20 +182,27 @@ class BagReader:
         p = self.path
         if not p.exists():
             raise BagError(f"{p}: no such file or directory")
+        notes = []
+        target = p
         if p.is_dir() and not (p / "metadata.yaml").is_file():
-            raise BagError(f"{p}: not a rosbag2 bag (no metadata.yaml)")
+            files = sorted(p.glob("*.mcap"))
+            if len(files) != 1:
+                raise BagError(f"{p}: not a rosbag2 bag (no metadata.yaml)")
+            target = files[0]
+            notes.append("no metadata.yaml")
         try:
-            reader = Reader(p)
+            reader = _Reader(target)
             reader.open()
         except BagError:
             raise
         except Exception as exc:
             detail = one_line(exc)
             if "end magic" in detail:
-                detail = f"truncated or unfinished MCAP file ({detail}); `mcap recover` may salvage it"
+                detail = f"truncated or unfinished MCAP file ({detail})"
             raise BagError(f"{p}: unreadable bag: {detail}") from exc
         self._reader: Reader | None = reader
         self.typestore = typestore()
+        self.damage = _damage(p, reader, notes)
         self._ensure_types()
 
     def _ensure_types(self) -> None:
@@ -272,6 +409,41 @@ class BagReader:
         with self._corrupt_data():
             for conn, stamp_ns, data in reader.messages(connections=conns):
                 yield conn.topic, stamp_ns, BagMessage(conn.msgtype, data, ts, path)
+
+
+def _damage(path: Path, reader: Reader, notes: list[str]) -> str | None:
+    """:attr:`BagReader.damage` of an open reader."""
+    storage = reader.storage
+    storages = getattr(storage, "storages", None) or [storage]
+    scans = [s.damage for s in storages if getattr(s, "damage", None) is not None]
+    if not scans and not notes:
+        return None
+    parts = list(notes)
+    for scan in scans:
+        if scan.complete:
+            parts.append(f"{scan.path.name} has no MCAP summary, all its messages are readable")
+        else:
+            parts.append(
+                f"{scan.path.name} is damaged: {scan.reason}, {scan.size - scan.end:,} bytes unreadable"
+            )
+    n = int(reader.message_count)
+    end_ns = int(reader.end_time) - 1 if n else 0
+    expected = getattr(storage, "expected", None)
+    lost = sum(s.lost_messages for s in scans)
+    lost_end = max((s.lost_end_ns for s in scans), default=0)
+    if expected is not None and expected[0] > 0:
+        lost = max(lost, expected[0] - n)
+        lost_end = max(lost_end, expected[1] - 1)
+    read = f"{n:,} messages readable" + (f" up to log time {end_ns / 1e9:.3f} s" if n else "")
+    if all(s.complete for s in scans):
+        loss = "nothing lost"
+    elif lost or lost_end > end_ns:
+        seconds = max(lost_end - end_ns, 0) / 1e9 if lost_end else None
+        loss = f"lost: at least {lost:,} messages" + (f" and {seconds:.1f} s" if seconds is not None else "")
+    else:
+        loss = "how many messages were lost is unknown"
+    fix = f"`insgps reindex {path}` rewrites the summary and metadata.yaml"
+    return f"{path}: {'; '.join(parts)}; {read}; {loss}; {fix}"
 
 
 class _Messages:

@@ -7,9 +7,12 @@ Foxglove and play with ``ros2 bag play`` (Jazzy).
 
 from __future__ import annotations
 
+import math
+import os
 import shutil
 import signal
 import threading
+import time
 from contextlib import suppress
 from pathlib import Path
 from types import TracebackType
@@ -31,6 +34,7 @@ from rosbags.rosbag2.storage_mcap import McapWriter
 
 from insgps_ros.bag.common import BagError, msg_types, one_line, typestore
 from insgps_ros.bag.mcap_append import (
+    CHUNK_SPAN_NS,
     MCAP_CHUNK_SIZE,
     ChunkBuffer,
     append_mcap,
@@ -38,9 +42,18 @@ from insgps_ros.bag.mcap_append import (
     mcap_block_dtype,
 )
 from insgps_ros.bag.message import BagMessage
+from insgps_ros.bag.metadata import TopicCount, write_metadata
 from insgps_ros.graph.cdr import MSG_TO_CDR
 
-__all__ = ["QOS_LATCHED", "QOS_RELIABLE", "QOS_SENSOR", "QOS_TF", "BagWriter"]
+__all__ = [
+    "CHUNK_SPAN_NS",
+    "METADATA_PERIOD",
+    "QOS_LATCHED",
+    "QOS_RELIABLE",
+    "QOS_SENSOR",
+    "QOS_TF",
+    "BagWriter",
+]
 
 #: rmw "infinite" duration (RMW_DURATION_INFINITE), as recorded by ``ros2 bag record``.
 _INFINITE = QosTime(9223372036, 854775807)
@@ -65,55 +78,71 @@ QOS_LATCHED = QOS_RELIABLE._replace(depth=1, durability=QosDurability.TRANSIENT_
 #: ``/tf`` as tf2_ros's TransformBroadcaster offers it: reliable, volatile, keep last 100.
 QOS_TF = QOS_RELIABLE._replace(depth=100)
 
+#: ``metadata.yaml`` is written again as chunks close, at most this often (wall time), s.
+METADATA_PERIOD = 1.0
+
 _QOS_BY_NAME = {"sensor": QOS_SENSOR, "reliable": QOS_RELIABLE, "latched": QOS_LATCHED, "tf": QOS_TF}
 
 
-class _DeferSigint:
-    """Hold back SIGINT (Ctrl-C) while a bag record is being written.
+#: The signals that end a run as Ctrl-C does while a bag is open (a clean close, exit 130).
+_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+class _DeferSignals:
+    """SIGINT (Ctrl-C), SIGTERM and SIGHUP close the bag cleanly, and never inside a record write.
 
     rosbags appends a message to its chunk buffer in several steps; a
     KeyboardInterrupt between them would leave a half-written record and an
-    unreadable chunk. While ``active`` is set, a SIGINT is remembered and
-    raised as KeyboardInterrupt by :meth:`release`. Installed only in the main
-    thread and only over a Python-level handler (which it chains to).
+    unreadable chunk. While ``active`` is set, a signal is remembered and
+    raised by :meth:`release`. SIGINT goes to the handler that was there (Python's
+    raises KeyboardInterrupt); SIGTERM and SIGHUP, when they would have ended
+    the process (their default), raise KeyboardInterrupt too, so that the
+    ``with BagWriter`` block closes the bag. A signal that is ignored (``nohup``)
+    stays ignored. Installed only in the main thread.
     """
 
     def __init__(self) -> None:
         self.active = False
-        self.pending = False
-        self._previous: Any = None
+        self.pending: int | None = None
+        self._previous: dict[int, Any] = {}
         self._installed = False
 
     def install(self) -> None:
         if threading.current_thread() is not threading.main_thread():
             return
-        previous = signal.getsignal(signal.SIGINT)
-        if not callable(previous):
-            return
-        self._previous = previous
-        signal.signal(signal.SIGINT, self._handler)
+        for sig in _SIGNALS:
+            previous = signal.getsignal(sig)
+            if callable(previous) or (sig != signal.SIGINT and previous in (signal.SIG_DFL, None)):
+                self._previous[sig] = previous
+                signal.signal(sig, self._handler)
         self._installed = True
 
     def uninstall(self) -> None:
         if self._installed:
             self._installed = False
-            if signal.getsignal(signal.SIGINT) == self._handler:
-                signal.signal(signal.SIGINT, self._previous)
+            for sig, previous in self._previous.items():
+                if signal.getsignal(sig) == self._handler:
+                    signal.signal(sig, previous if previous is not None else signal.SIG_DFL)
 
     def _handler(self, signum: int, frame: Any) -> None:
         if self.active:
-            self.pending = True
+            if self.pending is None:
+                self.pending = signum
         else:
-            self._previous(signum, frame)
+            self._raise(signum, frame)
+
+    def _raise(self, signum: int, frame: Any) -> None:
+        previous = self._previous.get(signum)
+        if callable(previous):
+            previous(signum, frame)
+        else:
+            raise KeyboardInterrupt
 
     def release(self) -> None:
         self.active = False
-        if self.pending:
-            self.pending = False
-            if self._previous is not None:
-                self._previous(signal.SIGINT, None)
-            else:  # pragma: no cover - only when not installed
-                raise KeyboardInterrupt
+        if self.pending is not None:
+            signum, self.pending = self.pending, None
+            self._raise(signum, None)
 
 
 class BagWriter:
@@ -122,7 +151,16 @@ class BagWriter:
     Use as a context manager. The bag is closed (index, summary and
     ``metadata.yaml`` written) also when the ``with`` block ends with an
     exception or KeyboardInterrupt, so an interrupted run leaves a readable bag
-    with every message written so far.
+    with every message written so far. SIGTERM and SIGHUP end the run as
+    Ctrl-C does (:class:`_DeferSignals`).
+
+    A bag whose process is killed (SIGKILL, a power cut with ``fsync``) is
+    readable up to its last closed chunk: a chunk is closed (written to the
+    file) once it spans :data:`CHUNK_SPAN_NS` of log time or holds 1 MiB, and
+    by :meth:`sync` once it is older than the wall time given there;
+    ``metadata.yaml`` is written at open and again as chunks close (at most
+    every :data:`METADATA_PERIOD` s). Such a bag lacks the MCAP summary, which
+    :class:`~insgps_ros.bag.BagReader` does without and ``insgps reindex`` writes.
 
     Parameters
     ----------
@@ -134,6 +172,10 @@ class BagWriter:
         Replace an existing bag at ``path``. Only a directory that holds
         nothing but ``metadata.yaml`` and ``*.mcap`` files is removed;
         anything else raises BagError.
+    fsync : bool, optional
+        Make every closed chunk and ``metadata.yaml`` durable (``os.fsync``), so that a
+        power cut too loses only the open chunk. Default False (a SIGKILL loses only the
+        open chunk anyway).
 
     Attributes
     ----------
@@ -151,8 +193,13 @@ class BagWriter:
     ...     bag.write("/imu/data", imu_to_msg(bag.types, sample), stamp_ns)
     """
 
-    def __init__(self, path: str | Path, *, compress: bool = False, overwrite: bool = False) -> None:
+    def __init__(
+        self, path: str | Path, *, compress: bool = False, overwrite: bool = False, fsync: bool = False
+    ) -> None:
         self.path = Path(path)
+        self._fsync = fsync
+        self._metadata_at = -math.inf  # monotonic time metadata.yaml was last written
+        self._chunk_seen: tuple[Any, float] | None = None  # (open chunk, when sync first saw it hold data)
         self.typestore = typestore()
         self.types = msg_types()
         self._compress = compress
@@ -163,7 +210,7 @@ class BagWriter:
         # topic -> (connection, message class of the typestore, fast CDR encoder or None)
         self._targets: dict[str, tuple[Connection, type, Any]] = {}
         self._counts: dict[str, int] = {}
-        self._sigint = _DeferSigint()
+        self._signals = _DeferSignals()
 
     # -- lifecycle
 
@@ -184,8 +231,79 @@ class BagWriter:
             raise BagError(f"{self.path}: cannot create bag: {one_line(exc)}") from exc
         self._writer = writer
         self._mcap = direct_mcap(writer)
-        self._sigint.install()
+        storage = writer.storage
+        if self._mcap is not None:
+            inner = storage.close_chunk
+
+            def close_chunk() -> None:
+                inner()
+                self._chunk_closed()
+
+            storage.close_chunk = close_chunk  # type: ignore[method-assign]
+        self._signals.install()
+        self._write_metadata()
         return self
+
+    def _chunk_closed(self) -> None:
+        """A chunk was closed: flush it to the file; refresh ``metadata.yaml`` (rate-limited)."""
+        writer = self._writer
+        if writer is None:  # (closing: rosbags writes the final metadata)
+            return
+        bio = writer.storage.bio
+        bio.flush()
+        if self._fsync:
+            os.fsync(bio.fileno())
+        if time.monotonic() - self._metadata_at >= METADATA_PERIOD:
+            self._write_metadata()
+
+    def _write_metadata(self) -> None:
+        """``metadata.yaml`` of the messages written so far (in closed chunks and the open one)."""
+        writer = self._writer
+        assert writer is not None
+        topics = [
+            TopicCount(c.topic, c.msgtype, qos, c.digest, writer.counts.get(c.id, 0))
+            for c, qos in self._conns.values()
+        ]
+        name = writer.storage.path.name
+        try:
+            write_metadata(
+                self.path, [name], topics, writer.min_timestamp, writer.max_timestamp, fsync=self._fsync
+            )
+        except OSError as exc:
+            raise BagError(f"{self.path}: cannot write metadata.yaml: {one_line(exc)}") from exc
+        self._metadata_at = time.monotonic()
+
+    def sync(self, max_age: float) -> None:
+        """Close the open chunk if it has held messages for ``max_age`` s of wall time or more.
+
+        For a recorder: called every few tens of ms, it bounds what a kill loses to
+        about ``max_age`` s of messages, however slowly they come.
+
+        Parameters
+        ----------
+        max_age : float
+            Wall time, s, from when this method first saw the chunk hold data.
+        """
+        storage = self._mcap
+        if storage is None or self._writer is None:
+            return
+        chunk = storage.chunk
+        if not chunk.msgs:
+            self._chunk_seen = None
+            return
+        now = time.monotonic()
+        if self._chunk_seen is None or self._chunk_seen[0] is not chunk:
+            self._chunk_seen = (chunk, now)
+        elif now - self._chunk_seen[1] >= max_age:
+            self._chunk_seen = None
+            signals = self._signals
+            signals.active = True
+            try:
+                storage.close_chunk()
+            finally:
+                signals.active = False
+                if signals.pending is not None:
+                    signals.release()
 
     def _remove_existing(self) -> None:
         p = self.path
@@ -201,7 +319,7 @@ class BagWriter:
         self._mcap = None
         if writer is None:
             return
-        self._sigint.active = True
+        self._signals.active = True
         try:
             writer.close()
         except Exception as exc:
@@ -209,8 +327,8 @@ class BagWriter:
                 writer.abort()
             raise BagError(f"{self.path}: could not finish bag: {one_line(exc)}") from exc
         finally:
-            self._sigint.uninstall()
-            self._sigint.release()
+            self._signals.uninstall()
+            self._signals.release()
 
     def __enter__(self) -> BagWriter:
         return self.open()
@@ -386,8 +504,8 @@ class BagWriter:
         rec["log"] = ns
         rec["pub"] = ns
         rec["data"] = records.view(f"V{size}").reshape(n)
-        sigint = self._sigint
-        sigint.active = True
+        signals = self._signals
+        signals.active = True
         try:
             chunk = storage.chunk
             bio = chunk.bio
@@ -416,12 +534,15 @@ class BagWriter:
             writer.counts[conn.id] += n
             writer.min_timestamp = min(writer.min_timestamp, lo)
             writer.max_timestamp = max(writer.max_timestamp, hi)
-            if bio.tell() > MCAP_CHUNK_SIZE:
+            if (
+                bio.tell() > MCAP_CHUNK_SIZE
+                or chunk.message_end_time - chunk.message_start_time >= CHUNK_SPAN_NS
+            ):
                 storage.close_chunk()
         finally:
-            sigint.active = False
-            if sigint.pending:
-                sigint.release()
+            signals.active = False
+            if signals.pending is not None:
+                signals.release()
         self._counts[topic] += n
 
     def _target(self, topic: str) -> tuple[Connection, type, Any]:
@@ -433,8 +554,8 @@ class BagWriter:
 
     def _append(self, topic: str, conn: Connection, stamp_ns: int, data: bytes | memoryview) -> None:
         writer = self._require_open()
-        sigint = self._sigint
-        sigint.active = True
+        signals = self._signals
+        signals.active = True
         try:
             # (a write method patched onto the rosbags writer, by instrumentation say, is honoured)
             if self._mcap is not None and "write" not in writer.__dict__:
@@ -442,9 +563,9 @@ class BagWriter:
             else:
                 writer.write(conn, stamp_ns, data)
         finally:
-            sigint.active = False
-            if sigint.pending:
-                sigint.release()
+            signals.active = False
+            if signals.pending is not None:
+                signals.release()
         self._counts[topic] += 1
 
     def message_count(self, topic: str | None = None) -> int:
