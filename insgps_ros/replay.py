@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from itertools import repeat
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import yaml
@@ -211,6 +212,10 @@ class ReplaySummary:
     smoothing_time: float = 0.0  # part of wall_time spent smoothing (``smooth=True``), s
     interrupted: bool = False
     warnings: list[str] = field(default_factory=list)
+    #: Input records that did not decode, per topic (skipped; one warning per topic).
+    undecodable: dict[str, int] = field(default_factory=dict)
+    #: Why reading the input stopped before its end (damaged data), None if it did not.
+    read_error: str | None = None
 
 
 def replay_bag(
@@ -279,7 +284,10 @@ def replay_bag(
         vel_topic = str(values["gnss_velocity_topic"]) or None
         reader.require_topic(imu_topic)
         if reader.message_count(imu_topic) == 0:
-            raise BagError(f"{bag}: no messages on {imu_topic}: nothing to replay")
+            damage = f" ({reader.damage})" if reader.damage else ""
+            raise BagError(f"{bag}: no messages on {imu_topic}: nothing to replay{damage}")
+        if reader.damage:
+            summary.warnings.append(reader.damage)
         topics = reader.topics()
         no_gnss = None
         if gnss_topic not in topics:
@@ -322,6 +330,9 @@ def replay_bag(
                     _message_loop(graph, reader, copied, inputs, progress, total)
             except KeyboardInterrupt:
                 summary.interrupted = True
+            if summary.read_error is not None:
+                summary.warnings.append(f"{summary.read_error}; replayed what came before it")
+            _undecodable_warnings(summary, graph.undecodable)
             if smoothing is not None:
                 smoothing.run(w, bag, summary)
             summary.written = {name: w.message_count(name) for name in OUTPUT_TOPICS}
@@ -377,19 +388,69 @@ def _blocks(loop: Loop) -> bool:
     return loop.latency <= 0.0 and not loop.drop_every
 
 
+_T = TypeVar("_T")
 _Inputs = tuple[str, str, "str | None", "str | None"]  # IMU, GNSS, GNSS velocity, set_pose topics
 
 
-def _on_input(graph: _Graph | _BlockGraph, inputs: _Inputs, topic: str, msg: BagMessage) -> None:
-    """A message of an input other than the IMU (GNSS fix, GNSS velocity, set_pose) to the fusion."""
+class Undecodable:
+    """Input records that do not decode: counted per topic, with the first one's reason and log time."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+        self.first: dict[str, str] = {}
+
+    def note(self, topic: str, exc: BaseException, stamp_ns: int | None = None) -> None:
+        """One record of ``topic`` did not decode (``exc`` says why)."""
+        n = self.counts.get(topic, 0)
+        self.counts[topic] = n + 1
+        if n == 0:
+            at = f" at log time {stamp_ns / 1e9:.3f} s" if stamp_ns is not None else ""
+            reason = " ".join(str(exc).split())[:160] or type(exc).__name__
+            self.first[topic] = f"{at}: {type(exc).__name__}: {reason}"
+
+
+def _undecodable_warnings(summary: ReplaySummary, bad: Undecodable) -> None:
+    """One warning per input topic with records that did not decode."""
+    summary.undecodable = dict(bad.counts)
+    for topic, n in bad.counts.items():
+        summary.warnings.append(
+            f"{topic}: {n} undecodable record{'s' if n != 1 else ''} skipped (the first{bad.first[topic]})"
+        )
+
+
+def _readable(records: Iterator[_T], summary: ReplaySummary) -> Iterator[_T]:
+    """The input's records up to damaged data, if any: the reason goes to ``summary.read_error``."""
+    try:
+        yield from records
+    except BagError as exc:
+        summary.read_error = str(exc)
+
+
+def _on_input(
+    graph: _Graph | _BlockGraph, inputs: _Inputs, topic: str, msg: BagMessage, stamp_ns: int
+) -> None:
+    """A message of an input other than the IMU (GNSS fix, GNSS velocity, set_pose) to the fusion.
+
+    One that does not decode is counted (:class:`Undecodable`) and skipped.
+    """
     _, gnss_topic, vel_topic, _ = inputs
+    try:
+        if topic == gnss_topic:
+            graph.summary.fixes += 1
+            fix = fix_from_msg(msg)
+        elif topic == vel_topic:
+            vel = velocity_from_msg(msg)
+        else:
+            pose = pose_from_msg(msg)
+    except Exception as exc:
+        graph.undecodable.note(topic, exc, stamp_ns)
+        return
     if topic == gnss_topic:
-        graph.summary.fixes += 1
-        graph.emit(graph.fusion.on_fix(fix_from_msg(msg)))
+        graph.emit(graph.fusion.on_fix(fix))
     elif topic == vel_topic:
-        graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
+        graph.emit(graph.fusion.on_velocity(vel))
     else:
-        graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
+        graph.emit(graph.fusion.on_set_pose(pose))
 
 
 def _message_loop(
@@ -404,13 +465,18 @@ def _message_loop(
     imu_topic, gnss_topic, vel_topic, set_pose = inputs
     w = graph.writer
     assert w is not None
-    for n, (topic, stamp_ns, msg) in enumerate(reader.messages()):
+    for n, (topic, stamp_ns, msg) in enumerate(_readable(reader.messages(), graph.summary)):
         if topic in copied:
             w.write(topic, msg, stamp_ns)
         if topic == imu_topic:
-            graph.imu(imu_from_msg(msg))
+            try:
+                sample = imu_from_msg(msg)
+            except Exception as exc:
+                graph.undecodable.note(topic, exc, stamp_ns)
+                continue
+            graph.imu(sample)
         elif topic in (gnss_topic, vel_topic, set_pose):
-            _on_input(graph, inputs, topic, msg)
+            _on_input(graph, inputs, topic, msg, stamp_ns)
         if progress is not None and n % 2000 == 0:
             progress(n / total)
 
@@ -434,7 +500,7 @@ def _block_loop(
     events = {t for t in (gnss_topic, vel_topic, set_pose) if t}
     done = 0
     try:
-        for block in reader.record_blocks():
+        for block in _readable(reader.record_blocks(), graph.summary):
             # Per topic of the block: 1 IMU, 2 another input, 0 anything else.
             kinds = np.array([1 if t == imu_topic else 2 if t in events else 0 for t in block.topics])
             n = len(block)
@@ -452,7 +518,7 @@ def _block_loop(
                 if topic in copied:
                     graph.copy(topic, data, stamp_ns)
                 msg = BagMessage(copied.get(topic) or MSGTYPE_NAVSATFIX, data, graph.typestore, reader.path)
-                _on_input(graph, inputs, topic, msg)
+                _on_input(graph, inputs, topic, msg, stamp_ns)
             done += n
             if progress is not None:
                 progress(done / total)
@@ -481,12 +547,14 @@ class _BlockGraph:
         from insgps_ros.bag import typestore
 
         self.fusion = FusionComponent(values, share_ins=values["ins.mode"] != "internal", runs=True)
+        self.imu_topic = str(values["imu_topic"])
         self.publish_ins = self.fusion.share_ins
         self.ins_free = InsComponent.from_params(ins_values, free=True)
         self.summary = summary
         self.writer: BagWriter | None = None
         self.typestore = typestore()
         self.log: list[tuple[int, str]] = []
+        self.undecodable = Undecodable()
         #: IMU records waiting for :meth:`flush`: rows (N, L) uint8, or a list of records of other layouts.
         self.block: list[NDArray | list[bytes]] = []
         self.pending = 0  # IMU records in ``block``
@@ -550,7 +618,7 @@ class _BlockGraph:
         :class:`~insgps_ros.graph.history.Rows` of the arrays: a sample object
         is made only where a component reads one.
         """
-        decoded = [imu_block_from_cdr(records) for records in parts]
+        decoded = [_imu_block(records) for records in parts]
         blocks = [d for d in decoded if d is not None]
         if blocks and len(blocks) == len(parts) and len({d[3] for d in blocks}) == 1:
             t: list[float] = []
@@ -563,9 +631,13 @@ class _BlockGraph:
             return samples, SampleArrays(t_a, f_a, w_a, finite)
         out: list[ImuSample] = []  # (the components make the arrays of these if they need them)
         for records, part in zip(parts, decoded, strict=True):
-            if part is None:
+            if part is None:  # (one by one: a record that does not decode costs that record only)
                 rows = records if isinstance(records, list) else [r.tobytes() for r in records]
-                out.extend(imu_from_cdr(r) for r in rows)
+                for r in rows:
+                    try:
+                        out.append(imu_from_cdr(r))
+                    except Exception as exc:
+                        self.undecodable.note(self.imu_topic, exc)
             else:
                 ns, fb, wb, frame_id = part
                 tb = STAMPS.remember_many(ns)
@@ -676,6 +748,14 @@ class _BlockGraph:
         self.log.extend(out.log)
 
 
+def _imu_block(records: NDArray | list[bytes]) -> tuple[NDArray, NDArray, NDArray, str] | None:
+    """:func:`~insgps_ros.graph.blocks.imu_block_from_cdr`, None where it fails (then decoded one by one)."""
+    try:
+        return imu_block_from_cdr(records)
+    except Exception:
+        return None
+
+
 def _joined(
     runs: list[tuple[list[float], NDArray, NDArray, NDArray, NDArray]],
 ) -> tuple[list[float], tuple[NDArray, NDArray, NDArray, NDArray]]:
@@ -696,6 +776,7 @@ class _Graph:
         self.summary = summary
         self.writer: BagWriter | None = None
         self.log: list[tuple[int, str]] = []
+        self.undecodable = Undecodable()
         self._queue: list[tuple[float, Odom, ImuSample, ImuSample | None]] = []
         self._n_corrections = 0
 

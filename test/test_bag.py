@@ -408,10 +408,10 @@ def _copy_bag(src: Path, dst: Path) -> Path:
 
 
 @pytest.mark.parametrize("source", ["written", "husky"])
-def test_bag_error_truncated_mcap(tmp_path, source):
-    """A truncated MCAP file (footer and summary lost) is rejected with BagError when opening.
+def test_truncated_mcap_reads_up_to_the_cut(tmp_path, source):
+    """A cut MCAP file (no footer, no summary): its intact chunks are read, ``damage`` says what is lost.
 
-    Documented behaviour: nothing is yielded from it (rosbags needs the footer); the message is one line.
+    Was refused whole (rosbags needs the footer). ``husky``: a bag of ``ros2 bag record``'s MCAP writer.
     """
     if source == "husky":
         if not HUSKY.is_dir():
@@ -419,15 +419,19 @@ def test_bag_error_truncated_mcap(tmp_path, source):
         src = HUSKY
     else:
         src = tmp_path / "src"
-        _write_sample_bag(src, n=200)
+        _write_sample_bag(src, n=2000)
+    with BagReader(src) as r:
+        whole = [(t, ns, bytes(d)) for t, ns, d in r.raw_messages()]
     mcap = _copy_bag(src, tmp_path / "cut")
     size = mcap.stat().st_size
     with mcap.open("r+b") as f:
         f.truncate(size // 2)
-    with pytest.raises(BagError, match="unreadable bag") as err:
-        with BagReader(tmp_path / "cut") as r:
-            list(r.messages())
-    _assert_one_line(err)
+    with BagReader(tmp_path / "cut") as r:
+        part = [(t, ns, bytes(d)) for t, ns, d in r.raw_messages()]
+        assert r.message_count() == len(part)
+        assert r.damage is not None and "\n" not in r.damage and "lost: at least" in r.damage
+    assert 0 < len(part) < len(whole)
+    assert sorted(part) == sorted(whole[: len(part)]) or set(part) <= set(whole)
 
 
 @needs_husky

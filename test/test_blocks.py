@@ -221,16 +221,17 @@ def test_write_block_writes_what_write_cdr_writes(tmp_path, n):
             bw.add_topic("/imu/data", tp.MSGTYPE_IMU, "sensor")
             if block:
                 rows = np.frombuffer(b"".join(records), np.uint8).reshape(len(records), -1)
-                for a in range(0, len(rows), 700):
-                    bw.write_block("/imu/data", np.array(ns[a : a + 700]), rows[a : a + 700])
+                step = 101 if n == 2000 else 700  # 101 at 100 Hz: a chunk spans 1 s (CHUNK_SPAN_NS)
+                for a in range(0, len(rows), step):
+                    bw.write_block("/imu/data", np.array(ns[a : a + step]), rows[a : a + step])
             else:
                 for rec, k in zip(records, ns, strict=True):
                     bw.write_cdr("/imu/data", rec, k)
     a, b = (next((tmp_path / name / "bag").glob("*.mcap")).read_bytes() for name in ("one", "block"))
-    if n == 2000:  # one chunk (< 1 MiB): the very same file
+    if n == 2000:  # chunks close where the messages one by one close them: the very same file
         assert a == b
-    else:  # chunks close at the end of a block that passes 1 MiB: other boundaries, the same messages
-        assert len(b) > 1 << 20
+    else:  # chunks close at the end of a block that spans 1 s: other boundaries, the same messages
+        assert a != b
     with BagReader(tmp_path / "block" / "bag") as r:
         got = [(k, bytes(d)) for _, k, d in r.raw_messages()]
     assert got == list(zip(ns, records, strict=True))

@@ -368,15 +368,17 @@ def test_imu_rates_from_10_hz_to_1_khz(rate, tmp_path):
 # ------------------------------------------------------------------ 5. offline runner
 
 
-def test_truncated_bag_is_one_line(planar, tmp_path, capsys):
+def test_truncated_bag_replays_its_readable_part(planar, tmp_path, capsys):
+    """Issue 19: a bag cut in half is replayed up to the cut, with one warning saying what was lost."""
     cut = tmp_path / "cut"
     shutil.copytree(planar, cut)
     mcap = next(cut.glob("*.mcap"))
     data = mcap.read_bytes()
     mcap.write_bytes(data[: len(data) // 2])
-    assert main(["replay", str(cut), "--out", str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "truncated" in err[0]
+    params = str(cut / SIM_PARAMS_FILE)
+    assert main(["replay", str(cut), "--out", str(tmp_path / "o"), "--params", params]) == 0
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "incomplete" in line]
+    assert len(err) == 1 and "a chunk cut short" in err[0] and "lost: at least" in err[0]
 
 
 # ------------------------------------------------------------------ 7. honest covariance

@@ -268,7 +268,8 @@ class BagReader:
         topics = self.topics()
         if name not in topics:
             present = ", ".join(sorted(topics)) or "none"
-            raise BagError(f"{self.path}: no topic {name} (topics: {present})")
+            damage = f"; {self.damage}" if self.damage else ""
+            raise BagError(f"{self.path}: no topic {name} (topics: {present}){damage}")
         return topics[name]
 
     def offered_qos(self, topic: str) -> list[Qos]:
@@ -399,8 +400,10 @@ class BagReader:
         """Any error reading the messages (but a BagError) as one BagError line: corrupt bag data."""
         try:
             yield
-        except BagError:
-            raise
+        except BagError as exc:
+            if str(exc).startswith(f"{self.path}:"):
+                raise
+            raise BagError(f"{self.path}: corrupt bag data: {one_line(exc)}") from exc
         except Exception as exc:
             raise BagError(f"{self.path}: corrupt bag data: {one_line(exc)}") from exc
 
@@ -420,12 +423,12 @@ def _damage(path: Path, reader: Reader, notes: list[str]) -> str | None:
         return None
     parts = list(notes)
     for scan in scans:
+        unread = scan.size - scan.end
         if scan.complete:
             parts.append(f"{scan.path.name} has no MCAP summary, all its messages are readable")
         else:
-            parts.append(
-                f"{scan.path.name} is damaged: {scan.reason}, {scan.size - scan.end:,} bytes unreadable"
-            )
+            tail = f", {unread:,} bytes unreadable" if unread else ""
+            parts.append(f"{scan.path.name} is incomplete: {scan.reason}{tail}")
     n = int(reader.message_count)
     end_ns = int(reader.end_time) - 1 if n else 0
     expected = getattr(storage, "expected", None)

@@ -218,7 +218,7 @@ def _scan(path: Path, f: BinaryIO, size: int) -> McapScan:
     last: ChunkScan | None = None
     while True:
         if pos == size:
-            scan.reason = "the file ends without the MCAP data end record (the writer did not finish)"
+            scan.reason = "its writer did not finish it (no MCAP data end record, summary or footer)"
             break
         f.seek(pos)
         head = f.read(9)

@@ -261,7 +261,7 @@ class BagWriter:
         writer = self._writer
         assert writer is not None
         topics = [
-            TopicCount(c.topic, c.msgtype, qos, c.digest, writer.counts.get(c.id, 0))
+            TopicCount(c.topic, c.msgtype, [qos], c.digest, writer.counts.get(c.id, 0))
             for c, qos in self._conns.values()
         ]
         name = writer.storage.path.name

@@ -19,6 +19,7 @@ which only ends that way.
 from __future__ import annotations
 
 import importlib
+import re
 import signal
 import sys
 import time
@@ -98,15 +99,50 @@ def describe_qos(q: Qos) -> str:
     return ", ".join([*(p.lower().replace("_", " ") for p in policies), depth])
 
 
+#: The message packages ``insgps play`` publishes and ``insgps record`` subscribes: this package's
+#: message dependencies (package.xml) and ``rcl_interfaces``. A type name read from a bag or the graph
+#: only selects a class of one of them (:func:`message_class`); no module it names is imported otherwise.
+MESSAGE_PACKAGES = (
+    "builtin_interfaces",
+    "std_msgs",
+    "geometry_msgs",
+    "sensor_msgs",
+    "nav_msgs",
+    "diagnostic_msgs",
+    "tf2_msgs",
+    "rosgraph_msgs",
+    "rcl_interfaces",
+)
+_TYPE_NAME = re.compile(r"([a-z][a-z0-9_]*)/msg/([A-Z][A-Za-z0-9]*)")
+
+
 def message_class(msgtype: str) -> type | None:
-    """The rclpy message class of ``pkg/msg/Name``, or None if its package is not installed."""
-    pkg, _, name = msgtype.rpartition("/")
+    """The rclpy message class of ``pkg/msg/Name`` for a package of :data:`MESSAGE_PACKAGES`, else None.
+
+    None too when that package is not installed or has no such message. Type names
+    are data (from a bag, from the graph): only the ``msg`` modules of the listed
+    packages are ever imported for them.
+    """
+    match = _TYPE_NAME.fullmatch(msgtype)
+    if match is None or match.group(1) not in MESSAGE_PACKAGES:
+        return None
+    package, name = match.groups()
     try:
-        module = importlib.import_module(pkg.replace("/", "."))
+        module = importlib.import_module(f"{package}.msg")
     except ImportError:
         return None
     cls = getattr(module, name, None)
-    return cls if isinstance(cls, type) else None
+    if not isinstance(cls, type) or type(cls).__name__ != f"Metaclass_{name}":
+        return None  # (not a generated message class)
+    return cls
+
+
+def unknown_type(topic: str, msgtype: str) -> str:
+    """The line for a topic whose type :func:`message_class` does not give."""
+    return (
+        f"{topic}: message type {msgtype!r} is not one of the message packages insgps publishes and "
+        f"records ({', '.join(MESSAGE_PACKAGES)}), or is not installed: skipped"
+    )
 
 
 @contextmanager
@@ -160,8 +196,8 @@ class Player:
             self.reliable: list[Publisher] = []
             for topic in topics:
                 cls = message_class(topic.msgtype)
-                if cls is None:
-                    raise PlayError(f"{topic.name}: message type {topic.msgtype} is not installed")
+                if cls is None:  # (play() keeps only topics with a class)
+                    raise PlayError(unknown_type(topic.name, topic.msgtype))
                 try:
                     pub = self.node.create_publisher(cls, topic.out_name, qos_profile(topic.qos))
                 except Exception as exc:  # an invalid name rclpy rejects
@@ -268,7 +304,16 @@ def play(
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err
     with BagReader(bag) as reader:
+        if reader.damage:
+            _note(err, f"warning: {reader.damage}")
         topics = plan_topics(reader, options.topics, options.remaps, warn=lambda line: _note(err, line))
+        playable = [t for t in topics if message_class(t.msgtype) is not None]
+        for t in topics:
+            if t not in playable:
+                _note(err, f"warning: {unknown_type(t.name, t.msgtype)}")
+        if not playable:
+            raise PlayError(f"{bag}: nothing to play: no topic has a message type insgps publishes")
+        topics = playable
         names = [t.name for t in topics]
         start_ns, end_ns = reader.start_ns, reader.end_ns
         if options.loop and end_ns <= start_ns:

@@ -9,14 +9,18 @@ is dropped when this process falls behind; ``ros2 bag record`` does the
 same), best effort otherwise; messages are written as received, with the log
 time of their arrival on the node clock and that QoS. The bag is closed and readable
 however the recording ends: ``--duration``, ``--idle`` (seconds without a
-message once every topic has been seen), or Ctrl-C.
+message once every topic has been seen), Ctrl-C, SIGTERM or SIGHUP. Killed
+(SIGKILL, a power cut), it loses at most the last :data:`SYNC_PERIOD` s: the
+open chunk is written (and made durable) that often, and the bag reads with
+``insgps`` as it is (``insgps reindex`` gives it its summary for other readers).
+A topic whose message type is not of :data:`~insgps_ros.ros.play.MESSAGE_PACKAGES`
+is skipped with a warning (no module a type name names is imported).
 
     insgps record --out live /odometry/filtered /ground_truth/odom /gps/fix --idle 5
 """
 
 from __future__ import annotations
 
-import importlib
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -30,6 +34,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from insgps_ros.bag import BagWriter
 from insgps_ros.replay import OUTPUT_TOPICS, SIM_TOPICS, SIM_VELOCITY_TOPIC
 from insgps_ros.ros.executor import LeanExecutor
+from insgps_ros.ros.play import message_class, unknown_type
 
 #: The package's topics: name -> (type, offered QoS), subscribed without waiting for discovery.
 KNOWN_TOPICS: dict[str, tuple[str, str]] = {
@@ -38,6 +43,8 @@ KNOWN_TOPICS: dict[str, tuple[str, str]] = {
     SIM_VELOCITY_TOPIC[0]: SIM_VELOCITY_TOPIC[1:],
     "/sim/start_time": ("builtin_interfaces/msg/Time", "latched"),
 }
+#: The open chunk is written to the file this often at least (wall time), s: what a kill loses.
+SYNC_PERIOD = 0.5
 #: Topics never recorded with ``--all`` (every node has them).
 NOT_ALL = ("/rosout", "/parameter_events")
 #: The recording subscriptions by the offered QoS: "reliable", "sensor" (best effort), deep enough
@@ -72,6 +79,8 @@ class Recorder(Node):
         self.all = not topics
         self.waiting = set(topics)
         self.counts: dict[str, int] = {}
+        #: Topics not recorded, for their message type (:func:`~insgps_ros.ros.play.message_class`).
+        self.skipped: dict[str, str] = {}
         self.last_arrival = time.monotonic()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._discovery = self.create_timer(0.1, self._discover, clock=steady)
@@ -87,7 +96,11 @@ class Recorder(Node):
 
     def _discover(self) -> None:
         for name, types in self.get_topic_names_and_types():
-            if name in self.counts or not (name in self.waiting or (self.all and name not in NOT_ALL)):
+            if (
+                name in self.counts
+                or name in self.skipped
+                or not (name in self.waiting or (self.all and name not in NOT_ALL))
+            ):
                 continue
             infos = self.get_publishers_info_by_topic(name)
             if not infos:
@@ -98,18 +111,16 @@ class Recorder(Node):
             self._discovery.cancel()
 
     def _subscribe(self, name: str, msgtype: str, qos: str) -> None:
+        self.waiting.discard(name)
+        msg_type = message_class(msgtype)
+        if msg_type is None or msgtype not in self.writer.typestore.types:
+            self.skipped[name] = msgtype
+            self.get_logger().warning(unknown_type(name, msgtype))
+            return
         self.writer.add_topic(name, msgtype, "reliable" if qos == "latched" else qos)
         self.counts[name] = 0
-        msg_type = self._type_of(msgtype)
         self.create_subscription(msg_type, name, self._callback(name), RECORD_QOS[qos], raw=True)
-        self.waiting.discard(name)
         self.get_logger().info(f"recording {name} ({msgtype})")
-
-    @staticmethod
-    def _type_of(name: str) -> type:
-        """The message class of a type name such as ``nav_msgs/msg/Odometry``."""
-        package, kind, cls = name.split("/")
-        return getattr(importlib.import_module(f"{package}.{kind}"), cls)
 
     def _callback(self, topic: str) -> Callable[[bytes], None]:
         clock = self.get_clock()
@@ -141,7 +152,7 @@ def record(
     rclpy.init(args=["insgps", *(["--ros-args", *ros_args] if ros_args else [])])
     counts: dict[str, int] = {}
     try:
-        with BagWriter(out) as writer:
+        with BagWriter(out, fsync=True) as writer:
             node = Recorder(writer, topics)
             executor = LeanExecutor()
             executor.add_node(node)
@@ -149,6 +160,7 @@ def record(
             try:
                 while rclpy.ok():
                     executor.spin_once(timeout_sec=0.05)
+                    writer.sync(SYNC_PERIOD)
                     now = time.monotonic()
                     if t_end is not None and now >= t_end:
                         break
