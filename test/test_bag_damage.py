@@ -7,6 +7,7 @@ damaged as a kill, a cut copy or a hostile producer damages it) read back with
 
 from __future__ import annotations
 
+import os
 import shutil
 import signal
 import struct
@@ -28,7 +29,7 @@ from insgps_ros.bag import BagError, BagReader, BagWriter
 from insgps_ros.bag.reindex import reindex
 from insgps_ros.bag.scan import scan_mcap
 from insgps_ros.cli import main
-from insgps_ros.replay import SIM_PARAMS_FILE, replay_bag, simulate_bag
+from insgps_ros.replay import SIM_PARAMS_FILE, _BlockGraph, replay_bag, simulate_bag
 
 PYTHON = sys.executable
 IMU = "/imu/data"
@@ -279,41 +280,90 @@ def test_sigterm_and_sighup_close_the_bag_as_sigint(sig, tmp_path):
         assert r.damage is None
 
 
-def test_killed_replay_output_reads_back(sim, tmp_path):
-    """``insgps replay`` killed (SIGKILL): its output reads with insgps, and with rosbags after reindex."""
-    long = simulate_bag("paper_planar", tmp_path / "long", seed=1, duration=300.0)
+@pytest.fixture(scope="module")
+def long(tmp_path_factory) -> Path:
+    """300 s of paper_planar: an output of about 100 MB, written in about 1.5 s."""
+    return simulate_bag("paper_planar", tmp_path_factory.mktemp("long") / "long", seed=1, duration=300.0)
+
+
+def _input_read_ns(pid: int, bag: Path) -> int:
+    """How far process ``pid`` had read ``bag``: end (log time, ns) of the last chunk before its position."""
+    mcap = _mcap(bag).resolve()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            if Path(os.readlink(fd)) == mcap:
+                pos = int((Path(f"/proc/{pid}/fdinfo") / fd.name).read_text().split()[1])
+                break
+        except OSError:
+            continue
+    else:
+        return 0
+    chunks = [c for c in scan_mcap(mcap).chunks if c.offset < pos]
+    return max(c.end_ns for c in chunks) if chunks else 0
+
+
+@pytest.mark.parametrize(
+    ("fraction", "delay"), [(0.2, 0.013), (0.5, 0.031), (0.8, 0.047)]
+)  # three instants: once this share of the output is written, and this many seconds more
+def test_killed_replay_output_reads_back(fraction, delay, long, tmp_path):
+    """``insgps replay`` killed (SIGKILL): what it wrote to disk reads back, with insgps as it is and with
+    rosbags after reindex; the output lacks at most the block of outputs the replay had not written yet."""
+    full = tmp_path / "full"
+    replay_bag(long, full, long / SIM_PARAMS_FILE)
+    size = _mcap(full).stat().st_size
+    with BagReader(full) as r:
+        reference = {t: [ns for _, ns, _ in r.raw_messages([t])] for t in r.topics()}
     out = tmp_path / "out"
-    proc = subprocess.Popen(
-        [
-            PYTHON,
-            "-m",
-            "insgps_ros.cli",
-            "replay",
-            str(long),
-            "--out",
-            str(out),
-            "--bag-params",
-            "--no-progress",
-        ],
-        stderr=subprocess.PIPE,
-    )
+    cmd = [
+        PYTHON,
+        "-m",
+        "insgps_ros.cli",
+        "replay",
+        str(long),
+        "--out",
+        str(out),
+        "--bag-params",
+        "--no-progress",
+    ]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
         files = list(out.glob("*.mcap")) if out.is_dir() else []
-        if files and files[0].stat().st_size > 20_000_000:
+        if files and files[0].stat().st_size > fraction * size:
             break
-        time.sleep(0.01)
+        time.sleep(0.002)
+    time.sleep(delay)  # (the output grows a block at a time: between two blocks)
     assert proc.poll() is None, "the replay ended before it could be killed"
+    proc.send_signal(signal.SIGSTOP)
+    read_ns = _input_read_ns(proc.pid, long)
     proc.kill()
     proc.wait(30)
+    on_disk = scan_mcap(_mcap(out))
     with BagReader(out) as r:
         assert r.damage is not None
-        n = r.message_count("/odometry/filtered")
-        assert n > 1000
+        got = {t: [ns for _, ns, _ in r.raw_messages([t])] for t in r.topics()}
+    n = sum(len(v) for v in got.values())
+    for topic, stamps in got.items():  # what reads back is what the whole replay wrote, from the start
+        assert sorted(stamps) == sorted(reference[topic])[: len(stamps)] or set(stamps) <= set(
+            reference[topic]
+        )
+    end_ns = max(max(v) for v in got.values() if v)
+    lag = {
+        t: (read_ns - max(v)) / 1e9 for t, v in got.items() if v and t in ("/imu/data", "/odometry/filtered")
+    }
+    print(
+        f"replay killed at {fraction:.0%} of its output: {n + on_disk.lost_messages} messages on disk, "
+        f"{n} read back; input read to {read_ns / 1e9:.1f} s, output to {end_ns / 1e9:.1f} s; behind the "
+        "input read: " + ", ".join(f"{t} {v:.1f} s" for t, v in lag.items())
+    )
+    assert n > 1000
+    assert on_disk.lost_messages <= 101 * len(got)  # at most one chunk (1 s at 100 Hz) being written is lost
+    # Behind what it had read: the outputs it writes every WRITE samples (2000: 20 s at 100 Hz), the open
+    # chunk (1 s) and the input chunk it was in (1 s).
+    assert max(lag.values()) <= _BlockGraph.WRITE / 100.0 + 2.0 + 0.05
     reindex(out)
     with RosbagsReader(out) as rb:
-        conns = [c for c in rb.connections if c.topic == "/odometry/filtered"]
-        assert sum(1 for _ in rb.messages(conns)) == n
+        assert sum(1 for _ in rb.messages()) == n
 
 
 # ------------------------------------------------------------------ reindex

@@ -251,7 +251,42 @@ def broken(bag, tmp_path_factory) -> dict[str, Path]:
     shutil.copytree(bag, truncated)
     mcap = next(truncated.glob("*.mcap"))
     mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
-    return {"missing": root / "missing", "notabag": root / "notabag", "truncated": truncated, "bag": bag}
+    evil = _bag_with_type(root / "evil", {"/evil": "this/msg/Imu"})
+    mixed = _bag_with_type(root / "mixed", {"/imu/data": "sensor_msgs/msg/Imu", "/evil": "this/msg/Imu"})
+    return {
+        "missing": root / "missing",
+        "notabag": root / "notabag",
+        "truncated": truncated,
+        "bag": bag,
+        "evil": evil,
+        "mixed": mixed,
+    }
+
+
+def _bag_with_type(path: Path, topics: dict[str, str]) -> Path:
+    """A bag whose topics have these type names (``sensor_msgs/Imu`` definitions and bytes under any name).
+
+    ``this/msg/Imu``: a bag naming the Python module ``this`` (importing it prints the Zen of Python).
+    """
+    import numpy as np
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from insgps_ros.bag import typestore
+    from insgps_ros.graph.cdr import imu_to_cdr
+    from insgps_ros.graph.types import ImuSample
+
+    msgdef, _ = typestore().generate_msgdef("sensor_msgs/msg/Imu", ros_version=2)
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {
+            name: w.add_connection(name, msgtype, msgdef=msgdef, rihs01="RIHS01_" + "0" * 64)
+            for name, msgtype in topics.items()
+        }
+        for k in range(50):
+            ns = 1_000_000_000 + k * 20_000_000
+            data = imu_to_cdr(ImuSample(ns / 1e9, np.zeros(3), np.zeros(3), None, "imu"))
+            for conn in conns.values():
+                w.write(conn, ns, data)
+    return path
 
 
 @pytest.mark.parametrize(
@@ -259,7 +294,7 @@ def broken(bag, tmp_path_factory) -> dict[str, Path]:
     [
         ("missing", (), "no such file or directory"),
         ("notabag", (), "not a rosbag2 bag"),
-        ("truncated", (), "truncated"),
+        ("evil", (), "nothing to play: no topic has a message type insgps publishes"),
         ("bag", ("--topics", "/imu/data", "/nope"), "no topic /nope (topics: /gps/fix"),
         ("bag", ("--remap", "/gps/fix"), "remap must be from:=to, got '/gps/fix'"),
         ("bag", ("--remap=/gps/fix:=",), "remap must be from:=to"),
@@ -276,11 +311,39 @@ def broken(bag, tmp_path_factory) -> dict[str, Path]:
 def test_bad_input_is_one_line_and_status_2(broken, domain_id, which, args, message):
     with NodeProcess("insgps", "play", str(broken[which]), *args, domain_id=domain_id) as proc:
         status = proc.wait(TIMEOUT)
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    lines = [line for line in proc.stderr.splitlines() if line.strip() and "warning" not in line]
     assert status == 2, proc.output()
     assert len(lines) == 1 and lines[0].startswith("insgps: error: "), proc.output()
     assert message in lines[0].lower(), lines[0]
-    assert proc.stdout == ""
+    assert proc.stdout == ""  # (importing ``this`` would have printed the Zen of Python)
+
+
+def test_unknown_type_is_skipped_with_one_warning_and_imports_nothing(broken, domain_id):
+    """Type names are data: ``this/msg/Imu`` in a bag imports no module ``this``; /imu/data still plays."""
+    with Listener(domain_id) as ls:
+        ls.listen("/imu/data", Imu, BEST_EFFORT)
+        with play(broken["mixed"], "--wait-for-subscribers", domain_id=domain_id) as proc:
+            assert proc.wait(TIMEOUT) == 0, proc.output()
+        assert ls.wait_for("/imu/data", 50, timeout=30), proc.output()
+    warnings = [line for line in proc.stderr.splitlines() if "this/msg/Imu" in line]
+    assert len(warnings) == 1 and "/evil" in warnings[0] and "skipped" in warnings[0], proc.output()
+    assert "Beautiful is better than ugly" not in proc.output()
+
+
+def test_truncated_bag_plays_its_readable_part(broken, bag, domain_id):
+    """Was refused whole: now the intact chunks play, after one warning saying what was lost."""
+    with BagReader(broken["truncated"]) as r:
+        readable = r.message_count("/imu/data")
+    assert readable > 0
+    with Listener(domain_id) as ls:
+        ls.listen("/imu/data", Imu, BEST_EFFORT)
+        args = ("--wait-for-subscribers", "--topics", "/imu/data", "--rate", "4")
+        with play(broken["truncated"], *args, domain_id=domain_id) as proc:
+            assert proc.wait(TIMEOUT) == 0, proc.output()
+        ls.wait_quiet("/imu/data", 1.0, timeout=30)
+        assert ls.count("/imu/data") == readable, proc.output()
+    warnings = [line for line in proc.stderr.splitlines() if "incomplete" in line]
+    assert len(warnings) == 1 and "lost: at least" in warnings[0], proc.output()
 
 
 def test_fusion_node_runs_on_the_bags_clock(tmp_path, domain_id):
