@@ -18,15 +18,21 @@ Written bags are rosbag2 directories, metadata version 9, storage ``mcap``,
 with the offered QoS profile of every topic recorded, so that they open in
 Foxglove and play with ``ros2 bag play`` (Jazzy).
 
-Errors a user can cause (missing path, not a bag, truncated or corrupt file,
-missing topic, existing output) raise :class:`BagError` with a one-line message.
+Errors a user can cause (missing path, not a bag, corrupt file, missing topic,
+existing output) raise :class:`BagError` with a one-line message. A bag whose
+writer was killed, or a copy cut short, is read up to its first damaged byte
+(:attr:`BagReader.damage` says what was lost); ``insgps reindex`` gives it its
+summary back (:mod:`.reindex`). :class:`BagWriter` writes so that a kill
+loses at most its open chunk (1 s of log time).
 
 Modules, one job each: :mod:`.reader` (:class:`BagReader`), :mod:`.message`
 (the lazy :class:`BagMessage`, :func:`decoded`), :mod:`.blocks`
 (:class:`RecordBlock`: MCAP chunks read and indexed with numpy),
 :mod:`.writer` (:class:`BagWriter`, the ``QOS_*`` profiles),
-:mod:`.mcap_append` (the writer's direct MCAP record append) and
-:mod:`.common` (:class:`BagError`, :func:`typestore`, :func:`msg_types`).
+:mod:`.mcap_append` (the writer's direct MCAP record append), :mod:`.metadata`
+(``metadata.yaml``), :mod:`.scan` (an MCAP file's data section read without its
+summary), :mod:`.reindex` (``insgps reindex``) and :mod:`.common`
+(:class:`BagError`, :func:`typestore`, :func:`msg_types`).
 """
 
 from insgps_ros.bag.blocks import RecordBlock
