@@ -147,7 +147,7 @@ def simulate_bag(
     run = simulate(sc, seed)
     imu, gps = ImuSimComponent(run), GpsSimComponent(run)
     out = Path(out)
-    with BagWriter(out, compress=compress) as w:
+    with BagWriter(out, compress=compress, chunk_span=None) as w:  # (a killed simulation is run again)
         for name, (msgtype, qos) in SIM_TOPICS.items():
             w.add_topic(name, msgtype, qos)
         if gps.has_velocity:

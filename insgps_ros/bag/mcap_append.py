@@ -13,6 +13,7 @@ import struct
 from collections import defaultdict
 from functools import cache, partial
 from io import BytesIO
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -119,6 +120,8 @@ class ChunkBuffer:
 
 def _message_index(msgs: list) -> bytes:
     """A channel's MessageIndex entries (``(log_time, offset)`` tuples, or (N, 2) arrays of them) as bytes."""
+    if all(type(item) is tuple for item in msgs):  # (records written one by one: no array to make)
+        return struct.pack(f"<{2 * len(msgs)}Q", *chain.from_iterable(msgs))
     pieces: list[NDArray] = []
     run: list[tuple[int, int]] = []
     for item in msgs:
@@ -134,12 +137,18 @@ def _message_index(msgs: list) -> bytes:
     return (pieces[0] if len(pieces) == 1 else np.concatenate(pieces)).astype("<u8").tobytes()
 
 
+#: Chunks smaller than this go to the file in one write (with their indexes); larger ones as their pieces.
+_JOIN_BELOW = 1 << 16
+
+
 def _close_chunk(storage: McapWriter) -> None:
-    """``McapWriter.close_chunk`` of rosbags 0.10-0.11 with the message indexes packed by numpy.
+    """``McapWriter.close_chunk`` of rosbags 0.10-0.11 with the message indexes packed at once.
 
     The same bytes (``test_direct_mcap_append_writes_what_rosbags_writes``); rosbags
     writes every index entry with two calls, a third of the output's writing time.
-    An uncompressed chunk's records go to the file as the pieces they were written in.
+    An uncompressed chunk's records go to the file as the pieces they were written in;
+    a small chunk, with its indexes, in one write (a bag closes a chunk every second of
+    log time: most of the replay's are a few kB of its 1 Hz topics).
     """
     chunk = storage.chunk
     bio = chunk.bio
@@ -149,23 +158,28 @@ def _close_chunk(storage: McapWriter) -> None:
     else:
         data = bio.parts
     compressed = sum(len(d) for d in data)
-    head = BytesIO()
-    head.write(struct.pack("<QQQI", chunk.message_start_time, chunk.message_end_time, size, 0))
-    _mcap.write_string(head, storage.compression)
-    head.write(struct.pack("<Q", compressed))
+    compression = storage.compression.encode()
+    head = struct.pack("<QQQI", chunk.message_start_time, chunk.message_end_time, size, 0)
+    head += struct.pack("<I", len(compression)) + compression + struct.pack("<Q", compressed)
     out = storage.bio
     chunk_start = out.tell()
-    out.write(struct.pack("<BQ", 0x06, head.tell() + compressed))
-    out.write(head.getvalue())
-    for d in data:
-        out.write(d)
-    chunk_end = out.tell()
+    first = struct.pack("<BQ", 0x06, len(head) + compressed) + head
+    chunk_end = chunk_start + len(first) + compressed
     offsets: list[tuple[int, int]] = []
+    indexes: list[bytes] = []
+    at = chunk_end
     for cid, msgs in chunk.msgs.items():
-        offsets.append((cid, out.tell()))
+        offsets.append((cid, at))
         index = _message_index(msgs)
-        out.write(struct.pack("<BQHI", 0x07, 6 + len(index), cid, len(index)))
-        out.write(index)
+        indexes.append(struct.pack("<BQHI", 0x07, 6 + len(index), cid, len(index)) + index)
+        at += len(indexes[-1])
+    if compressed < _JOIN_BELOW:
+        out.write(b"".join([first, *data, *indexes]))
+    else:
+        out.write(first)
+        for d in data:
+            out.write(d)
+        out.write(b"".join(indexes))
     rec = BytesIO()
     rec.write(
         struct.pack(
@@ -179,14 +193,21 @@ def _close_chunk(storage: McapWriter) -> None:
     )
     for cid, offset in offsets:
         rec.write(struct.pack("<HQ", cid, offset))
-    rec.write(struct.pack("<Q", out.tell() - chunk_end))
+    rec.write(struct.pack("<Q", at - chunk_end))
     _mcap.write_string(rec, storage.compression)
     rec.write(struct.pack("<QQ", compressed, size))
     storage.chunks.append(rec)
     storage.chunk = _mcap.PendingChunk(2**63 - 1, 0, ChunkBuffer(), defaultdict(list))  # type: ignore[arg-type]
 
 
-def append_mcap(writer: Writer, storage: McapWriter, cid: int, ns: int, data: bytes | memoryview) -> None:
+def append_mcap(
+    writer: Writer,
+    storage: McapWriter,
+    cid: int,
+    ns: int,
+    data: bytes | memoryview,
+    span: int = CHUNK_SPAN_NS,
+) -> None:
     """Append one Message record to the open chunk (see :func:`direct_mcap`).
 
     Parameters
@@ -201,6 +222,9 @@ def append_mcap(writer: Writer, storage: McapWriter, cid: int, ns: int, data: by
         Log time, ns (also the publish time of the record).
     data : bytes or memoryview
         The message's CDR bytes, with their encapsulation header.
+    span : int, optional
+        The chunk is closed once it spans this much log time, ns (or holds 1 MiB). Default
+        :data:`CHUNK_SPAN_NS`.
     """
     chunk = storage.chunk
     bio = chunk.bio
@@ -221,7 +245,7 @@ def append_mcap(writer: Writer, storage: McapWriter, cid: int, ns: int, data: by
         writer.min_timestamp = ns
     if ns > writer.max_timestamp:
         writer.max_timestamp = ns
-    if bio.tell() > MCAP_CHUNK_SIZE or chunk.message_end_time - chunk.message_start_time >= CHUNK_SPAN_NS:
+    if bio.tell() > MCAP_CHUNK_SIZE or chunk.message_end_time - chunk.message_start_time >= span:
         storage.close_chunk()
 
 

@@ -10,12 +10,15 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
-from io import StringIO
 from pathlib import Path
 
+import yaml
 from rosbags.interfaces import Qos
 from rosbags.rosbag2.metadata import dump_qos_v9
-from ruamel.yaml import YAML
+
+#: PyYAML's C emitter where it is built (a bag being written refreshes the file once a second:
+#: rosbags' pure-Python ruamel emitter took 23 ms a time, 10 % of a replay).
+_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 
 __all__ = ["METADATA", "TopicCount", "write_metadata"]
 
@@ -98,14 +101,11 @@ def write_metadata(
             "ros_distro": "rosbags",
         }
     }
-    yaml = YAML(typ="safe")
-    yaml.default_flow_style = False
-    text = StringIO()
-    yaml.dump(info, text)
+    text = yaml.dump(info, Dumper=_DUMPER, default_flow_style=False, sort_keys=False)
     path = bag / METADATA
     tmp = path.with_name(METADATA + ".tmp")
     with tmp.open("w", encoding="utf8") as f:
-        f.write(text.getvalue())
+        f.write(text)
         if fsync:
             f.flush()
             os.fsync(f.fileno())

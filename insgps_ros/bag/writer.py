@@ -156,7 +156,7 @@ class BagWriter:
 
     A bag whose process is killed (SIGKILL, a power cut with ``fsync``) is
     readable up to its last closed chunk: a chunk is closed (written to the
-    file) once it spans :data:`CHUNK_SPAN_NS` of log time or holds 1 MiB, and
+    file) once it spans ``chunk_span`` of log time (1 s) or holds 1 MiB, and
     by :meth:`sync` once it is older than the wall time given there;
     ``metadata.yaml`` is written at open and again as chunks close (at most
     every :data:`METADATA_PERIOD` s). Such a bag lacks the MCAP summary, which
@@ -176,6 +176,10 @@ class BagWriter:
         Make every closed chunk and ``metadata.yaml`` durable (``os.fsync``), so that a
         power cut too loses only the open chunk. Default False (a SIGKILL loses only the
         open chunk anyway).
+    chunk_span : float or None, optional
+        Log time a chunk spans at most, s (default 1.0, :data:`CHUNK_SPAN_NS`); None: chunks
+        are closed by size only (1 MiB), for a bag that is made again rather than salvaged
+        (``insgps simulate``: fewer, larger chunks read faster).
 
     Attributes
     ----------
@@ -194,9 +198,16 @@ class BagWriter:
     """
 
     def __init__(
-        self, path: str | Path, *, compress: bool = False, overwrite: bool = False, fsync: bool = False
+        self,
+        path: str | Path,
+        *,
+        compress: bool = False,
+        overwrite: bool = False,
+        fsync: bool = False,
+        chunk_span: float | None = CHUNK_SPAN_NS / 1e9,
     ) -> None:
         self.path = Path(path)
+        self._span_ns = 2**63 - 1 if chunk_span is None else int(chunk_span * 1e9)
         self._fsync = fsync
         self._metadata_at = -math.inf  # monotonic time metadata.yaml was last written
         self._chunk_seen: tuple[Any, float] | None = None  # (open chunk, when sync first saw it hold data)
@@ -536,7 +547,7 @@ class BagWriter:
             writer.max_timestamp = max(writer.max_timestamp, hi)
             if (
                 bio.tell() > MCAP_CHUNK_SIZE
-                or chunk.message_end_time - chunk.message_start_time >= CHUNK_SPAN_NS
+                or chunk.message_end_time - chunk.message_start_time >= self._span_ns
             ):
                 storage.close_chunk()
         finally:
@@ -559,7 +570,7 @@ class BagWriter:
         try:
             # (a write method patched onto the rosbags writer, by instrumentation say, is honoured)
             if self._mcap is not None and "write" not in writer.__dict__:
-                append_mcap(writer, self._mcap, conn.id, stamp_ns, data)
+                append_mcap(writer, self._mcap, conn.id, stamp_ns, data, self._span_ns)
             else:
                 writer.write(conn, stamp_ns, data)
         finally:
