@@ -358,10 +358,11 @@ def test_killed_replay_output_reads_back(fraction, delay, long, tmp_path):
     )
     assert n > 1000
     assert on_disk.lost_messages <= 101 * len(got)  # at most one chunk (1 s at 100 Hz) being written is lost
-    # Behind what it had read: the outputs it writes every WRITE samples (2000: 20 s at 100 Hz), the open
-    # chunk (1 s) and the input chunk it was in (insgps simulate closes them at 1 MiB: about 9 s).
+    # Behind what it had read: the outputs it writes every WRITE samples (2000: 20 s at 100 Hz; twice if
+    # killed between the copies and the states of one write), the open chunk (1 s) and the input chunk
+    # it was in (insgps simulate closes them at 1 MiB: about 9 s).
     read_ahead = max(c.end_ns - c.start_ns for c in scan_mcap(_mcap(long)).chunks) / 1e9
-    assert max(lag.values()) <= _BlockGraph.WRITE / 100.0 + 1.0 + read_ahead + 0.05
+    assert max(lag.values()) <= 2 * _BlockGraph.WRITE / 100.0 + 1.0 + read_ahead + 0.05
     reindex(out)
     with RosbagsReader(out) as rb:
         assert sum(1 for _ in rb.messages()) == n
