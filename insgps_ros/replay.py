@@ -392,7 +392,7 @@ _T = TypeVar("_T")
 _Inputs = tuple[str, str, "str | None", "str | None"]  # IMU, GNSS, GNSS velocity, set_pose topics
 
 
-class Undecodable:
+class _Undecodable:
     """Input records that do not decode: counted per topic, with the first one's reason and log time."""
 
     def __init__(self) -> None:
@@ -409,7 +409,7 @@ class Undecodable:
             self.first[topic] = f"{at}: {type(exc).__name__}: {reason}"
 
 
-def _undecodable_warnings(summary: ReplaySummary, bad: Undecodable) -> None:
+def _undecodable_warnings(summary: ReplaySummary, bad: _Undecodable) -> None:
     """One warning per input topic with records that did not decode."""
     summary.undecodable = dict(bad.counts)
     for topic, n in bad.counts.items():
@@ -431,7 +431,7 @@ def _on_input(
 ) -> None:
     """A message of an input other than the IMU (GNSS fix, GNSS velocity, set_pose) to the fusion.
 
-    One that does not decode is counted (:class:`Undecodable`) and skipped.
+    One that does not decode is counted (:class:`_Undecodable`) and skipped.
     """
     _, gnss_topic, vel_topic, _ = inputs
     try:
@@ -554,7 +554,7 @@ class _BlockGraph:
         self.writer: BagWriter | None = None
         self.typestore = typestore()
         self.log: list[tuple[int, str]] = []
-        self.undecodable = Undecodable()
+        self.undecodable = _Undecodable()
         #: IMU records waiting for :meth:`flush`: rows (N, L) uint8, or a list of records of other layouts.
         self.block: list[NDArray | list[bytes]] = []
         self.pending = 0  # IMU records in ``block``
@@ -776,7 +776,7 @@ class _Graph:
         self.summary = summary
         self.writer: BagWriter | None = None
         self.log: list[tuple[int, str]] = []
-        self.undecodable = Undecodable()
+        self.undecodable = _Undecodable()
         self._queue: list[tuple[float, Odom, ImuSample, ImuSample | None]] = []
         self._n_corrections = 0
 

@@ -241,6 +241,7 @@ def test_killed_writer_loses_at_most_one_second(kill_at, tmp_path):
     n = len(stamps)
     T0, DT = 1_700_000_000_000_000_000, 10_000_000
     assert stamps == [T0 + k * DT for k in range(n)]  # the first n, none altered
+    print(f"writer killed after {kill_at} messages: {n} read back, {(kill_at - n) * DT / 1e9:.2f} s lost")
     assert (kill_at - n) * DT <= 1_000_000_000, (kill_at, n)  # at most 1 s of log time lost
     with pytest.raises(Exception, match="magic"):
         with RosbagsReader(bag) as rb:

@@ -191,15 +191,16 @@ class BagReader:
             target = files[0]
             notes.append("no metadata.yaml")
         try:
-            reader = _Reader(target)
-            reader.open()
-        except BagError:
-            raise
+            reader = _open(target)
         except Exception as exc:
-            detail = one_line(exc)
-            if "end magic" in detail:
-                detail = f"truncated or unfinished MCAP file ({detail})"
-            raise BagError(f"{p}: unreadable bag: {detail}") from exc
+            files = sorted(p.glob("*.mcap")) if target is p and p.is_dir() else []
+            if len(files) != 1:
+                raise BagError(f"{p}: unreadable bag: {one_line(exc)}") from exc
+            try:  # an unreadable metadata.yaml: the one MCAP file as it is
+                reader = _open(files[0])
+            except Exception:
+                raise BagError(f"{p}: unreadable bag: {one_line(exc)}") from exc
+            notes.append(f"metadata.yaml unreadable ({one_line(exc, 120)})")
         self._reader: Reader | None = reader
         self.typestore = typestore()
         self.damage = _damage(p, reader, notes)
@@ -412,6 +413,12 @@ class BagReader:
         with self._corrupt_data():
             for conn, stamp_ns, data in reader.messages(connections=conns):
                 yield conn.topic, stamp_ns, BagMessage(conn.msgtype, data, ts, path)
+
+
+def _open(path: Path) -> Reader:
+    reader = _Reader(path)
+    reader.open()
+    return reader
 
 
 def _damage(path: Path, reader: Reader, notes: list[str]) -> str | None:

@@ -316,6 +316,8 @@ def _note_lost_chunk(scan: McapScan, body: bytes) -> None:
     start, end, _, _ = _CHUNK_HEAD.unpack_from(body, 0)
     if start <= end < 2**63:
         scan.lost_end_ns = end
+    if len(body) < 32:
+        return
     (n,) = struct.unpack_from("<I", body, 28)
     if n:
         return  # compressed: its records cannot be counted

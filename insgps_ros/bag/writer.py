@@ -252,7 +252,11 @@ class BagWriter:
 
             storage.close_chunk = close_chunk  # type: ignore[method-assign]
         self._signals.install()
-        self._write_metadata()
+        try:
+            self._write_metadata()
+        except BagError:
+            self.close()
+            raise
         return self
 
     def _chunk_closed(self) -> None:
@@ -320,7 +324,8 @@ class BagWriter:
         p = self.path
         if not p.is_dir() or p.is_symlink():
             raise BagError(f"{p}: exists and is not a bag directory, not overwriting")
-        if any(not (x.is_file() and (x.name == "metadata.yaml" or x.suffix == ".mcap")) for x in p.iterdir()):
+        ours = ("metadata.yaml", "metadata.yaml.tmp")  # (.tmp: left by a kill while it was replaced)
+        if any(not (x.is_file() and (x.name in ours or x.suffix == ".mcap")) for x in p.iterdir()):
             raise BagError(f"{p}: exists and holds files other than a bag, not overwriting")
         shutil.rmtree(p)
 
