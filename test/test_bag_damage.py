@@ -262,11 +262,20 @@ def test_killed_writer_loses_at_most_one_second(kill_at, tmp_path):
     ] == n
 
 
+def _default_signals() -> None:
+    """In the child: SIGTERM and SIGHUP as a terminal gives them (a test run under ``nohup`` ignores SIGHUP,
+    and a child inherits that: the writer then leaves it ignored, as it should)."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_sigterm_and_sighup_close_the_bag_as_sigint(sig, tmp_path):
     """SIGTERM and SIGHUP end the writer as Ctrl-C does: a finished bag that rosbags reads as it is."""
     bag = tmp_path / "term"
-    proc = subprocess.Popen([PYTHON, "-c", WRITER_CHILD, str(bag), "-1"], stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [PYTHON, "-c", WRITER_CHILD, str(bag), "-1"], stderr=subprocess.PIPE, preexec_fn=_default_signals
+    )
     for _ in range(200):
         if (bag / "metadata.yaml").is_file() and _mcap(bag).stat().st_size > 200_000:
             break

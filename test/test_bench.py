@@ -296,9 +296,9 @@ def test_cdr_decoders_reject_big_endian_and_short_data():
 # --------------------------------------------------------------------------- lazy messages and raw copies
 
 
-def _write(path: Path, n: int = 50) -> None:
+def _write(path: Path, n: int = 50, **options: object) -> None:
     T = msg_types()
-    with BagWriter(path) as w:
+    with BagWriter(path, **options) as w:  # type: ignore[arg-type]
         w.add_topic("/imu/data", tp.MSGTYPE_IMU)
         w.add_topic("/odom", tp.MSGTYPE_ODOMETRY, "reliable")
         for k in range(n):
@@ -360,11 +360,14 @@ def test_corrupt_message_bytes_raise_bag_error_when_decoded(tmp_path):
 
 
 def test_direct_mcap_append_writes_what_rosbags_writes(tmp_path, monkeypatch):
-    """The fast record append and rosbags' Writer.write give the same MCAP file (beyond 1 MiB chunks)."""
+    """The fast record append and rosbags' Writer.write give the same MCAP file (beyond 1 MiB chunks).
+
+    Chunks closed by size only, as rosbags closes them (``chunk_span=None``; the 1 s span is the fast path's).
+    """
     fast, slow = tmp_path / "fast" / "bag", tmp_path / "rosbags" / "bag"  # same name: same metadata
-    _write(fast, n=1500)
+    _write(fast, n=1500, chunk_span=None)
     monkeypatch.setattr(bag_writer, "direct_mcap", lambda writer: None)  # where BagWriter.open looks
-    _write(slow, n=1500)
+    _write(slow, n=1500, chunk_span=None)
     a, b = (next(p.glob("*.mcap")).read_bytes() for p in (fast, slow))
     assert len(a) > 1 << 20 and a == b
     assert (fast / "metadata.yaml").read_text() == (slow / "metadata.yaml").read_text()

@@ -36,7 +36,25 @@ SETTLE = 1.0
 
 
 def _record(domain_id: int, out: Path, *topics: str) -> NodeProcess:
-    return NodeProcess("insgps", "record", "--out", str(out), *topics, domain_id=domain_id)
+    return _SighupDefault(NodeProcess("insgps", "record", "--out", str(out), *topics, domain_id=domain_id))
+
+
+class _SighupDefault:
+    """Start the process with SIGHUP at its default (a test run under ``nohup`` ignores it, and the
+    recorder leaves an ignored SIGHUP ignored); the process itself as the ``with`` target."""
+
+    def __init__(self, proc: NodeProcess) -> None:
+        self.proc = proc
+
+    def __enter__(self) -> NodeProcess:
+        previous = signal.signal(signal.SIGHUP, signal.SIG_DFL)
+        try:
+            return self.proc.__enter__()
+        finally:
+            signal.signal(signal.SIGHUP, previous)
+
+    def __exit__(self, *exc: object) -> None:
+        self.proc.__exit__(*exc)  # type: ignore[arg-type]
 
 
 def _publish_until(ls: Listener, rec: NodeProcess, pub, seconds: float) -> list[float]:
