@@ -8,7 +8,6 @@ loose lower bounds only (a message is never published before its schedule).
 from __future__ import annotations
 
 import itertools
-import shutil
 from pathlib import Path
 
 import pytest
@@ -22,7 +21,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import Imu, NavSatFix  # noqa: E402
 
-from insgps_ros.bag import BagReader  # noqa: E402
+from insgps_ros.bag import BagReader, BagWriter  # noqa: E402
 from insgps_ros.replay import simulate_bag  # noqa: E402
 
 pytestmark = pytest.mark.live  # node processes over DDS: make test runs these alone
@@ -248,7 +247,11 @@ def broken(bag, tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("broken")
     (root / "notabag").mkdir()
     truncated = root / "truncated"
-    shutil.copytree(bag, truncated)
+    with BagReader(bag) as r, BagWriter(truncated) as w:  # (chunks of 1 s, as replay and record write)
+        for name, msgtype in r.topics().items():
+            w.add_topic(name, msgtype, r.offered_qos(name)[0])
+        for topic, ns, msg in r.messages():
+            w.write(topic, msg, ns)
     mcap = next(truncated.glob("*.mcap"))
     mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
     evil = _bag_with_type(root / "evil", {"/evil": "this/msg/Imu"})
