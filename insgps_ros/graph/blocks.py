@@ -20,13 +20,13 @@ do the work of a whole block per numpy call.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
-from insgps_ros.graph.cdr import fix_to_cdr, imu_from_cdr, odom_to_cdr
+from insgps_ros.graph.cdr import DecodeError, fix_to_cdr, imu_from_cdr, odom_to_cdr
 from insgps_ros.graph.types import (
     COVARIANCE_TYPE_KNOWN,
     NS_PER_S,
@@ -69,8 +69,9 @@ def imu_block_from_cdr(
     (ns, f_ib_b, w_ib_b, frame_id) or None
         Stamps (int64 ns), specific force (N, 3) m/s^2 and angular rate (N, 3)
         rad/s in the IMU frame, and the common ``frame_id``; None if the records
-        are not all little-endian CDR of one length and frame id, or one of them
-        carries an orientation (the per-message decoder handles those).
+        are not all little-endian CDR of one length and frame id with valid
+        stamps, or one of them carries an orientation (the per-message decoder
+        handles those, and says what is wrong with a record it cannot decode).
     """
     if len(records) == 0:
         return None
@@ -91,32 +92,56 @@ def imu_block_from_cdr(
     n_str = int.from_bytes(first[12:16], "little")
     pos = 12 + n_str
     body = 4 + pos + (-pos % 8)
-    if body + 37 * 8 != size:
+    if n_str < 1 or body + 37 * 8 != size:
         return None
     head = raw[:, 12 : 16 + n_str]
-    if np.any(head != head[0]):
-        return None  # frame ids differ
+    if np.any(head != head[0]) or head[0, -1] != 0:
+        return None  # frame ids differ, or no NUL
+    try:
+        frame_id = bytes(raw[0, 16 : 15 + n_str]).decode()
+    except UnicodeDecodeError:
+        return None
     vals = raw[:, body:].copy().view("<f8")  # (N, 37)
     if np.any(vals[:, 4] != -1.0):
         return None  # an orientation is given: per message
     sec = raw[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
     nsec = raw[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
+    if np.any(nsec >= NS_PER_S):
+        return None
     ns = sec * NS_PER_S + nsec
-    frame_id = bytes(raw[0, 16 : 15 + n_str]).decode()
     return ns, np.ascontiguousarray(vals[:, 25:28]), np.ascontiguousarray(vals[:, 13:16]), frame_id
 
 
-def imu_samples_from_cdr(records: Sequence[bytes | memoryview]) -> list[ImuSample]:
+def imu_samples_from_cdr(
+    records: Sequence[bytes | memoryview], on_error: Callable[[DecodeError], None] | None = None
+) -> list[ImuSample]:
     """``sensor_msgs/Imu`` CDR records to samples: one numpy decode (:func:`imu_block_from_cdr`) where it can.
 
     The same samples as :func:`~insgps_ros.graph.cdr.imu_from_cdr` of each
     record (the stamps remembered in :data:`~insgps_ros.graph.types.STAMPS`).
     Fewer than :data:`BLOCK_DECODE` records are decoded one by one: cheaper, warm
     or cold (``bench/wakeup.py``: 2 records 13 / 287 us one by one, 51 / 491 us as a block).
+
+    Parameters
+    ----------
+    records : sequence of bytes
+        CDR records.
+    on_error : callable, optional
+        Called with the :class:`~insgps_ros.graph.cdr.DecodeError` of each record
+        that is not a ``sensor_msgs/Imu``; that record is left out and the others
+        decoded. Without it the first such error is raised.
     """
     decoded = imu_block_from_cdr(records) if len(records) >= BLOCK_DECODE else None
     if decoded is None:
-        return [imu_from_cdr(r) for r in records]
+        if on_error is None:
+            return [imu_from_cdr(r) for r in records]
+        out = []
+        for r in records:
+            try:
+                out.append(imu_from_cdr(r))
+            except DecodeError as exc:
+                on_error(exc)
+        return out
     ns, f, w, frame_id = decoded
     t = STAMPS.remember_many(ns)
     return [ImuSample(tk, fk, wk, None, frame_id) for tk, fk, wk in zip(t, f, w, strict=True)]

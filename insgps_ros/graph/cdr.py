@@ -36,6 +36,7 @@ from insgps_ros.graph.types import (
 
 __all__ = [
     "MSG_TO_CDR",
+    "DecodeError",
     "diagnostics_to_cdr",
     "fix_from_cdr",
     "fix_to_cdr",
@@ -56,8 +57,13 @@ __all__ = [
 # generic rosbags (de)serialiser and the message objects. The bytes are
 # identical to ``typestore.serialize_cdr(xxx_to_msg(types, ...), msgtype)``
 # (checked by the tests). Decoders accept little-endian CDR and raise
-# ValueError for anything else; the ``*_from_msg`` functions then fall back
-# to attribute access.
+# DecodeError (a ValueError) for anything else, whatever the bytes; the
+# ``*_from_msg`` functions then fall back to attribute access.
+
+
+class DecodeError(ValueError):
+    """Bytes that are not a CDR message of the expected type; the message says why, in one line."""
+
 
 _CDR_LE = b"\x00\x01\x00\x00"
 _LITTLE_ENDIAN = sys.byteorder == "little"
@@ -266,15 +272,52 @@ MSG_TO_CDR: dict[str, Callable[[Any], bytes]] = {
 }
 
 
+#: Bytes a record may carry after its last field: DDS pads a payload to a multiple of 4 bytes.
+_MAX_TRAILING = 7
+
+
 def _cdr_begin(data: bytes | memoryview) -> tuple[int, str, int]:
-    """Check the encapsulation; returns the stamp (ns), frame_id and the payload position after it."""
-    if len(data) < 16 or data[0] != 0 or data[1] != 1:
-        raise ValueError("not little-endian CDR")
+    """Check the encapsulation and header; returns the stamp (ns), frame_id and the payload position after it.
+
+    Raises
+    ------
+    DecodeError
+        Not little-endian CDR, too short, a ``nanosec`` of 10^9 or more, a
+        frame_id that overruns the message, lacks its NUL or is not UTF-8.
+    """
+    size = len(data)
+    if size < 16:
+        raise DecodeError(f"{size} bytes: too short for a CDR header")
+    if data[0] != 0 or data[1] != 1:
+        kind = "big-endian CDR" if data[0] == 0 and data[1] == 0 else f"encapsulation {bytes(data[:2]).hex()}"
+        raise DecodeError(f"not little-endian CDR ({kind})")
     sec, nanosec, n = _HEADER.unpack_from(data, 4)
-    if n < 1:
-        raise ValueError("bad CDR string")
-    frame_id = bytes(data[16 : 15 + n]).decode()
-    return sec * NS_PER_S + nanosec, frame_id, 12 + n
+    if nanosec >= NS_PER_S:
+        raise DecodeError(f"stamp nanosec {nanosec} is not below 10^9")
+    return sec * NS_PER_S + nanosec, _cdr_string(data, 8, n, "frame_id"), 12 + n
+
+
+def _cdr_string(data: bytes | memoryview, pos: int, n: int, name: str) -> str:
+    """The string of ``n`` bytes (with its NUL) whose length field is at payload position ``pos``."""
+    end = 4 + pos + 4 + n  # one past its NUL
+    if n < 1 or end > len(data):
+        raise DecodeError(f"{name} length {n} beyond the message ({len(data)} bytes)")
+    if data[end - 1] != 0:
+        raise DecodeError(f"{name} not NUL-terminated")
+    try:
+        return bytes(data[4 + pos + 4 : end - 1]).decode()
+    except UnicodeDecodeError:
+        raise DecodeError(f"{name} is not UTF-8") from None
+
+
+def _body(body: struct.Struct, data: bytes | memoryview, offset: int, tail: int, name: str) -> tuple:
+    """Unpack ``body`` at ``offset``; ``tail`` bytes of fields follow it, and the record ends (+ padding)."""
+    end = offset + body.size + tail
+    if end > len(data):
+        raise DecodeError(f"{len(data)} bytes: truncated (a {name} with this frame_id has {end})")
+    if len(data) - end > _MAX_TRAILING:
+        raise DecodeError(f"{len(data)} bytes: {len(data) - end} after the end of a {name}")
+    return body.unpack_from(data, offset)
 
 
 def imu_from_cdr(data: bytes | memoryview) -> ImuSample:
@@ -282,11 +325,11 @@ def imu_from_cdr(data: bytes | memoryview) -> ImuSample:
 
     Raises
     ------
-    ValueError, struct.error
-        Not little-endian CDR, or too short.
+    DecodeError
+        Not the CDR of a ``sensor_msgs/Imu`` (the reason in one line).
     """
     ns, frame_id, pos = _cdr_begin(data)
-    v = _IMU_BODY.unpack_from(data, 4 + pos + (-pos % 8))
+    v = _body(_IMU_BODY, data, 4 + pos + (-pos % 8), 0, "sensor_msgs/Imu")
     q = None
     if v[4] != -1.0:
         q = _orientation(np.array(v[0:4]), v[4:13])
@@ -300,14 +343,22 @@ def imu_from_cdr(data: bytes | memoryview) -> ImuSample:
 
 
 def fix_from_cdr(data: bytes | memoryview) -> GnssFix:
-    """CDR bytes of a ``sensor_msgs/NavSatFix`` to :class:`GnssFix` (as :func:`fix_from_msg`)."""
+    """CDR bytes of a ``sensor_msgs/NavSatFix`` to :class:`GnssFix` (as :func:`fix_from_msg`).
+
+    Raises
+    ------
+    DecodeError
+        Not the CDR of a ``sensor_msgs/NavSatFix`` (the reason in one line).
+    """
     ns, frame_id, pos = _cdr_begin(data)
-    (status,) = struct.unpack_from("<b", data, 4 + pos)
+    status_at = 4 + pos
     pos += 1 + (pos + 1) % 2
-    (service,) = struct.unpack_from("<H", data, 4 + pos)
+    service_at = 4 + pos
     pos += 2
     pos += -pos % 8
-    v = _FIX_BODY.unpack_from(data, 4 + pos)
+    v = _body(_FIX_BODY, data, 4 + pos, 1, "sensor_msgs/NavSatFix")
+    (status,) = struct.unpack_from("<b", data, status_at)
+    (service,) = struct.unpack_from("<H", data, service_at)
     (cov_type,) = struct.unpack_from("<B", data, 4 + pos + 96)
     return GnssFix(
         t=STAMPS.remember(ns),
@@ -323,16 +374,22 @@ def fix_from_cdr(data: bytes | memoryview) -> GnssFix:
 
 
 def odom_from_cdr(data: bytes | memoryview) -> Odom:
-    """CDR bytes of a ``nav_msgs/Odometry`` to :class:`Odom` (as :func:`odom_from_msg`)."""
+    """CDR bytes of a ``nav_msgs/Odometry`` to :class:`Odom` (as :func:`odom_from_msg`).
+
+    Raises
+    ------
+    DecodeError
+        Not the CDR of a ``nav_msgs/Odometry`` (the reason in one line).
+    """
     ns, frame_id, pos = _cdr_begin(data)
     pos += -pos % 4
+    if 8 + pos > len(data):
+        raise DecodeError(f"{len(data)} bytes: truncated before child_frame_id")
     (n,) = _U32.unpack_from(data, 4 + pos)
-    if n < 1:
-        raise ValueError("bad CDR string")
-    child = bytes(data[8 + pos : 7 + pos + n]).decode()
+    child = _cdr_string(data, pos, n, "child_frame_id")
     pos += 4 + n
     pos += -pos % 8
-    v = _ODOM_BODY.unpack_from(data, 4 + pos)
+    v = _body(_ODOM_BODY, data, 4 + pos, 0, "nav_msgs/Odometry")
     return Odom(
         t=STAMPS.remember(ns),
         frame_id=frame_id,
