@@ -28,6 +28,8 @@ carries them. Latency must stay below the GNSS interval.
 
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 import re
 import statistics
@@ -42,10 +44,18 @@ from numpy.typing import NDArray
 from insgps_ros.graph.align import Aligner
 from insgps_ros.graph.frames import MapFrame, OdomFrame, bias_to_imu, nav_to_odom, odom_to_nav
 from insgps_ros.graph.history import History, Rows
-from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting, fix_problem
+from insgps_ros.graph.inputs import FAR, INVALID, LOOP, OK, RANGE, RELEASE, ImuGate, Mounting, fix_problem
 from insgps_ros.graph.ins import STAMP_TOLERANCE, InsComponent, SampleArrays, StateBlock, sample_arrays
 from insgps_ros.graph.outputs import EpochRecord, FusedRun, FusedState, FusionCounters, FusionOutput, InsRun
-from insgps_ros.graph.params import ParameterError, Value, imu_error_states, imu_noise
+from insgps_ros.graph.params import ParameterError, Value, check_value, imu_error_states, imu_noise
+from insgps_ros.graph.plausibility import (
+    Limits,
+    Throttle,
+    finite,
+    odom_problem,
+    pose_problem,
+    velocity_problem,
+)
 from insgps_ros.graph.types import (
     COVARIANCE_TYPE_DIAGONAL_KNOWN,
     COVARIANCE_TYPE_UNKNOWN,
@@ -78,6 +88,22 @@ NOT_ALIGNED_REPORT = 10.0
 JUMP_THRESHOLD = 1e-6
 #: GNSS age beyond which the diagnostics report an outage, s.
 OUTAGE_AFTER = 2.0
+#: Fixes, velocities and /ins/odom states stamped more than this after the newest IMU sample are
+#: refused, s (DDS may deliver a fix before the IMU samples up to its stamp, never seconds before).
+AHEAD_LIMIT = 1.0
+
+
+def _guarded(method: Callable[..., FusionOutput]) -> Callable[..., FusionOutput]:
+    """An input method whose call may have found the state not finite: then the filter starts over."""
+
+    @functools.wraps(method)
+    def call(self: FusionComponent, *args: object, **kwargs: object) -> FusionOutput:
+        out = method(self, *args, **kwargs)
+        if self._poisoned:
+            out.extend(self._reset_nonfinite())
+        return out
+
+    return call
 
 
 @dataclass
@@ -177,7 +203,15 @@ class FusionComponent:
         self._invalid_reason = ""
         self._default_sigma_logged = False
         self._dt = 0.01  # IMU interval, s (measured at alignment)
-        self.gate = ImuGate(float(values["imu.loop_threshold"]), float(values["imu.gap_warning"]))
+        self.limits = Limits.from_params(values)
+        self.gate = ImuGate.from_params(values)
+        #: Log lines of input refusals: one per cause per 10 s of the IMU stream (plausibility.Throttle).
+        self._throttle = Throttle()
+        #: Messages the host could not decode, per topic (``messages_undecodable`` on /diagnostics).
+        self.undecodable: dict[str, int] = {}
+        #: Publishers on the IMU topic, as the host last saw them (0: unknown), for the time-base warning.
+        self.imu_publishers = 0
+        self._poisoned = False  # the state or covariance was found not finite: nothing more is published
         self.mounting = Mounting.from_rpy_deg(values["imu.mounting_rpy"])  # type: ignore[arg-type]
         lever = np.asarray(values["gnss.lever_arm"], float)
         self.aligner = Aligner(values, self._fix_covariance, lever)
@@ -203,11 +237,47 @@ class FusionComponent:
         """True once the filter has its initial state (nothing fused is published before)."""
         return self.ekf is not None
 
+    @_guarded
     def on_imu(self, s: ImuSample) -> FusionOutput:
         """An ``/imu/data`` sample (IMU frame; rotated into the body frame here)."""
-        gaps = self.gate.gaps
-        return self._after_gate(s, self.gate.check(s), gaps)
+        return self._gated(s)
 
+    def _gated(self, s: ImuSample) -> FusionOutput:
+        """``s`` through the gate, then :meth:`_after_gate` (and the samples a confirmed jump releases)."""
+        gate = self.gate
+        gaps, far, other = gate.gaps, gate.counts[FAR], gate.other_samples
+        verdict = gate.check(s)
+        if verdict != RELEASE:
+            out = self._after_gate(s, verdict, gaps)
+        else:
+            out = FusionOutput()
+            for x, v, before in gate.take_released():
+                if self.gate is gate:
+                    out.extend(self._after_gate(x, v, before))
+                else:  # restarted on a loop: the new gate judges the rest
+                    out.extend(self._gated(x))
+        if gate.counts[FAR] > far:
+            out.log.extend(self._stamp_lines(gate, gate.other_samples > other))
+        return out
+
+    def _stamp_lines(self, gate: ImuGate, other_base: bool) -> list[tuple[int, str]]:
+        """The (rate-limited) line about IMU stamps far from their neighbours, or in another time base."""
+        topic = str(self.values["imu_topic"])
+        t = gate.last_t
+        if other_base:
+            if not self._throttle.allow("time_base", t):
+                return []
+            n = self.imu_publishers
+            publishers = f"{n} publishers" if n else "its publishers"
+            return [(DIAG_WARN, (
+                f"{topic}: stamps in two time bases ({publishers}): those {gate.other_base:+.3f} s from the "
+                f"filter's are ignored ({gate.other_samples} samples so far)"
+            ))]  # fmt: skip
+        if not self._throttle.allow(FAR, t):
+            return []
+        return [(DIAG_WARN, f"{topic}: stamps far from their neighbours dropped ({gate.counts[FAR]} in all)")]
+
+    @_guarded
     def on_imu_block(self, samples: Sequence[ImuSample], arrays: SampleArrays | None = None) -> FusionOutput:
         """Many ``/imu/data`` samples in arrival order: what :meth:`on_imu` of each gives, in one output.
 
@@ -222,9 +292,8 @@ class FusionComponent:
         """
         out = FusionOutput()
         n, i = len(samples), 0
-        gate = self.gate
         while i < n:
-            ins = self.ins
+            ins, gate = self.ins, self.gate
             if not (
                 self.internal
                 and ins is not None
@@ -240,13 +309,12 @@ class FusionComponent:
                 continue
             if arrays is None:
                 arrays = sample_arrays(samples)
-            k = gate.check_run(arrays.t[i:], arrays.finite[i:])
+            k = gate.check_run(arrays.t[i:], arrays.finite[i:], arrays.f[i:], arrays.w[i:])
             if k:
                 self._imu_run(samples, arrays, i, i + k, ins, out)
                 i += k
             if i < n:  # a sample the gate does not pass plainly (or one after a gap): as on_imu
-                gaps, s = gate.gaps, samples[i]  # (a host's samples may be made on access: once)
-                out.extend(self._after_gate(s, gate.check(s), gaps))
+                out.extend(self._gated(samples[i]))  # (a host's samples may be made on access: once)
                 i += 1
         return out
 
@@ -316,6 +384,10 @@ class FusionComponent:
         propagated = self.ekf.predict_many(
             C_prev, r_prev, compensate(sub.f, self.b_a, self.s_a), tau_a.tolist()
         )
+        _, ts, r_a, v_a, C_a, w_a = block.runs[0]
+        if not finite(r_a, v_a, C_a, self.ekf.P):
+            self._poisoned = True  # nothing of it published (_reset_nonfinite)
+            return True
         w = self._w(sub.w)
         v = self.values
         gyro_sigma = self.config.noise.gyroscope_noise_density / math.sqrt(self._dt)
@@ -376,6 +448,11 @@ class FusionComponent:
         out = FusionOutput()
         if verdict == LOOP:
             return self._restart(s)
+        if verdict in (INVALID, RANGE) and self._throttle.allow(verdict, self.gate.last_t):
+            out.log.append((DIAG_WARN, (
+                f"{self.values['imu_topic']}: sample dropped, {self.gate.last_problem} "
+                f"({self.gate.counts[verdict]} {verdict.replace('_', ' ')} in all)"
+            )))  # fmt: skip
         if verdict != OK:
             return out
         if self.gate.gaps > gaps:
@@ -403,6 +480,7 @@ class FusionComponent:
         out.extend(self._take_velocities())
         return out
 
+    @_guarded
     def on_fix(self, fix: GnssFix) -> FusionOutput:
         """A ``/gps/fix`` message: the filter's input (:meth:`_on_fix`), the datum and ``/odometry/gps``.
 
@@ -411,7 +489,7 @@ class FusionComponent:
         (``/odometry/gps``, moved to the body origin by the lever arm).
         """
         out = FusionOutput()
-        valid = fix_problem(fix) is None
+        valid = self._fix_problem(fix) is None
         if valid:
             self._service |= int(fix.service)
             if self.map is None:
@@ -420,7 +498,9 @@ class FusionComponent:
             elif self._datum_pending:  # the datum parameter: announced with the first fix
                 out.extend(self.pending_datum(fix.t))
         out.extend(self._on_fix(fix))
-        if valid and self.map is not None and self.nav is not None and self.config is not None:
+        usable = self.map is not None and self.nav is not None and self.config is not None
+        if valid and usable and not self._poisoned:
+            assert self.map is not None and self.nav is not None and self.config is not None
             v = self.values
             out.gps_odom.append(
                 self.map.gps_odom(
@@ -445,19 +525,42 @@ class FusionComponent:
         orders them.
         """
         self._fixes_received += 1
-        problem = fix_problem(fix)
+        problem = self._fix_problem(fix)
         if problem is not None:
             self.counters.fixes_invalid += 1
             self._invalid_reason = problem
-            return FusionOutput()
+            return self._refused("fix", f"{self.values['gnss_topic']}: fix refused, {problem}")
         self._fixes_valid += 1
         if not self._imu or self._imu.stamp(-1) < fix.t - STAMP_TOLERANCE:
-            self._early.append(fix)
+            # In stamp order: one stamped ahead must not hold back those before it.
+            self._early.insert(bisect.bisect_right([f.t for f in self._early], fix.t), fix)
             while self._early[0].t < fix.t - float(self.values["ins.buffer_length"]):
                 self._early.popleft()  # no IMU for that long: nothing to fuse them with
                 self.counters.fixes_too_old += 1
             return FusionOutput()
         return self._take_fix(fix)
+
+    def _fix_problem(self, fix: GnssFix) -> str | None:
+        """:func:`~insgps_ros.graph.inputs.fix_problem`, or a stamp ahead of the IMU stream."""
+        return fix_problem(fix) or self._ahead(fix.t)
+
+    def _ahead(self, t: float) -> str | None:
+        """Why a measurement stamped ``t`` cannot be from this IMU stream's time, or None."""
+        if self._imu and not t <= self._imu.stamp(-1) + AHEAD_LIMIT:
+            return f"stamped {t - self._imu.stamp(-1):.3g} s after the newest IMU sample"
+        return None
+
+    def _refused(self, cause: str, line: str) -> FusionOutput:
+        """A refused input's WARN line, at most once per 10 s of the IMU stream per ``cause``."""
+        out = FusionOutput()
+        if self._throttle.allow(cause, self.gate.last_t):
+            out.log.append((DIAG_WARN, line))
+        return out
+
+    def on_undecodable(self, topic: str, reason: str) -> FusionOutput:
+        """The host could not decode a message of ``topic`` (``reason``): counted, a WARN once per 10 s."""
+        n = self.undecodable[topic] = self.undecodable.get(topic, 0) + 1
+        return self._refused(f"undecodable {topic}", f"{topic}: message undecodable, {reason} ({n} in all)")
 
     def _take_fix(self, fix: GnssFix) -> FusionOutput:
         """A valid fix the IMU has caught up with: to the aligner, fused, or queued for its INS state."""
@@ -488,6 +591,7 @@ class FusionComponent:
             out.extend(self._try_align())
         return out
 
+    @_guarded
     def on_velocity(self, vel: GnssVelocity) -> FusionOutput:
         """A GNSS velocity (``gnss_velocity_topic``): fused with the lever arm (Groves eq. 14.105).
 
@@ -497,8 +601,11 @@ class FusionComponent:
         IMU sample (or ``/ins/odom`` state) of its stamp, or before that epoch's
         fix is fused; either way the result is the same, and offline's.
         """
-        if not np.all(np.isfinite(vel.v_enu)):
-            return FusionOutput()
+        problem = velocity_problem(vel, self.limits) or self._ahead(vel.t)
+        if problem is not None:
+            self.counters.velocities_invalid += 1
+            topic = self.values.get("gnss_velocity_topic") or "GNSS velocity"
+            return self._refused("velocity", f"{topic}: velocity refused, {problem}")
         self._velocities.append(vel)
         while self._velocities[0].t < vel.t - float(self.values["ins.buffer_length"]):
             self._velocities.popleft()  # no state for that long: nothing to fuse them with
@@ -555,12 +662,47 @@ class FusionComponent:
     def _restart(self, s: ImuSample) -> FusionOutput:
         """Time jumped back (a looped bag, a restarted driver): start over from this sample."""
         recorder, loops, counters = self.recorder, self.loops + 1, self.counters
+        kept = (self._throttle, self.undecodable, self.imu_publishers)
         self.__init__(self.values, self.share_ins, self.runs)  # type: ignore[misc]
         self.recorder, self.loops, self.counters = recorder, loops, counters
+        self._throttle, self.undecodable, self.imu_publishers = kept
         out = self.on_imu(s)
         out.log.append((DIAG_WARN, f"time jumped back to t={s.t:.3f} s (bag loop?): filter restarted"))
         return out
 
+    def _reset_nonfinite(self) -> FusionOutput:
+        """The state or covariance was not finite (nothing of it published): align again, as at start.
+
+        The screening (gate, limits), the map frame, ``odom`` and the counters
+        are kept, and the recent IMU samples go to the new aligner, so the filter
+        re-initialises at the next fixes.
+        """
+        t = self.gate.last_t
+        samples = list(self._imu)
+        kept = (
+            self.recorder, self.loops, self.counters, self._throttle, self.undecodable, self.imu_publishers,
+            self.gate, self.map, self._datum_pending, self.odom_frame, self._service,
+        )  # fmt: skip
+        self.__init__(self.values, self.share_ins, self.runs)  # type: ignore[misc]
+        (
+            self.recorder, self.loops, self.counters, self._throttle, self.undecodable, self.imu_publishers,
+            self.gate, self.map, self._datum_pending, self.odom_frame, self._service,
+        ) = kept  # fmt: skip
+        self.counters.filter_resets += 1
+        for s in samples:  # screened, in the body frame: the levelling window of the next alignment
+            self._imu.append(s.t, s)
+            self.aligner.on_imu(s)
+            if self.ins is not None:
+                self.ins.step(s)
+        out = FusionOutput()
+        if self._throttle.allow("not finite", t):
+            out.log.append((DIAG_ERROR, (
+                f"filter state or covariance not finite at t={t:.3f} s: not published, the filter "
+                f"re-initialises at the next fixes ({self.counters.filter_resets} in all)"
+            )))  # fmt: skip
+        return out
+
+    @_guarded
     def on_ins_odom(self, odom: Odom) -> FusionOutput:
         """An ``/ins/odom`` state (external mode).
 
@@ -569,6 +711,10 @@ class FusionComponent:
         """
         if self.internal or not self.aligned:
             return FusionOutput()
+        problem = odom_problem(odom, self.limits) or self._ahead(odom.t)
+        if problem is not None:
+            self.counters.ins_odom_invalid += 1
+            return self._refused("ins_odom", f"/ins/odom state refused, {problem}")
         if not self._imu or self._imu.stamp(-1) < odom.t - STAMP_TOLERANCE:
             self._early_ins.append(odom)
             while self._early_ins[0].t < odom.t - float(self.values["ins.buffer_length"]):
@@ -1005,6 +1151,9 @@ class FusionComponent:
 
     def _send_correction(self, nav: NavState, first: bool = False) -> FusionOutput:
         out = FusionOutput()
+        if self._poisoned or not finite(nav.r_e, nav.v_e, nav.C_b_e, self.b_a, self.b_g):
+            self._poisoned = True  # never sent (_reset_nonfinite)
+            return out
         reset = nav_to_odom(nav, child_frame_id=str(self.values["base_frame"]))
         bias = bias_to_imu(nav.t, self.b_a, self.b_g, str(self.values["base_frame"]))
         scale = None
@@ -1062,7 +1211,10 @@ class FusionComponent:
         in the new frame from the next output, ``/datum`` is published again, and
         the continuous ``odom`` frame absorbs the change in ``map -> odom``.
         """
-        self.values = {**self.values, "datum": [float(v) for v in datum]}  # a restart keeps it
+        datum = check_value("datum", [float(v) for v in datum])  # type: ignore[assignment]
+        if not datum:
+            raise ParameterError("datum: [] (the first valid fix) only at start; give [lat, lon, alt]")
+        self.values = {**self.values, "datum": datum}  # a restart keeps it
         return self._set_map(MapFrame.at_deg(datum), t)
 
     def pending_datum(self, t: float) -> FusionOutput:
@@ -1071,6 +1223,7 @@ class FusionComponent:
             return FusionOutput()
         return self._set_map(self.map, t)
 
+    @_guarded
     def on_set_pose(self, pose: PoseStamped) -> FusionOutput:
         """``set_pose`` (robot_localization's): put the filter at a pose in the map frame.
 
@@ -1082,14 +1235,17 @@ class FusionComponent:
         correction. Before alignment it is ignored (the filter aligns on GNSS and
         ``initial_heading``), as is a pose in another frame.
         """
-        out = FusionOutput()
         frame = str(self.values["map_frame"])
+        problem = pose_problem(pose)
+        if problem is not None:
+            self.counters.set_pose_refused += 1
+            return self._refused("set_pose", f"set_pose refused, {problem}")
         if pose.frame_id not in (frame, ""):
-            out.log.append((DIAG_WARN, f"set_pose in frame {pose.frame_id!r}, not {frame!r}: ignored"))
-            return out
+            self.counters.set_pose_refused += 1
+            return self._refused("set_pose", f"set_pose in frame {pose.frame_id!r}, not {frame!r}: ignored")
         if not self.aligned or self.map is None or self.nav is None or self.ekf is None:
-            out.log.append((DIAG_WARN, "set_pose before the filter is aligned: ignored"))
-            return out
+            return self._refused("set_pose", "set_pose before the filter is aligned: ignored")
+        out = FusionOutput()
         cov = np.array(pose.cov, float).reshape(6, 6)
         C_map_e = self.map.C_e_map.T
         nav = self.nav
@@ -1111,7 +1267,8 @@ class FusionComponent:
         if not self.internal:
             self._pending = _Correction(self.nav.t, np.zeros(3), np.zeros(3), self.nav)
         what = "position and orientation" if set_attitude else "position"
-        out.log.append((DIAG_WARN, f"set_pose: {what} set at t={nav.t:.3f} s"))
+        if self._throttle.allow("set_pose applied", nav.t):
+            out.log.append((DIAG_WARN, f"set_pose: {what} set at t={nav.t:.3f} s"))
         out.extend(self._send_correction(self.nav))
         return out
 
@@ -1127,6 +1284,9 @@ class FusionComponent:
     def _publish(self, nav: NavState) -> FusionOutput:
         assert self.ekf is not None and self.map is not None and self.config is not None
         out = FusionOutput()
+        if self._poisoned or not finite(nav.r_e, nav.v_e, nav.C_b_e, self.ekf.P):
+            self._poisoned = True  # never published (_reset_nonfinite)
+            return out
         rate = float(self.values["output.rate"])
         if rate > 0.0:  # output.rate: the first state of each 1/rate interval
             interval = math.floor(nav.t * rate + 1e-6)
@@ -1266,10 +1426,18 @@ class FusionComponent:
             "fixes_stale": str(c.fixes_stale),
             "fixes_jumped": str(c.fixes_jumped),
             "imu_samples_dropped": str(sum(self.gate.counts.values())),
+            "imu_samples_out_of_range": str(self.gate.counts[RANGE]),
+            "imu_stamps_far": str(self.gate.counts[FAR]),
+            "velocities_invalid": str(c.velocities_invalid),
+            "set_pose_refused": str(c.set_pose_refused),
+            "ins_odom_invalid": str(c.ins_odom_invalid),
+            "filter_resets": str(c.filter_resets),
             "imu_samples_missing": str(self.gate.missing),
             "imu_gaps": str(self.gate.gaps),
             "restarts": str(self.loops),
         }
+        for topic, n in self.undecodable.items():
+            values[f"messages_undecodable {topic}"] = str(n)
         for axis, a, g in zip("xyz", self.b_a, self.b_g, strict=True):
             values[f"accel_bias_{axis}_m_s2"] = f"{a:.3e}"
             values[f"gyro_bias_{axis}_rad_s"] = f"{g:.3e}"

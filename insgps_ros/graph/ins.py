@@ -22,8 +22,9 @@ from numpy.typing import NDArray
 
 from insgps_ros.graph.frames import nav_to_odom, odom_to_nav
 from insgps_ros.graph.history import History, Rows
-from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
+from insgps_ros.graph.inputs import HELD, LOOP, OK, RELEASE, ImuGate, Mounting
 from insgps_ros.graph.params import Value
+from insgps_ros.graph.plausibility import Limits, correction_problem, odom_problem
 from insgps_ros.graph.types import ImuSample, Odom
 from insgps_ros.nav.strapdown import NavState, integrate, mechanise
 
@@ -122,6 +123,8 @@ class InsCounters:
     dropped_samples: int = 0
     stale_corrections: int = 0
     corrections: int = 0
+    #: Resets, bias and scale estimates refused for their values (:mod:`insgps_ros.graph.plausibility`).
+    invalid_corrections: int = 0
 
 
 class InsComponent:
@@ -133,6 +136,13 @@ class InsComponent:
         IMU history kept for re-integration, s.
     free : bool
         Ignore every correction after the initialising reset.
+    mounting : Mounting, optional
+        IMU frame to body frame (identity).
+    gate : ImuGate, optional
+        Screening of the samples (a plain gate: the in-process INS of the
+        fusion gets screened samples).
+    limits : Limits, optional
+        What a reset's speed and bias estimates may be (none).
     """
 
     def __init__(
@@ -141,11 +151,15 @@ class InsComponent:
         free: bool = False,
         mounting: Mounting | None = None,
         gate: ImuGate | None = None,
+        limits: Limits | None = None,
     ) -> None:
         self.buffer_length = buffer_length
         self.free = free
         self.mounting = mounting or Mounting(np.eye(3))
         self.gate = gate or ImuGate()
+        self.limits = limits or Limits()
+        #: Why the last refused correction was refused.
+        self.last_problem = ""
         self._checked_mounting: Mounting | None = None  # mounting whose identity test is in _rotate
         self._rotate = True
         self.nav: NavState | None = None
@@ -169,7 +183,8 @@ class InsComponent:
             float(values["ins.buffer_length"]),  # type: ignore[arg-type]
             bool(values["ins.free"]) if free is None else free,
             Mounting.from_rpy_deg(values["imu.mounting_rpy"]),  # type: ignore[arg-type]
-            ImuGate(float(values["imu.loop_threshold"]), float(values["imu.gap_warning"])),  # type: ignore[arg-type]
+            ImuGate.from_params(values),
+            Limits.from_params(values),
         )
 
     @property
@@ -182,14 +197,27 @@ class InsComponent:
 
         Unusable samples (:class:`~insgps_ros.graph.inputs.ImuGate`) are dropped;
         time jumping back (a looped bag) clears the INS, which then waits for the
-        fusion's next initialising reset.
+        fusion's next initialising reset. (The message of the newest state, when
+        samples the gate held go on with this one.)
         """
         state = self.step(s)
         return None if state is None else nav_to_odom(state, self.w_ib_b)
 
     def step(self, s: ImuSample) -> NavState | None:
         """:meth:`on_imu` without the message: the new state (None before initialisation or if dropped)."""
-        return self._accept(s, self.gate.check(s))
+        states = self._gated(s)
+        return states[-1][0] if states else None
+
+    def _gated(self, s: ImuSample) -> list[tuple[NavState, NDArray]]:
+        """The gate's verdict on ``s`` acted on: the states made, with their rates (several on a release)."""
+        verdict = self.gate.check(s)
+        todo = self.gate.take_released() if verdict == RELEASE else [(s, verdict, 0)]
+        made = []
+        for x, v, _ in todo:
+            state = self._accept(x, v)
+            if state is not None:
+                made.append((state, self.w_ib_b))
+        return made
 
     def _accept(self, s: ImuSample, verdict: str) -> NavState | None:
         """The rest of :meth:`step` once the gate has judged ``s``."""
@@ -198,6 +226,8 @@ class InsComponent:
             self._history.clear()
             self.b_a, self.b_g = np.zeros(3), np.zeros(3)
             self.s_a = self.s_g = None
+        elif verdict == HELD:
+            return None
         elif verdict != OK:
             self.counters.dropped_samples += 1
             return None
@@ -236,24 +266,25 @@ class InsComponent:
         n, i = len(samples), 0
         while i < n:
             if self.nav is None or self.mounting is not self._checked_mounting or self._rotate:
-                state = self.step(samples[i])
-                if state is not None:
-                    block.add(i, state, self.w_ib_b)
+                for state, w in self._gated(samples[i]):
+                    block.add(i, state, w)
                 i += 1
                 continue
             if arrays is None:
                 arrays = sample_arrays(samples)
             t = arrays.t
             # The samples the gate passes plainly, newer than the state: one integration.
-            k = self.gate.check_run(t[i:], arrays.finite[i:]) if t[i] > self.nav.t else 0
+            k = (
+                self.gate.check_run(t[i:], arrays.finite[i:], arrays.f[i:], arrays.w[i:])
+                if t[i] > self.nav.t
+                else 0
+            )
             if k:
                 self._integrate_run(arrays, i, i + k, block)
                 i += k
             if i < n:  # a sample the gate does not pass plainly (or not newer): as step() does
-                s = samples[i]  # (a host's samples may be made on access: once)
-                state = self._accept(s, self.gate.check(s))
-                if state is not None:
-                    block.add(i, state, self.w_ib_b)
+                for state, w in self._gated(samples[i]):  # (a host's samples may be made on access: once)
+                    block.add(i, state, w)
                 i += 1
         return block
 
@@ -296,15 +327,25 @@ class InsComponent:
         self.w_ib_b = w_hat
         return mechanise(nav, f_hat, w_hat, t)
 
+    def _refused(self, problem: str | None) -> bool:
+        """True (and counted) if a correction has a ``problem`` (:mod:`~insgps_ros.graph.plausibility`)."""
+        if problem is None:
+            return False
+        self.counters.invalid_corrections += 1
+        self.last_problem = problem
+        return True
+
     def on_reset(self, reset: Odom) -> bool:
-        """Apply a corrected state stamped ``t_k``; returns False if it was ignored."""
+        """Apply a corrected state stamped ``t_k``; returns False if it was ignored (or implausible)."""
         if self.free and self.initialised:
+            return False
+        if self._refused(odom_problem(reset, self.limits)):
             return False
         return self._reintegrate(odom_to_nav(reset))
 
     def on_bias(self, bias: ImuSample) -> bool:
-        """Apply bias estimates valid from their stamp; returns False if ignored."""
-        if self.free:
+        """Apply bias estimates valid from their stamp; returns False if ignored (or implausible)."""
+        if self.free or self._refused(correction_problem(bias, self.limits)):
             return False
         self.b_a = np.asarray(bias.f_ib_b, float).copy()
         self.b_g = np.asarray(bias.w_ib_b, float).copy()
@@ -320,7 +361,7 @@ class InsComponent:
         ``reintegrate=False`` only stores them (the bias and reset of the same
         correction, applied next, re-integrate).
         """
-        if self.free:
+        if self.free or self._refused(correction_problem(scale, self.limits, scale=True)):
             return False
         self.s_a = np.asarray(scale.f_ib_b, float).copy()
         self.s_g = np.asarray(scale.w_ib_b, float).copy()

@@ -237,4 +237,10 @@ class FusionCounters:
     fixes_frozen: int = 0
     fixes_stale: int = 0
     fixes_jumped: int = 0
+    #: GNSS velocities, set_pose requests and /ins/odom states refused for their values or stamps.
+    velocities_invalid: int = 0
+    set_pose_refused: int = 0
+    ins_odom_invalid: int = 0
+    #: Times the state or covariance was not finite: not published, the filter re-initialised.
+    filter_resets: int = 0
     last_nis: float = math.nan

@@ -28,6 +28,7 @@ from typing import Any
 
 import yaml
 
+from insgps_ros.graph.plausibility import ALTITUDE_RANGE
 from insgps_ros.nav.imu_model import GRADES, PPM, ImuErrorModel, ImuErrorStates, ImuNoise
 
 Value = bool | int | float | str | list
@@ -82,7 +83,13 @@ _NOISE = tuple(ImuNoise.__dataclass_fields__)
 PARAMETERS: tuple[Param, ...] = (
     Param("imu_topic", "/imu/data", "IMU input topic (sensor_msgs/Imu, REP-145)", (FUSION, INS, IMU_SIM)),
     Param("gnss_topic", "/gps/fix", "GNSS input topic (sensor_msgs/NavSatFix)", (FUSION, GPS_SIM)),
-    Param("imu.grade", "industrial", "noise preset: " + ", ".join(GRADES), (FUSION,), choices=GRADES),
+    Param(
+        "imu.grade",
+        "industrial",
+        "noise preset (and measurement ranges): " + ", ".join(GRADES),
+        EST,
+        choices=GRADES,
+    ),
     *(
         Param(f"imu.{name}", math.nan, f"{unit}; NaN: from imu.grade", (FUSION,), positive=True)
         for name, unit in (
@@ -105,6 +112,32 @@ PARAMETERS: tuple[Param, ...] = (
             ("accelerometer_bias_correlation_time", "s, its correlation time; 0 or inf: random walk only"),
             ("gyroscope_misalignment_sigma", "mrad, gyro misalignment 1-sigma (filter.gyro_misalignment)"),
         )
+    ),
+    *(
+        Param(
+            f"imu.{name}_range",
+            math.nan,
+            f"{unit} per axis, the sensor's measurement range: samples beyond it are dropped and counted; "
+            "NaN: the imu.grade preset's (datasheet full scale)",
+            EST,
+            positive=True,
+        )
+        for name, unit in (("gyroscope", "rad/s"), ("accelerometer", "m/s^2"))
+    ),
+    Param(
+        "platform.max_speed",
+        100.0,
+        "m/s, the platform's top speed over ground: faster GNSS velocities and INS states are refused",
+        EST,
+        True,
+    ),
+    Param(
+        "platform.max_acceleration",
+        50.0,
+        "m/s^2, the platform's largest acceleration: IMU samples whose specific force exceeds gravity by "
+        "more are dropped and counted",
+        EST,
+        True,
     ),
     Param(
         "imu.mounting_rpy",
@@ -360,9 +393,19 @@ def check_value(name: str, value: Any) -> Value:
         raise ParameterError(f"parameter {name!r} must be >= 0 (0: follow the node clock), got {value!r}")
     if name == "datum" and (
         len(value) not in (0, 3)
-        or (value and not (abs(value[0]) <= 90.0 and abs(value[1]) <= 180.0 and math.isfinite(value[2])))
+        or (
+            value
+            and not (
+                abs(value[0]) <= 90.0
+                and abs(value[1]) <= 180.0
+                and ALTITUDE_RANGE[0] <= value[2] <= ALTITUDE_RANGE[1]
+            )
+        )
     ):
-        raise ParameterError(f"parameter {name!r} must be [] or [lat_deg, lon_deg, alt_m], got {value!r}")
+        raise ParameterError(
+            f"parameter {name!r} must be [] or [lat_deg, lon_deg, alt_m] (|lat| <= 90, |lon| <= 180, alt in "
+            f"[{ALTITUDE_RANGE[0]:g}, {ALTITUDE_RANGE[1]:g}] m), got {value!r}"
+        )
     return value
 
 

@@ -466,8 +466,13 @@ class ErrorStateEKF:
         y = z - H @ self.x
         PHt = self.P @ H.T
         S = H @ PHt + R
-        nis = float(y @ np.linalg.solve(S, y))
-        if gate_probability is not None and nis > chi2_threshold(gate_probability, len(z)):
+        try:
+            nis = float(y @ np.linalg.solve(S, y))
+        except np.linalg.LinAlgError:  # a singular S: no update
+            nis = math.nan
+        # NaN-safe: a NaN (or inf) NIS is a rejection, and so is every NIS without a gate if not finite.
+        threshold = math.inf if gate_probability is None else chi2_threshold(gate_probability, len(z))
+        if not nis <= threshold or not math.isfinite(nis):
             return UpdateResult(y, S, nis, False)
         K = np.linalg.solve(S, PHt.T).T
         self.x = self.x + K @ y

@@ -464,6 +464,26 @@ _PRESETS: dict[str, ImuErrorModel] = {
 }
 
 
+#: Measurement ranges per grade, per axis: (gyroscope rad/s, accelerometer m/s^2). Typical datasheet
+#: full scales of the parts each preset stands for: consumer MPU-6500 / BMI088 +-2000 deg/s, +-16 g;
+#: industrial ADIS16470 class +-2000 deg/s, +-40 g; tactical HG1700 class +-1000 deg/s, +-50 g;
+#: navigation ring-laser INS (HG9900 class) +-400 deg/s, +-25 g.
+SENSOR_RANGES: dict[str, tuple[float, float]] = {
+    "consumer": (2000.0 * DEG_PER_S, 16.0 * G0),
+    "industrial": (2000.0 * DEG_PER_S, 40.0 * G0),
+    "tactical": (1000.0 * DEG_PER_S, 50.0 * G0),
+    "navigation": (400.0 * DEG_PER_S, 25.0 * G0),
+}
+
+
+def sensor_ranges(grade: str) -> tuple[float, float]:
+    """Gyroscope (rad/s) and accelerometer (m/s^2) range per axis of an IMU grade (:data:`SENSOR_RANGES`)."""
+    try:
+        return SENSOR_RANGES[grade]
+    except KeyError:
+        raise ValueError(f"unknown IMU grade {grade!r}; valid grades: {', '.join(GRADES)}") from None
+
+
 # --------------------------------------------------------------------------
 # Realisation
 # --------------------------------------------------------------------------
