@@ -25,8 +25,8 @@ import yaml
 from numpy.typing import NDArray
 
 from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter, RecordBlock
-from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
-from insgps_ros.graph.cdr import diagnostics_to_cdr, fix_to_cdr, imu_from_cdr, imu_to_cdr, odom_to_cdr
+from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr, imu_samples_from_cdr
+from insgps_ros.graph.cdr import DecodeError, diagnostics_to_cdr, fix_to_cdr, imu_to_cdr, odom_to_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.gps_sim import GpsSimComponent
@@ -563,14 +563,18 @@ class _BlockGraph:
             return samples, SampleArrays(t_a, f_a, w_a, finite)
         out: list[ImuSample] = []  # (the components make the arrays of these if they need them)
         for records, part in zip(parts, decoded, strict=True):
-            if part is None:
+            if part is None:  # per record: one that is no sensor_msgs/Imu is counted and left out
                 rows = records if isinstance(records, list) else [r.tobytes() for r in records]
-                out.extend(imu_from_cdr(r) for r in rows)
+                out.extend(imu_samples_from_cdr(rows, self._undecodable))
             else:
                 ns, fb, wb, frame_id = part
                 tb = STAMPS.remember_many(ns)
                 out.extend(map(ImuSample, tb, fb, wb, repeat(None, len(tb)), repeat(frame_id, len(tb))))
         return out, None
+
+    def _undecodable(self, exc: DecodeError) -> None:
+        """An IMU record that is no ``sensor_msgs/Imu``: counted on /diagnostics, a WARN."""
+        self.emit(self.fusion.on_undecodable(str(self.fusion.values["imu_topic"]), str(exc)))
 
     def flush(self, final: bool = False) -> None:
         """Process the block of IMU samples; write outputs every :attr:`WRITE` samples and if ``final``."""

@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
@@ -35,10 +36,12 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.subscription import Subscription
 
 from insgps_ros.graph.msgs import MsgTypes
 from insgps_ros.graph.params import ParameterError, Value, check_value
+from insgps_ros.graph.plausibility import LOG_PERIOD
 from insgps_ros.graph.types import DIAG_ERROR, DIAG_WARN, ns_to_t
 from insgps_ros.ros import schema
 from insgps_ros.ros.args import split_ros_args
@@ -232,6 +235,9 @@ class ComponentNode(Node):
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self._startup_lines: list[str] = []
+        #: Messages that could not be decoded, per topic (:meth:`undecodable`).
+        self.undecodable_counts: dict[str, int] = {}
+        self._logged: dict[str, float] = {}  # cause -> time.monotonic() of its last line
         try:
             self.values = declare_parameters(self, node_name)
         except ParameterError as exc:
@@ -262,6 +268,51 @@ class ComponentNode(Node):
     ) -> Subscription:
         """A subscription to the graph's own topic (raw CDR by default), without QoS-event handlers."""
         return self.create_subscription(msg_type, topic, callback, qos, raw=raw, event_callbacks=QUIET_SUB)
+
+    def decoded_input(
+        self,
+        msg_type: Any,
+        topic: str,
+        callback: Callable[[Any], None],
+        qos: QoSProfile,
+        decode: Callable[[bytes], Any] | None = None,
+        quiet: bool = False,
+    ) -> Subscription:
+        """A subscription whose messages are decoded here, so that none can end the node.
+
+        The message arrives as CDR bytes and goes through ``decode`` (default:
+        rclpy's deserialiser of ``msg_type``); what it gives goes to ``callback``.
+        A message it cannot decode is counted and logged (:meth:`undecodable`),
+        not dropped silently (rmw's own deserialiser does that) nor raised.
+        ``quiet``: without QoS-event handlers (the graph's own topics, :data:`QUIET_SUB`).
+        """
+        decoder = decode or (lambda data: deserialize_message(data, msg_type))
+        name = self.resolve_topic_name(topic)
+
+        def on_message(data: bytes) -> None:
+            try:
+                value = decoder(data)
+            except Exception as exc:  # whatever a deserialiser raises on hostile bytes
+                self.undecodable(name, reason_of(exc))
+                return
+            callback(value)
+
+        events = QUIET_SUB if quiet else None
+        return self.create_subscription(msg_type, topic, on_message, qos, raw=True, event_callbacks=events)
+
+    def undecodable(self, topic: str, reason: str) -> None:
+        """A message of ``topic`` could not be decoded (``reason``): counted, one WARN per topic per 10 s."""
+        n = self.undecodable_counts[topic] = self.undecodable_counts.get(topic, 0) + 1
+        line = f"{topic}: message undecodable, {reason} ({n} in all)"
+        self.log_limited(f"undecodable {topic}", DIAG_WARN, line)
+
+    def log_limited(self, cause: str, level: int, line: str) -> None:
+        """:meth:`log` ``line`` unless a line of ``cause`` went out in the last 10 s (LOG_PERIOD)."""
+        now = time.monotonic()
+        if now - self._logged.get(cause, -LOG_PERIOD) < LOG_PERIOD:
+            return
+        self._logged[cause] = now
+        self.log(level, line)
 
     def fail(self, line: str) -> ParameterError:
         """Log ``line`` (unusable parameters), destroy the node; the exception for the caller to raise."""
@@ -304,6 +355,12 @@ class ComponentNode(Node):
             logger.warning(line)
         else:
             logger.info(line)
+
+
+def reason_of(exc: BaseException) -> str:
+    """An exception as a short phrase for a log line (its first line, without rmw's source location)."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return text.split(", at /")[0][:160]
 
 
 class SimShared:

@@ -18,13 +18,18 @@ supported (the package's nodes use neither). A node with an ``end_of_batch()``
 method has it called after the subscription callbacks of each wake-up: the
 nodes keep the IMU samples of one wake-up and process them as a block.
 
+No message ends a node: a callback that raises (a bug the nodes' own screening
+missed) is logged as one ERROR line naming the exception and where it came
+from, at most once per callback per 10 s, and the executor goes on.
+
 With a ``period`` (the nodes' ``spin_period`` parameter) it wakes at most once
 per period: before waiting it sleeps until a period has passed since the last
 wake-up, and the wait then returns at once with everything DDS queued meanwhile. On the 2-core VM
 of the README a wake-up of a Python thread costs 100-250 us of CPU however
 little it does, so at 100 Hz and more the wake-ups, not the messages, are most
 of a node's load; the price is up to one period of latency (the queues are deep
-enough for it: ``SENSOR_QOS`` keeps 1000 samples).
+enough for it: ``SENSOR_QOS`` keeps 1000 samples). A wake-up that finds a queue
+full (a burst: DDS is evicting samples) takes the next at once, without the sleep.
 
     executor = LeanExecutor(context=context, period=0.02)
     executor.add_node(node)
@@ -34,7 +39,8 @@ enough for it: ``SENSOR_QOS`` keeps 1000 samples).
 from __future__ import annotations
 
 import time
-from collections.abc import Coroutine
+import traceback
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 from rclpy.context import Context
@@ -47,8 +53,12 @@ from rclpy.executors import (
     TimeoutObject,
 )
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.logging import get_logger
 from rclpy.subscription import Subscription
 from rclpy.utilities import timeout_sec_to_nsec
+
+#: Seconds between two log lines about one callback that raised.
+ERROR_LOG_PERIOD = 10.0
 
 
 def _run(coroutine: Coroutine[Any, Any, Any]) -> None:
@@ -83,6 +93,9 @@ class LeanExecutor(Executor):
         self._waitables: list[Any] = []
         self._guards: list[Any] = []
         self._batch_ends: list[Any] = []
+        self._failed: dict[str, float] = {}  # callback -> time.monotonic() of its last ERROR line
+        #: Callbacks that raised (each is logged at most once per ERROR_LOG_PERIOD).
+        self.callback_errors = 0
 
     def _collect(self) -> None:
         """The nodes' entities (again every cycle: a node may add or destroy one in a callback)."""
@@ -159,7 +172,7 @@ class LeanExecutor(Executor):
                     t.handle.call_timer()
                 except InvalidHandle:
                     continue
-                t.callback()
+                self._call(t.callback)
         ready = wait_set.get_ready_entities("subscription")
         taken: list[tuple[int, int, Any, tuple[Any, ...]]] = []
         for i, s in enumerate(self._subs):
@@ -167,9 +180,9 @@ class LeanExecutor(Executor):
                 self._take_all(s, i, taken)
         taken.sort(key=lambda item: (item[0], item[1]))  # publication order (stable per topic)
         for _, _, callback, args in taken:
-            callback(*args)
+            self._call(callback, *args)
         for end in self._batch_ends:  # a node may keep the messages of one wake-up and act on them here
-            end()
+            self._call(end)
         ready = wait_set.get_ready_entities("service")
         for srv in self._services:
             if srv.handle.pointer in ready:
@@ -178,7 +191,7 @@ class LeanExecutor(Executor):
                 except InvalidHandle:
                     continue
                 if header is not None:
-                    srv.send_response(srv.callback(request, srv.srv_type.Response()), header)
+                    self._call(self._serve, srv, request, header)
         ready = wait_set.get_ready_entities("client")
         for c in self._clients:
             if c.handle.pointer in ready:
@@ -187,20 +200,53 @@ class LeanExecutor(Executor):
             if w.is_ready(wait_set):
                 _run(w.execute(w.take_data()))
 
+    def _call(self, callback: Callable[..., Any], *args: Any) -> None:
+        """``callback(*args)``; an exception is logged (:data:`ERROR_LOG_PERIOD`), not raised."""
+        try:
+            callback(*args)
+        except (ShutdownException, ExternalShutdownException):
+            raise
+        except Exception as exc:
+            self.callback_errors += 1
+            name = getattr(callback, "__qualname__", repr(callback))
+            now = time.monotonic()
+            if now - self._failed.get(name, -ERROR_LOG_PERIOD) < ERROR_LOG_PERIOD:
+                return
+            self._failed[name] = now
+            where = traceback.extract_tb(exc.__traceback__)[-1]
+            owner = getattr(callback, "__self__", None)
+            get = getattr(owner, "get_logger", None)
+            logger = get() if callable(get) else get_logger("executor")
+            logger.error(
+                f"{name} raised {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''} "
+                f"({where.filename}:{where.lineno}); the message is lost, the node goes on "
+                f"({self.callback_errors} in all)"
+            )
+
     @staticmethod
-    def _take_all(sub: Any, order: int, taken: list[tuple[int, int, Any, tuple[Any, ...]]]) -> None:
-        """Append every message queued on a ready subscription: (source stamp, order, callback, args)."""
+    def _serve(srv: Any, request: Any, header: Any) -> None:
+        srv.send_response(srv.callback(request, srv.srv_type.Response()), header)
+
+    def _take_all(self, sub: Any, order: int, taken: list[tuple[int, int, Any, tuple[Any, ...]]]) -> None:
+        """Append every message queued on a ready subscription: (source stamp, order, callback, args).
+
+        A queue found full makes the next wake-up come at once (a burst: DDS evicts the oldest samples).
+        """
         with_info = sub._callback_type is not Subscription.CallbackType.MessageOnly
+        n = 0
         while True:
             try:
                 item = sub.handle.take_message(sub.msg_type, sub.raw)
             except InvalidHandle:
                 return
             if item is None:
-                return
+                break
             msg, info = item
             args = (msg, info) if with_info else (msg,)
             taken.append((info["source_timestamp"], order, sub.callback, args))
+            n += 1
+        if n >= sub.qos_profile.depth:
+            self._next_wake = 0.0
 
     def _take_response(self, client: Any) -> None:
         try:

@@ -38,16 +38,24 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from nav_msgs.msg import Odometry
     from rcl_interfaces.msg import SetParametersResult
     from rclpy.parameter import Parameter
+    from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import Imu, NavSatFix
 
     from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
-    from insgps_ros.graph.cdr import fix_from_cdr, fix_to_cdr, imu_to_cdr, odom_from_cdr, odom_to_cdr
+    from insgps_ros.graph.cdr import (
+        DecodeError,
+        fix_from_cdr,
+        fix_to_cdr,
+        imu_to_cdr,
+        odom_from_cdr,
+        odom_to_cdr,
+    )
     from insgps_ros.graph.fusion import FusionComponent
     from insgps_ros.graph.inputs import StampSkew
     from insgps_ros.graph.msgs import diagnostics_to_msg, pose_from_msg, tf_to_msg, velocity_from_msg
     from insgps_ros.graph.outputs import FusionOutput
     from insgps_ros.graph.params import FUSION, ParameterError, check_value
-    from insgps_ros.graph.types import ns_to_t
+    from insgps_ros.graph.types import GnssFix, GnssVelocity, Odom, PoseStamped, ns_to_t
     from insgps_ros.ros import schema
     from insgps_ros.ros.common import (
         CORRECTION_QOS,
@@ -113,17 +121,38 @@ class FusionNode(ComponentNode):
                 raise self.fail(NO_TF2_MSGS)
             self.pub_tf = self.output(self.types.TFMessage, "/tf", TF_QOS)
         # The IMU-rate traffic is raw CDR both ways (graph.cdr's codecs): no rclpy message objects.
-        self.create_subscription(Imu, imu_topic, self._on_imu, SENSOR_QOS, raw=True)
-        self.create_subscription(NavSatFix, gnss_topic, self._on_fix, SENSOR_QOS, raw=True)
+        # Every input is decoded here: a message that is not what its topic says is counted on
+        # /diagnostics (messages_undecodable) and logged, never raised (ComponentNode.decoded_input).
+        self.imu_sub = self.create_subscription(Imu, imu_topic, self._on_imu, SENSOR_QOS, raw=True)
+        self.decoded_input(NavSatFix, gnss_topic, self._on_fix, SENSOR_QOS, decode=fix_from_cdr)
         vel_topic = self.str_param("gnss_velocity_topic")
         if vel_topic:
             twist = self.str_param("gnss_velocity_type") == "twist"
             vel_type = TwistStamped if twist else TwistWithCovarianceStamped
-            self.create_subscription(vel_type, vel_topic, self._on_velocity, SENSOR_QOS)
-        self.create_subscription(PoseWithCovarianceStamped, "set_pose", self._on_set_pose, OUTPUT_QOS)
+            self.decoded_input(
+                vel_type,
+                vel_topic,
+                self._on_velocity,
+                SENSOR_QOS,
+                decode=lambda data: velocity_from_msg(deserialize_message(data, vel_type)),
+            )
+        self.decoded_input(
+            PoseWithCovarianceStamped,
+            "set_pose",
+            self._on_set_pose,
+            OUTPUT_QOS,
+            decode=lambda data: pose_from_msg(deserialize_message(data, PoseWithCovarianceStamped)),
+        )
         mode = self.str_param("ins.mode")
+        inputs = [imu_topic, gnss_topic, "set_pose"] + ([vel_topic] if vel_topic else [])
         if mode == "external":
-            self.internal_input(Odometry, "ins/odom", self._on_ins_odom, INS_ODOM_IN_QOS)
+            self.decoded_input(
+                Odometry, "ins/odom", self._on_ins_odom, INS_ODOM_IN_QOS, decode=odom_from_cdr, quiet=True
+            )
+            inputs.append("ins/odom")
+        for topic in inputs:  # (listed on /diagnostics from the start)
+            self.fusion.undecodable.setdefault(self.resolve_topic_name(topic), 0)
+        self._imu_name = self.resolve_topic_name(imu_topic)
         # Node-clock arrival times (ns) of the IMU and /ins/odom: staleness is measured on arrival.
         self._imu_arrival: int | None = None
         self._imu_batch: list[bytes] = []  # the IMU records (CDR) of this wake-up (end_of_batch)
@@ -167,11 +196,26 @@ class FusionNode(ComponentNode):
             self._imu_batch = [data]
             self.end_of_batch()
 
+    def undecodable(self, topic: str, reason: str) -> None:
+        """A message of ``topic`` that is no message of its type: counted on /diagnostics, logged."""
+        self.undecodable_counts[topic] = self.undecodable_counts.get(topic, 0) + 1
+        self._emit(self.fusion.on_undecodable(topic, reason))
+
+    def _imu_undecodable(self, exc: DecodeError) -> None:
+        self.undecodable(self._imu_name, str(exc))
+
     def end_of_batch(self) -> None:
-        """The IMU samples of one wake-up (LeanExecutor), decoded and through the fusion as one block."""
+        """The IMU samples of one wake-up (LeanExecutor), decoded and through the fusion as one block.
+
+        Copies of one record count once (a burst of duplicates costs a dictionary entry each); a
+        record that is no ``sensor_msgs/Imu`` costs only itself.
+        """
         if not self._imu_batch:
             return
-        batch, self._imu_batch = imu_samples_from_cdr(self._imu_batch), []
+        records, self._imu_batch = list(dict.fromkeys(self._imu_batch)), []
+        batch = imu_samples_from_cdr(records, self._imu_undecodable)
+        if not batch:
+            return
         now = self.get_clock().now().nanoseconds  # one arrival time per wake-up (staleness: s, not ms)
         self._imu_arrival = now
         if not self._skew.warned:
@@ -183,27 +227,28 @@ class FusionNode(ComponentNode):
         else:
             self._emit(self.fusion.on_imu_block(batch))
 
-    def _on_fix(self, data: bytes) -> None:
+    def _on_fix(self, fix: GnssFix) -> None:
         self.end_of_batch()  # the samples before it first (publication order)
-        self._emit(self.fusion.on_fix(fix_from_cdr(data)))
+        self._emit(self.fusion.on_fix(fix))
 
-    def _on_velocity(self, msg: Any) -> None:
+    def _on_velocity(self, vel: GnssVelocity) -> None:
         self.end_of_batch()
-        self._emit(self.fusion.on_velocity(velocity_from_msg(msg)))
+        self._emit(self.fusion.on_velocity(vel))
 
-    def _on_set_pose(self, msg: Any) -> None:
+    def _on_set_pose(self, pose: PoseStamped) -> None:
         self.end_of_batch()
-        self._emit(self.fusion.on_set_pose(pose_from_msg(msg)))
+        self._emit(self.fusion.on_set_pose(pose))
 
-    def _on_ins_odom(self, data: bytes) -> None:
+    def _on_ins_odom(self, odom: Odom) -> None:
         self.end_of_batch()
         self._ins_arrival = self.get_clock().now().nanoseconds
-        self._emit(self.fusion.on_ins_odom(odom_from_cdr(data)))
+        self._emit(self.fusion.on_ins_odom(odom))
 
     def _check_inputs(self) -> None:
         now = self.get_clock().now().nanoseconds
         if now <= 0:  # use_sim_time before the first /clock
             return
+        self.fusion.imu_publishers = self.imu_sub.get_publisher_count()
 
         def silence(arrival: int | None) -> float | None:
             return None if arrival is None else ns_to_t(now - arrival)

@@ -80,7 +80,7 @@ class GpsSimNode(ComponentNode):
         start = self.float_param("sim.start_time")
         self.t0: float | None = None if math.isnan(start) else start
         if self.t0 is None:
-            self.internal_input(Time, START_TIME_TOPIC, self._on_start_time, START_TIME_QOS, raw=False)
+            self.decoded_input(Time, START_TIME_TOPIC, self._on_start_time, START_TIME_QOS, quiet=True)
         self.pub_fix = self.output(NavSatFix, self.str_param("gnss_topic"), SENSOR_QOS)
         self.types = msg_types()
         self.pub_vel: Publisher | None = None

@@ -30,10 +30,12 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from sensor_msgs.msg import Imu
 
     from insgps_ros.graph.blocks import Encoder, imu_samples_from_cdr
-    from insgps_ros.graph.cdr import imu_from_cdr, odom_from_cdr, odom_to_cdr
+    from insgps_ros.graph.cdr import DecodeError, imu_from_cdr, odom_from_cdr, odom_to_cdr
     from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, nav_to_odom
+    from insgps_ros.graph.inputs import FAR, INVALID, RANGE
     from insgps_ros.graph.ins import InsComponent
     from insgps_ros.graph.params import INS
+    from insgps_ros.graph.types import DIAG_WARN, ImuSample, Odom
     from insgps_ros.nav.strapdown import NavState
     from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
     from insgps_ros.ros.executor import LeanExecutor
@@ -67,13 +69,17 @@ class InsNode(ComponentNode):
         self.ins = InsComponent.from_params(self.values)
         odom_topic = FREE_ODOM_TOPIC if self.free else "ins/odom"
         self.pub_odom = self.output(Odometry, odom_topic, OUTPUT_QOS)
-        # Raw CDR in and out (graph.cdr's codecs): no rclpy message objects at the IMU rate.
-        self.create_subscription(Imu, self.str_param("imu_topic"), self._on_imu, SENSOR_QOS, raw=True)
+        # Raw CDR in and out (graph.cdr's codecs): no rclpy message objects at the IMU rate. A
+        # message that is not what its topic says is counted and logged (ComponentNode.undecodable).
+        imu_topic = self.str_param("imu_topic")
+        self.imu_sub = self.create_subscription(Imu, imu_topic, self._on_imu, SENSOR_QOS, raw=True)
+        self._imu_name = self.resolve_topic_name(imu_topic)
         reset_topic = FREE_RESET_TOPIC if self.free else "ins/reset"
-        self.internal_input(Odometry, reset_topic, self._on_reset, CORRECTION_QOS)
+        self.decoded_input(Odometry, reset_topic, self._on_reset, CORRECTION_QOS, odom_from_cdr, quiet=True)
         if not self.free:
-            self.internal_input(Imu, "ins/imu_bias", self._on_bias, CORRECTION_QOS)
-            self.internal_input(Imu, "ins/imu_scale", self._on_scale, CORRECTION_QOS)
+            self.decoded_input(Imu, "ins/imu_bias", self._on_bias, CORRECTION_QOS, imu_from_cdr, quiet=True)
+            self.decoded_input(Imu, "ins/imu_scale", self._on_scale, CORRECTION_QOS, imu_from_cdr, quiet=True)
+        self._reported: dict[str, int] = {}  # what the gate dropped and the INS refused, as last logged
         self._stale_logged = 0
         self._imu_batch: list[bytes] = []  # the IMU records (CDR) of this wake-up (end_of_batch)
         self.encoder = Encoder()
@@ -89,16 +95,19 @@ class InsNode(ComponentNode):
         if not isinstance(self.executor, LeanExecutor):  # only it calls end_of_batch
             self.end_of_batch()
 
+    def _imu_undecodable(self, exc: DecodeError) -> None:
+        self.undecodable(self._imu_name, str(exc))
+
     def end_of_batch(self) -> None:
-        """The IMU samples of one wake-up (LeanExecutor), decoded and integrated as one block."""
+        """The IMU samples of one wake-up (LeanExecutor), decoded and integrated as one block.
+
+        Copies of one record count once; a record that is no ``sensor_msgs/Imu`` costs only itself.
+        """
         if not self._imu_batch:
             return
-        batch, self._imu_batch = imu_samples_from_cdr(self._imu_batch), []
-        if len(batch) == 1:
-            odom = self.ins.on_imu(batch[0])
-            if odom is not None:
-                self.pub_odom.publish(odom_to_cdr(odom))
-        else:
+        records, self._imu_batch = list(dict.fromkeys(self._imu_batch)), []
+        batch = imu_samples_from_cdr(records, self._imu_undecodable)
+        if batch:
             block = self.ins.step_block(batch)
             if len(block) >= BLOCK_ENCODE:
                 t, *arrays = block.arrays()
@@ -110,6 +119,7 @@ class InsNode(ComponentNode):
                 for k, tk in enumerate(t):
                     state = NavState(tk, r[k], v[k], C[k])
                     self.pub_odom.publish(odom_to_cdr(nav_to_odom(state, w[k], self.base_frame)))
+        self._report_gate()
         missing = self.ins.gate.missing
         if missing > self._missing_logged:
             self._missing_logged = missing
@@ -118,26 +128,47 @@ class InsNode(ComponentNode):
                 throttle_duration_sec=5.0,
             )
 
-    def _on_reset(self, data: bytes) -> None:
+    def _on_reset(self, reset: Odom) -> None:
         self.end_of_batch()  # the samples before it first (publication order)
         was_initialised = self.ins.initialised
-        applied = self.ins.on_reset(odom_from_cdr(data))
+        applied = self.ins.on_reset(reset)
         if applied and not was_initialised:
             nav = self.ins.nav
             self.get_logger().info(f"initialised at t={nav.t:.3f} s" if nav is not None else "initialised")
         self._report_stale()
 
-    def _on_bias(self, data: bytes) -> None:
+    def _on_bias(self, bias: ImuSample) -> None:
         self.end_of_batch()
-        self.ins.on_bias(imu_from_cdr(data))
+        self.ins.on_bias(bias)
         self._report_stale()
 
-    def _on_scale(self, data: bytes) -> None:
+    def _on_scale(self, scale: ImuSample) -> None:
         self.end_of_batch()
-        self.ins.on_scale(imu_from_cdr(data))
+        self.ins.on_scale(scale)
         self._report_stale()
+
+    def _report_gate(self) -> None:
+        """Log (at most once per cause per 10 s) what the gate dropped since the last line."""
+        gate, topic = self.ins.gate, self._imu_name
+        for verdict in (INVALID, RANGE, FAR):
+            n = gate.counts[verdict]
+            if n > self._reported.get(verdict, 0):
+                self._reported[verdict] = n
+                line = f"{topic}: sample dropped, {gate.last_problem} ({n} {verdict.replace('_', ' ')})"
+                self.log_limited(verdict, DIAG_WARN, line)
+        if gate.other_samples > self._reported.get("time_base", 0):
+            self._reported["time_base"] = gate.other_samples
+            self.log_limited("time_base", DIAG_WARN, (
+                f"{topic}: stamps in two time bases ({self.imu_sub.get_publisher_count()} publishers): those "
+                f"{gate.other_base:+.3f} s from the INS's are ignored ({gate.other_samples} samples so far)"
+            ))  # fmt: skip
 
     def _report_stale(self) -> None:
+        refused = self.ins.counters.invalid_corrections
+        if refused > self._reported.get("correction", 0):
+            self._reported["correction"] = refused
+            line = f"correction refused, {self.ins.last_problem} ({refused} in all)"
+            self.log_limited("correction", DIAG_WARN, line)
         stale = self.ins.counters.stale_corrections
         if stale > self._stale_logged:
             self._stale_logged = stale
