@@ -660,14 +660,15 @@ class FusionComponent:
         return self.nav is not None and self.nav.t >= t - STAMP_TOLERANCE
 
     def _restart(self, s: ImuSample) -> FusionOutput:
-        """Time jumped back (a looped bag, a restarted driver): start over from this sample."""
+        """Time jumped back, or too far forward to bridge (a looped bag, a restarted driver): start over."""
+        way = "forward" if s.t > self.gate.jump_from else "back"
         recorder, loops, counters = self.recorder, self.loops + 1, self.counters
         kept = (self._throttle, self.undecodable, self.imu_publishers)
         self.__init__(self.values, self.share_ins, self.runs)  # type: ignore[misc]
         self.recorder, self.loops, self.counters = recorder, loops, counters
         self._throttle, self.undecodable, self.imu_publishers = kept
         out = self.on_imu(s)
-        out.log.append((DIAG_WARN, f"time jumped back to t={s.t:.3f} s (bag loop?): filter restarted"))
+        out.log.append((DIAG_WARN, f"time jumped {way} to t={s.t:.3f} s (bag loop?): filter restarted"))
         return out
 
     def _reset_nonfinite(self) -> FusionOutput:

@@ -41,6 +41,8 @@ RANGE, FAR, HELD, RELEASE = "out_of_range", "far_stamp", "held", "release"
 #: once this many samples in a row agree with each other over at least :data:`JUMP_SPAN` seconds.
 JUMP_SAMPLES = 5
 JUMP_SPAN = 0.5
+#: A jump forward longer than this (s) is no gap to bridge: once believed, the filter starts over.
+MAX_BRIDGE = 30.0
 
 
 @dataclass
@@ -89,7 +91,10 @@ class ImuGate:
     #: samples of such runs were ignored (``confirm``).
     other_base: float = math.nan
     other_samples: int = 0
+    #: The last accepted stamp before the last ``loop``, s.
+    jump_from: float = math.nan
     _late_run: int = 0
+    _far_offset: float = math.nan  # offset of the last far stamp dropped from the filter's time base, s
     _held: list[ImuSample] = field(default_factory=list)
     _released: list[tuple[ImuSample, str, int]] = field(default_factory=list)
 
@@ -160,7 +165,7 @@ class ImuGate:
             return OK
         self.counts[verdict] += 1
         if verdict == LOOP:
-            self.last_t = s.t
+            self.jump_from, self.last_t = self.last_t, s.t
         return verdict
 
     def _after_held(self, s: ImuSample) -> str:
@@ -182,17 +187,25 @@ class ImuGate:
         return self.check(s)
 
     def _drop_held(self, other_base: bool) -> None:
+        """Drop the held samples; far ones whose offset repeats the last such drop's are another time base."""
         held, self._held = self._held, []
         self.counts[FAR] += len(held)
         self.last_problem = "stamp far from its neighbours"
         if other_base:
-            self.other_base = held[0].t - self.last_t
-            self.other_samples += len(held)
+            offset = held[0].t - self.last_t
+            if abs(offset - self._far_offset) < self.loop_threshold or len(held) > 1:
+                self.other_base = offset
+                self.other_samples += len(held)
+            self._far_offset = offset
 
     def _release(self, s: ImuSample | None) -> str:
         """The held samples go on (and ``s`` after them, if given): ``release``."""
         held, self._held = self._held, []
         released = []
+        if held[0].t - self.last_t > MAX_BRIDGE:  # too long to bridge: start over
+            self.counts[LOOP] += 1
+            self.jump_from, self.last_t = self.last_t, held[0].t
+            released.append((held.pop(0), LOOP, self.gaps))
         for h in held:
             gaps = self.gaps
             released.append((h, self._plain(h), gaps))

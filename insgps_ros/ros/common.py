@@ -66,6 +66,15 @@ SENSOR_QOS = QoSProfile(
     reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.VOLATILE,
 )
+#: The nodes' sensor subscriptions: SENSOR_QOS with a queue of 10,000, so that a burst from a
+#: stranger on the topic (10,000 copies of a message at once) evicts no genuine sample before the
+#: node takes them (a wake-up takes every queued message: LeanExecutor).
+SENSOR_IN_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10000,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
 #: Outputs: reliable, depth 10, volatile; reliable and best-effort subscribers both receive them.
 OUTPUT_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,

@@ -28,8 +28,8 @@ wake-up, and the wait then returns at once with everything DDS queued meanwhile.
 of the README a wake-up of a Python thread costs 100-250 us of CPU however
 little it does, so at 100 Hz and more the wake-ups, not the messages, are most
 of a node's load; the price is up to one period of latency (the queues are deep
-enough for it: ``SENSOR_QOS`` keeps 1000 samples). A wake-up that finds a queue
-full (a burst: DDS is evicting samples) takes the next at once, without the sleep.
+enough for it: the nodes' ``SENSOR_IN_QOS`` keeps 10,000 samples, so a burst from
+a stranger on the topic evicts no genuine sample from it either).
 
     executor = LeanExecutor(context=context, period=0.02)
     executor.add_node(node)
@@ -227,26 +227,20 @@ class LeanExecutor(Executor):
     def _serve(srv: Any, request: Any, header: Any) -> None:
         srv.send_response(srv.callback(request, srv.srv_type.Response()), header)
 
-    def _take_all(self, sub: Any, order: int, taken: list[tuple[int, int, Any, tuple[Any, ...]]]) -> None:
-        """Append every message queued on a ready subscription: (source stamp, order, callback, args).
-
-        A queue found full makes the next wake-up come at once (a burst: DDS evicts the oldest samples).
-        """
+    @staticmethod
+    def _take_all(sub: Any, order: int, taken: list[tuple[int, int, Any, tuple[Any, ...]]]) -> None:
+        """Append every message queued on a ready subscription: (source stamp, order, callback, args)."""
         with_info = sub._callback_type is not Subscription.CallbackType.MessageOnly
-        n = 0
         while True:
             try:
                 item = sub.handle.take_message(sub.msg_type, sub.raw)
             except InvalidHandle:
                 return
             if item is None:
-                break
+                return
             msg, info = item
             args = (msg, info) if with_info else (msg,)
             taken.append((info["source_timestamp"], order, sub.callback, args))
-            n += 1
-        if n >= sub.qos_profile.depth:
-            self._next_wake = 0.0
 
     def _take_response(self, client: Any) -> None:
         try:

@@ -62,7 +62,7 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
         DATUM_QOS,
         INS_ODOM_IN_QOS,
         OUTPUT_QOS,
-        SENSOR_QOS,
+        SENSOR_IN_QOS,
         TF_QOS,
         ComponentNode,
         msg_types,
@@ -123,8 +123,8 @@ class FusionNode(ComponentNode):
         # The IMU-rate traffic is raw CDR both ways (graph.cdr's codecs): no rclpy message objects.
         # Every input is decoded here: a message that is not what its topic says is counted on
         # /diagnostics (messages_undecodable) and logged, never raised (ComponentNode.decoded_input).
-        self.imu_sub = self.create_subscription(Imu, imu_topic, self._on_imu, SENSOR_QOS, raw=True)
-        self.decoded_input(NavSatFix, gnss_topic, self._on_fix, SENSOR_QOS, decode=fix_from_cdr)
+        self.imu_sub = self.create_subscription(Imu, imu_topic, self._on_imu, SENSOR_IN_QOS, raw=True)
+        self.decoded_input(NavSatFix, gnss_topic, self._on_fix, SENSOR_IN_QOS, decode=fix_from_cdr)
         vel_topic = self.str_param("gnss_velocity_topic")
         if vel_topic:
             twist = self.str_param("gnss_velocity_type") == "twist"
@@ -133,7 +133,7 @@ class FusionNode(ComponentNode):
                 vel_type,
                 vel_topic,
                 self._on_velocity,
-                SENSOR_QOS,
+                SENSOR_IN_QOS,
                 decode=lambda data: velocity_from_msg(deserialize_message(data, vel_type)),
             )
         self.decoded_input(
@@ -217,15 +217,18 @@ class FusionNode(ComponentNode):
         if not batch:
             return
         now = self.get_clock().now().nanoseconds  # one arrival time per wake-up (staleness: s, not ms)
-        self._imu_arrival = now
-        if not self._skew.warned:
-            line = self._skew.check(self.str_param("imu_topic"), batch[-1].t, ns_to_t(now))
-            if line is not None:
-                self.get_logger().warning(line)
+        before = self.fusion.gate.last_t
         if len(batch) == 1:
             self._emit(self.fusion.on_imu(batch[0]))
         else:
             self._emit(self.fusion.on_imu_block(batch))
+        newest = self.fusion.gate.last_t  # the stamps the filter took, not what a stranger published
+        if newest != before:
+            self._imu_arrival = now
+            if not self._skew.warned:
+                line = self._skew.check(self.str_param("imu_topic"), newest, ns_to_t(now))
+                if line is not None:
+                    self.get_logger().warning(line)
 
     def _on_fix(self, fix: GnssFix) -> None:
         self.end_of_batch()  # the samples before it first (publication order)

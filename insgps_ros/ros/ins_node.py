@@ -37,7 +37,7 @@ with quiet_interrupt():  # Ctrl-C while importing: a quiet exit, status 0
     from insgps_ros.graph.params import INS
     from insgps_ros.graph.types import DIAG_WARN, ImuSample, Odom
     from insgps_ros.nav.strapdown import NavState
-    from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_QOS, ComponentNode, spin_node
+    from insgps_ros.ros.common import CORRECTION_QOS, OUTPUT_QOS, SENSOR_IN_QOS, ComponentNode, spin_node
     from insgps_ros.ros.executor import LeanExecutor
 
 #: From this many states of one wake-up on, ``/ins/odom`` is encoded from a template (numpy): below it
@@ -72,7 +72,7 @@ class InsNode(ComponentNode):
         # Raw CDR in and out (graph.cdr's codecs): no rclpy message objects at the IMU rate. A
         # message that is not what its topic says is counted and logged (ComponentNode.undecodable).
         imu_topic = self.str_param("imu_topic")
-        self.imu_sub = self.create_subscription(Imu, imu_topic, self._on_imu, SENSOR_QOS, raw=True)
+        self.imu_sub = self.create_subscription(Imu, imu_topic, self._on_imu, SENSOR_IN_QOS, raw=True)
         self._imu_name = self.resolve_topic_name(imu_topic)
         reset_topic = FREE_RESET_TOPIC if self.free else "ins/reset"
         self.decoded_input(Odometry, reset_topic, self._on_reset, CORRECTION_QOS, odom_from_cdr, quiet=True)
