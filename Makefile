@@ -20,7 +20,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-jazzy-$(ROS)
 
-.PHONY: venv test demo bench faults eval lint clean
+.PHONY: venv test demo bench faults fuzz eval lint clean
 
 $(STAMP): requirements.txt requirements-dev.txt requirements-ros.txt requirements-cluster.txt setup.py
 	@test -n "$(PYTHON)" || { echo "make: no Python 3.12 found (ROS 2 Jazzy's Python): install it" \
@@ -56,6 +56,14 @@ bench: $(STAMP)
 faults: $(STAMP)
 	$(BIN)/python bench/faults.py
 	$(BIN)/python bench/alignment.py
+
+# `make fuzz` (issue 19; not part of `make test`; about 25 min): the property-based tests of the
+# decoders and component inputs with many more examples, then the live hostile matrix
+# (bench/hostile.py: fusion_node fed by insgps play while a second participant publishes malformed,
+# absurd and mis-stamped messages on every input, and bad parameter values).
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/python -m pytest -q -p no:cacheprovider test/test_hostile.py
+	$(BIN)/python bench/hostile.py
 
 # `make eval`: the accuracy Monte Carlo (issue 11; not part of `make test`): harbour_patrol with a
 # 60 s GNSS outage in a turn, tactical/industrial/consumer, 15 vs 21 states, forward and smoothed,

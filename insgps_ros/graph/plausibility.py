@@ -103,7 +103,7 @@ class Limits:
                 f"specific force {f_max:.3g} m/s^2 beyond imu.accelerometer_range "
                 f"{self.accelerometer_range:.3g}"
             )
-        norm = math.sqrt(sum(x * x for x in fl))
+        norm = math.hypot(*fl)
         if not norm <= GRAVITY + self.max_acceleration:
             return (
                 f"specific force {norm:.3g} m/s^2 beyond gravity + platform.max_acceleration "
@@ -133,7 +133,8 @@ def quaternion_problem(q: ArrayLike) -> str | None:
     q = np.asarray(q, float).ravel()
     if q.shape != (4,) or not np.all(np.isfinite(q)):
         return "quaternion not finite"
-    norm = float(np.linalg.norm(q))
+    with np.errstate(over="ignore"):
+        norm = float(np.linalg.norm(q))
     if not abs(norm - 1.0) <= QUATERNION_TOLERANCE:
         return f"quaternion norm {norm:.3g}, not 1"
     return None
@@ -165,7 +166,8 @@ def velocity_problem(vel: GnssVelocity, limits: Limits) -> str | None:
     v = np.asarray(vel.v_enu, float)
     if v.shape != (3,) or not np.all(np.isfinite(v)):
         return "velocity not finite"
-    speed = float(np.linalg.norm(v))
+    with np.errstate(over="ignore"):
+        speed = float(np.linalg.norm(v))
     if not speed <= limits.max_speed:
         return f"speed {speed:.3g} m/s beyond platform.max_speed {limits.max_speed:.3g}"
     if vel.cov_enu is not None:
@@ -184,8 +186,10 @@ def pose_problem(pose: PoseStamped) -> str | None:
     p = np.asarray(pose.position, float)
     if p.shape != (3,) or not np.all(np.isfinite(p)):
         return "position not finite"
-    if not float(np.linalg.norm(p)) <= MAX_MAP_DISTANCE:
-        return f"position {float(np.linalg.norm(p)):.3g} m from the datum, beyond {MAX_MAP_DISTANCE:.0e}"
+    with np.errstate(over="ignore"):
+        distance = float(np.linalg.norm(p))
+    if not distance <= MAX_MAP_DISTANCE:
+        return f"position {distance:.3g} m from the datum, beyond {MAX_MAP_DISTANCE:.0e}"
     problem = quaternion_problem(pose.orientation_xyzw)
     if problem is not None:
         return f"orientation {problem}"
@@ -208,10 +212,10 @@ def odom_problem(odom: Odom, limits: Limits) -> str | None:
     r = np.asarray(odom.position, float)
     if not math.isfinite(odom.t) or not finite(r, odom.linear, odom.angular):
         return "not finite"
-    radius = float(np.linalg.norm(r))
+    with np.errstate(over="ignore"):
+        radius, speed = float(np.linalg.norm(r)), float(np.linalg.norm(odom.linear))
     if not ECEF_RADIUS_RANGE[0] <= radius <= ECEF_RADIUS_RANGE[1]:
         return f"position {radius:.4g} m from the Earth's centre, not near its surface"
-    speed = float(np.linalg.norm(odom.linear))
     if not speed <= limits.max_speed:
         return f"speed {speed:.3g} m/s beyond platform.max_speed {limits.max_speed:.3g}"
     return quaternion_problem(odom.orientation_xyzw)

@@ -467,7 +467,8 @@ class ErrorStateEKF:
         PHt = self.P @ H.T
         S = H @ PHt + R
         try:
-            nis = float(y @ np.linalg.solve(S, y))
+            with np.errstate(over="ignore", invalid="ignore"):
+                nis = float(y @ np.linalg.solve(S, y))
         except np.linalg.LinAlgError:  # a singular S: no update
             nis = math.nan
         # NaN-safe: a NaN (or inf) NIS is a rejection, and so is every NIS without a gate if not finite.
