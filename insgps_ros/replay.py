@@ -14,6 +14,7 @@ them (DESIGN.md section 5).
 from __future__ import annotations
 
 import functools
+import struct
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -377,19 +378,31 @@ def _blocks(loop: Loop) -> bool:
     return loop.latency <= 0.0 and not loop.drop_every
 
 
+#: What the decoders raise on a record that is no message of its type (DecodeError; a lazy bag
+#: message's BagError "corrupt bag data"; rosbags' own errors).
+UNDECODABLE = (BagError, ValueError, struct.error, IndexError, KeyError, TypeError, AttributeError)
+
+
+def _reason(exc: BaseException) -> str:
+    """An exception as a phrase for a log line."""
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
 _Inputs = tuple[str, str, "str | None", "str | None"]  # IMU, GNSS, GNSS velocity, set_pose topics
 
 
 def _on_input(graph: _Graph | _BlockGraph, inputs: _Inputs, topic: str, msg: BagMessage) -> None:
     """A message of an input other than the IMU (GNSS fix, GNSS velocity, set_pose) to the fusion."""
     _, gnss_topic, vel_topic, _ = inputs
-    if topic == gnss_topic:
-        graph.summary.fixes += 1
-        graph.emit(graph.fusion.on_fix(fix_from_msg(msg)))
-    elif topic == vel_topic:
-        graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
-    else:
-        graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
+    try:  # a record that is no message of its type is counted and left out, as live
+        if topic == gnss_topic:
+            graph.summary.fixes += 1
+            graph.emit(graph.fusion.on_fix(fix_from_msg(msg)))
+        elif topic == vel_topic:
+            graph.emit(graph.fusion.on_velocity(velocity_from_msg(msg)))
+        else:
+            graph.emit(graph.fusion.on_set_pose(pose_from_msg(msg)))
+    except UNDECODABLE as exc:
+        graph.emit(graph.fusion.on_undecodable(topic, _reason(exc)))
 
 
 def _message_loop(
@@ -408,7 +421,12 @@ def _message_loop(
         if topic in copied:
             w.write(topic, msg, stamp_ns)
         if topic == imu_topic:
-            graph.imu(imu_from_msg(msg))
+            try:
+                sample = imu_from_msg(msg)
+            except UNDECODABLE as exc:
+                graph.emit(graph.fusion.on_undecodable(topic, _reason(exc)))
+                continue
+            graph.imu(sample)
         elif topic in (gnss_topic, vel_topic, set_pose):
             _on_input(graph, inputs, topic, msg)
         if progress is not None and n % 2000 == 0:

@@ -506,7 +506,7 @@ def test_sensor_ranges_come_from_the_grade(planar):
 
 
 def test_one_undecodable_imu_record_offline_costs_only_itself(planar, tmp_path):
-    """On main: one garbage IMU record among thousands ended insgps replay with 0 outputs."""
+    """On main: one garbage IMU record among thousands ended insgps replay with 0 outputs (and a fix too)."""
     bag, _ = planar
     spoiled = tmp_path / "spoiled"
     with BagReader(bag) as r, BagWriter(spoiled) as w:
@@ -515,6 +515,8 @@ def test_one_undecodable_imu_record_offline_costs_only_itself(planar, tmp_path):
         for k, (topic, ns, msg) in enumerate(r.messages()):
             if topic == "/imu/data" and k == 1500:
                 w.write_cdr(topic, msg.__cdr__[:12] + struct.pack("<I", 2**31) + msg.__cdr__[16:], ns)
+            elif topic == "/gps/fix" and 1000 < k < 1200:
+                w.write_cdr(topic, bytes(msg.__cdr__[:40]), ns)  # a truncated fix
             else:
                 w.write(topic, msg, ns)
     out = tmp_path / "out"
@@ -522,4 +524,4 @@ def test_one_undecodable_imu_record_offline_costs_only_itself(planar, tmp_path):
     replay_bag(spoiled, out, bag / SIM_PARAMS_FILE, log=lambda level, line: lines.append(line))
     with BagReader(out) as r:
         n = sum(1 for _ in r.messages(["/odometry/filtered"]))
-    assert n > 1500 and any("message undecodable" in line for line in lines), lines[-5:]
+    assert n > 1500 and sum("message undecodable" in line for line in lines) == 2, lines[-5:]
