@@ -79,8 +79,9 @@ def _frame_len(record: bytes, n: int) -> bytes:
     return record[:12] + struct.pack("<I", n) + record[16:]
 
 
-def _imu(ctx: Context, dt: float = 0.005, **change: Any) -> bytes:
-    """A genuine IMU sample of the trigger moment, stamped ``dt`` s after it, with ``change`` applied."""
+def _imu(ctx: Context, dt: float = 0.012, **change: Any) -> bytes:
+    """The genuine IMU sample of the trigger, stamped ``dt`` s after it (after the next one: the filter
+    takes it, whichever of the two comes first), with ``change`` applied."""
     s = cdr.imu_from_cdr(ctx.imu)
     f, w = s.f_ib_b.copy(), s.w_ib_b.copy()
     if "f" in change:
@@ -405,13 +406,15 @@ def run_case(case: Case, bag: Path, params: Path, ref: dict[int, np.ndarray], fi
     types = {"/imu/data": Imu, "/gps/fix": NavSatFix, "/gps/vel": TwistWithCovarianceStamped,
              "/set_pose": PoseWithCovarianceStamped}  # fmt: skip
     qos = {"/set_pose": OUTPUT_QOS}
-    imu_records, fix_records = _records(bag, "/imu/data"), _records(bag, "/gps/fix")
+    fix_records = _records(bag, "/gps/fix")
     node_args = ["--ros-args", "--params-file", str(params), "-p", "use_sim_time:=true"]
     play_args = ["play", str(bag), "--rate", RATE, "--clock", "--wait-for-subscribers",
                  "--topics", "/imu/data", "/gps/fix", "--no-progress"]  # fmt: skip
     with Listener(domain_id, name="insgps_hostile") as ls, \
             NodeProcess("fusion_node", *node_args, domain_id=domain_id) as fusion:  # fmt: skip
         ls.listen("/odometry/filtered", Odometry, deep, raw=True)
+        sensor = QoSProfile(depth=5000, reliability=ReliabilityPolicy.BEST_EFFORT)
+        ls.listen("/imu/data", Imu, sensor, raw=True)  # the genuine samples: hostile ones go right after one
         ls.listen("/diagnostics", DiagnosticArray, OUTPUT_QOS)
         pub = None
         if case.topic in types:
@@ -433,9 +436,14 @@ def run_case(case: Case, bag: Path, params: Path, ref: dict[int, np.ndarray], fi
                 if time.monotonic() > deadline or not fusion.alive:
                     raise RuntimeError(f"{case.name}: no output past {TRIGGER} s\n{fusion.output()}")
                 time.sleep(0.01)
-            ctx.t = cdr.odom_from_cdr(got[-1][1]).t
+            # Right after a genuine sample arrives: a hostile one stamped 5 ms after it comes before the
+            # next genuine one (2.5 ms later at RATE 4), so the filter takes it in stamp order.
+            seen = ls.count("/imu/data")
+            while ls.count("/imu/data") == seen and time.monotonic() < deadline:
+                time.sleep(0.0002)
+            ctx.imu = ls.messages("/imu/data")[-1][1]
+            ctx.t = cdr.imu_from_cdr(ctx.imu).t
             now_ns = int(ctx.t * NS)
-            ctx.imu = min(imu_records, key=lambda r: abs(r[0] - now_ns))[1]
             ctx.fix = max((r for r in fix_records if r[0] <= now_ns), key=lambda r: r[0])[1]
             mark = len(fusion.stderr.splitlines())
             messages = case.make(ctx)
@@ -461,7 +469,8 @@ def run_case(case: Case, bag: Path, params: Path, ref: dict[int, np.ndarray], fi
         since = k - fixes[max(np.searchsorted(fixes, k, side="right") - 1, 0)]
         if since < AFTER_FIX * NS:
             continue
-        dev = max(dev, float(np.linalg.norm(o.position - ref[k])))
+        d = float(np.linalg.norm(o.position - ref[k]))
+        dev = max(dev, d if math.isfinite(d) else math.inf)
     last_gap = (max(ref) - max((tp.t_to_ns(o.t) for o in live), default=0)) / NS
     note = case.note
     results = getattr(ctx, "results", [])
@@ -539,7 +548,12 @@ def main() -> int:
     domain = free_domain_id()
     try:
         for name in args.case:
-            r = run_case(BY_NAME[name], bag, params, ref, fixes, domain)
+            try:
+                r = run_case(BY_NAME[name], bag, params, ref, fixes, domain)
+            except RuntimeError as exc:  # the node never started, or never published (the table says so)
+                print(f"{name}: {str(exc).splitlines()[0]}", flush=True)
+                case = BY_NAME[name]
+                r = Result(name, case.topic, case.drop, False, None, 0, 0, math.inf, 0, math.inf, 0, "no run")
             results.append(r)
             print(f"{r.name:36s} alive={r.alive} exit={r.status} outputs={r.outputs}/{r.expected} "
                   f"non_finite={r.non_finite} dev={r.deviation:.4f} m lines={r.log_lines} "

@@ -63,6 +63,7 @@ from insgps_ros.graph.types import (
     DIAG_OK,
     DIAG_WARN,
     SERVICE_GPS,
+    STATUS_FIX,
     DiagStatus,
     GnssFix,
     GnssVelocity,
@@ -529,6 +530,8 @@ class FusionComponent:
         if problem is not None:
             self.counters.fixes_invalid += 1
             self._invalid_reason = problem
+            if fix.status < STATUS_FIX or problem == "zero latitude and longitude":
+                return FusionOutput()  # a receiver without a fix says so: the status line tells
             return self._refused("fix", f"{self.values['gnss_topic']}: fix refused, {problem}")
         self._fixes_valid += 1
         if not self._imu or self._imu.stamp(-1) < fix.t - STAMP_TOLERANCE:
