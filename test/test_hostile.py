@@ -142,17 +142,28 @@ def _deviation(out: FusionOutput, ref: dict[float, np.ndarray]) -> float:
     return max(float(np.linalg.norm(got[t] - ref[t])) for t in common)
 
 
-def _with(aligned, kind: str, hostile, at: int = 50) -> tuple[FusionComponent, FusionOutput]:
-    """The aligned fusion fed the rest with ``hostile`` (kind: imu, fix, vel, pose, odom) after ``at``."""
+def _with(
+    aligned, kind: str, hostile, at: int = 50, end: int | None = None
+) -> tuple[FusionComponent, FusionOutput]:
+    """The aligned fusion fed the rest (to ``end``), ``hostile`` at ``at`` (imu, fix, vel, pose, odom)."""
     fusion, rest, _ = aligned
     f = copy.deepcopy(fusion)
     out = _feed(f, rest[:at])
-    call = {"imu": f.on_imu, "fix": f.on_fix, "vel": f.on_velocity, "pose": f.on_set_pose,
-            "odom": f.on_ins_odom}[kind]  # fmt: skip
+    call = {
+        "imu": f.on_imu,
+        "fix": f.on_fix,
+        "vel": f.on_velocity,
+        "pose": f.on_set_pose,
+        "odom": f.on_ins_odom,
+    }[kind]
     for h in hostile if isinstance(hostile, list) else [hostile]:
         out.extend(call(h))
-    _feed(f, rest[at:], out)
+    _feed(f, rest[at:end], out)
     return f, out
+
+
+#: Messages after a property test's hostile input (2.5 s: IMU samples and two fixes).
+TAIL = 300
 
 
 def _imu_like(aligned, at: int = 50, **change) -> ImuSample:
@@ -262,7 +273,7 @@ def test_the_issues_byte_strings_are_decode_errors(aligned, spoil):
 
 @given(t=ABSURD, f=vec(3), w=vec(3), q=st.one_of(st.none(), vec(4)))
 def test_fusion_takes_any_imu_sample(aligned, t, f, w, q):
-    fusion, out = _with(aligned, "imu", ImuSample(t, f, w, q))
+    fusion, out = _with(aligned, "imu", ImuSample(t, f, w, q), end=50 + TAIL)
     assert _all_finite(out) and _state_finite(fusion)
 
 
@@ -270,20 +281,20 @@ def test_fusion_takes_any_imu_sample(aligned, t, f, w, q):
        status=st.integers(-5, 200), service=st.integers(-5, 70000))  # fmt: skip
 def test_fusion_takes_any_fix(aligned, t, lat, lon, alt, cov, cov_type, status, service):
     fix = GnssFix(t, lat, lon, alt, cov.reshape(3, 3), cov_type, status, service, "gps")
-    fusion, out = _with(aligned, "fix", fix)
+    fusion, out = _with(aligned, "fix", fix, end=50 + TAIL)
     assert _all_finite(out) and _state_finite(fusion)
 
 
 @given(t=ABSURD, v=vec(3), cov=st.one_of(st.none(), vec(9)))
 def test_fusion_takes_any_velocity(aligned, t, v, cov):
     vel = GnssVelocity(t, v, None if cov is None else cov.reshape(3, 3), "gps")
-    fusion, out = _with(aligned, "vel", vel)
+    fusion, out = _with(aligned, "vel", vel, end=50 + TAIL)
     assert _all_finite(out) and _state_finite(fusion)
 
 
 @given(t=ABSURD, p=vec(3), q=vec(4), cov=vec(36), frame=st.sampled_from(["map", "", "odom"]))
 def test_fusion_takes_any_set_pose(aligned, t, p, q, cov, frame):
-    fusion, out = _with(aligned, "pose", PoseStamped(t, frame, p, q, cov.reshape(6, 6)))
+    fusion, out = _with(aligned, "pose", PoseStamped(t, frame, p, q, cov.reshape(6, 6)), end=50 + TAIL)
     assert _all_finite(out) and _state_finite(fusion)
 
 

@@ -560,9 +560,10 @@ class FusionComponent:
             out.log.append((DIAG_WARN, line))
         return out
 
-    def on_undecodable(self, topic: str, reason: str) -> FusionOutput:
-        """The host could not decode a message of ``topic`` (``reason``): counted, a WARN once per 10 s."""
-        n = self.undecodable[topic] = self.undecodable.get(topic, 0) + 1
+    def on_undecodable(self, topic: str, reason: str, count: int = 1) -> FusionOutput:
+        """The host could not decode ``count`` messages of ``topic`` (the last: ``reason``): counted, a WARN
+        once per 10 s."""
+        n = self.undecodable[topic] = self.undecodable.get(topic, 0) + count
         return self._refused(f"undecodable {topic}", f"{topic}: message undecodable, {reason} ({n} in all)")
 
     def _take_fix(self, fix: GnssFix) -> FusionOutput:

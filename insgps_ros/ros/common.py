@@ -309,9 +309,10 @@ class ComponentNode(Node):
         events = QUIET_SUB if quiet else None
         return self.create_subscription(msg_type, topic, on_message, qos, raw=True, event_callbacks=events)
 
-    def undecodable(self, topic: str, reason: str) -> None:
-        """A message of ``topic`` could not be decoded (``reason``): counted, one WARN per topic per 10 s."""
-        n = self.undecodable_counts[topic] = self.undecodable_counts.get(topic, 0) + 1
+    def undecodable(self, topic: str, reason: str, count: int = 1) -> None:
+        """``count`` messages of ``topic`` could not be decoded (the last: ``reason``): counted, one WARN per
+        topic per 10 s."""
+        n = self.undecodable_counts[topic] = self.undecodable_counts.get(topic, 0) + count
         line = f"{topic}: message undecodable, {reason} ({n} in all)"
         self.log_limited(f"undecodable {topic}", DIAG_WARN, line)
 

@@ -196,13 +196,10 @@ class FusionNode(ComponentNode):
             self._imu_batch = [data]
             self.end_of_batch()
 
-    def undecodable(self, topic: str, reason: str) -> None:
-        """A message of ``topic`` that is no message of its type: counted on /diagnostics, logged."""
-        self.undecodable_counts[topic] = self.undecodable_counts.get(topic, 0) + 1
-        self._emit(self.fusion.on_undecodable(topic, reason))
-
-    def _imu_undecodable(self, exc: DecodeError) -> None:
-        self.undecodable(self._imu_name, str(exc))
+    def undecodable(self, topic: str, reason: str, count: int = 1) -> None:
+        """Messages of ``topic`` that are no messages of its type: counted on /diagnostics, logged."""
+        self.undecodable_counts[topic] = self.undecodable_counts.get(topic, 0) + count
+        self._emit(self.fusion.on_undecodable(topic, reason, count))
 
     def end_of_batch(self) -> None:
         """The IMU samples of one wake-up (LeanExecutor), decoded and through the fusion as one block.
@@ -213,7 +210,10 @@ class FusionNode(ComponentNode):
         if not self._imu_batch:
             return
         records, self._imu_batch = list(dict.fromkeys(self._imu_batch)), []
-        batch = imu_samples_from_cdr(records, self._imu_undecodable)
+        errors: list[DecodeError] = []
+        batch = imu_samples_from_cdr(records, errors.append)
+        if errors:  # (counted in one go: a burst of junk costs little more than its take)
+            self.undecodable(self._imu_name, str(errors[-1]), len(errors))
         if not batch:
             return
         now = self.get_clock().now().nanoseconds  # one arrival time per wake-up (staleness: s, not ms)

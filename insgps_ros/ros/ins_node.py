@@ -95,9 +95,6 @@ class InsNode(ComponentNode):
         if not isinstance(self.executor, LeanExecutor):  # only it calls end_of_batch
             self.end_of_batch()
 
-    def _imu_undecodable(self, exc: DecodeError) -> None:
-        self.undecodable(self._imu_name, str(exc))
-
     def end_of_batch(self) -> None:
         """The IMU samples of one wake-up (LeanExecutor), decoded and integrated as one block.
 
@@ -106,7 +103,10 @@ class InsNode(ComponentNode):
         if not self._imu_batch:
             return
         records, self._imu_batch = list(dict.fromkeys(self._imu_batch)), []
-        batch = imu_samples_from_cdr(records, self._imu_undecodable)
+        errors: list[DecodeError] = []
+        batch = imu_samples_from_cdr(records, errors.append)
+        if errors:
+            self.undecodable(self._imu_name, str(errors[-1]), len(errors))
         if batch:
             block = self.ins.step_block(batch)
             if len(block) >= BLOCK_ENCODE:
