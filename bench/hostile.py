@@ -511,20 +511,32 @@ def _set_parameter(ls: Listener, name: str, value: Any) -> tuple[bool, str]:
     return bool(r.successful), str(r.reason)
 
 
-def table(results: list[Result]) -> str:
-    """The markdown table of the README's Faults section."""
-    rows = [
-        "| case | input | alive, exit | outputs after it | non-finite | max deviation | log lines | ok |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+def _dev(d: float) -> str:
+    return "inf" if not math.isfinite(d) else f"{d * 100:.2f} cm" if d < 1.0 else f"{d:.1f} m"
+
+
+def table(results: list[Result], before: dict[str, dict] | None = None) -> str:
+    """The markdown table of the README's Hostile input paragraph (``before``: another run's, by case)."""
+    head = "| case | input | alive, exit | outputs after it | non-finite | max deviation | log lines | ok |"
+    rows = [head + (" before |" if before else ""), "|---" * (8 + bool(before)) + "|"]
     for r in results:
-        dev = f"{r.deviation * 100:.2f} cm" + ("" if r.drop else " (applied)")
         exit_ = f"yes, {r.status}" if r.alive else f"**no** ({r.status})"
-        outs = f"{r.outputs} / {r.expected}"
-        rows.append(
-            f"| `{r.name}` | {r.topic} | {exit_} | {outs} | {r.non_finite} | {dev} | {r.log_lines} | "
-            f"{'yes' if r.ok else '**no**'} |"
+        row = (
+            f"| `{r.name}` | {r.topic} | {exit_} | {r.outputs} / {r.expected} | {r.non_finite} | "
+            f"{_dev(r.deviation)} | {r.log_lines} | {'yes' if r.ok else '**no**'} |"
         )
+        if before:
+            b = before.get(r.name)
+            if b is None:
+                was = ""
+            elif not b["alive"]:
+                was = f"died (exit {b['status']})"
+            else:
+                was = f"{_dev(float(b['deviation']))}, {b['outputs']} outputs" + (
+                    f", {b['non_finite']} non-finite" if b["non_finite"] else ""
+                )
+            row += f" {was} |"
+        rows.append(row)
     return "\n".join(rows) + "\n"
 
 
@@ -535,10 +547,20 @@ def main() -> int:
     p.add_argument("--work", type=Path, default=None, help="where the bag and the reference go")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     p.add_argument("--verbose", action="store_true", help="print each case's log lines")
+    p.add_argument("--before", type=Path, default=None, help="a --json of another run: a column 'before'")
+    p.add_argument("--table-only", action="store_true", help="print the table of --json (--before), run none")
     args = p.parse_args()
     if args.list:
         for c in CASES:
             print(f"{c.name:36s} {c.topic}")
+        return 0
+    before = None
+    if args.before is not None:
+        before = {d["name"]: d for d in json.loads(args.before.read_text())}
+    if args.table_only:
+        saved = json.loads(args.json.read_text())
+        rows = [Result(**{k: v for k, v in d.items() if k != "lines"}) for d in saved]
+        print(table(rows, before), end="")
         return 0
     work = args.work or Path(tempfile.mkdtemp(prefix="insgps_hostile_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -564,7 +586,7 @@ def main() -> int:
     finally:
         release_domain_id(domain)
     print()
-    print(table(results))
+    print(table(results, before))
     if args.json is not None:
         args.json.write_text(json.dumps([r.__dict__ for r in results], indent=1, default=str))
     return 0 if all(r.ok for r in results) else 1

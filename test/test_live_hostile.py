@@ -3,7 +3,8 @@
 A ``fusion_node`` (internal INS) fed by ``insgps play`` of a simulated bag while the
 test process publishes on its inputs, on a domain of its own. On main each of these
 ended the node (truncated CDR, garbage) or spoiled its output for good (1e300, one
-far stamp, a second publisher in wall-clock time). Each asserts the issue's
+far stamp, a second publisher in wall-clock time, a NaN set_pose), or lost genuine
+samples (a burst of 10,000 copies of a sample). Each asserts the issue's
 acceptance: alive and exit 0, the outputs at the IMU rate to the end, none not
 finite, less than 1 cm from the offline replay of the same bag, a few log lines.
 """
@@ -37,6 +38,7 @@ def prepared(tmp_path_factory):
         "imu_accel_1e300",
         "imu_stamp_5s_back",
         "imu_second_publisher_wall_clock",
+        "imu_10000_duplicates",
         "pose_position_nan",
     ],
 )

@@ -1244,12 +1244,13 @@ class FusionComponent:
         problem = pose_problem(pose)
         if problem is not None:
             self.counters.set_pose_refused += 1
-            return self._refused("set_pose", f"set_pose refused, {problem}")
+            return self._refused("set_pose value", f"set_pose refused, {problem}")
         if pose.frame_id not in (frame, ""):
             self.counters.set_pose_refused += 1
-            return self._refused("set_pose", f"set_pose in frame {pose.frame_id!r}, not {frame!r}: ignored")
+            line = f"set_pose in frame {pose.frame_id!r}, not {frame!r}: ignored"
+            return self._refused("set_pose frame", line)
         if not self.aligned or self.map is None or self.nav is None or self.ekf is None:
-            return self._refused("set_pose", "set_pose before the filter is aligned: ignored")
+            return self._refused("set_pose early", "set_pose before the filter is aligned: ignored")
         out = FusionOutput()
         cov = np.array(pose.cov, float).reshape(6, 6)
         C_map_e = self.map.C_e_map.T
