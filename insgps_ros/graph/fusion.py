@@ -490,7 +490,8 @@ class FusionComponent:
         (``/odometry/gps``, moved to the body origin by the lever arm).
         """
         out = FusionOutput()
-        valid = self._fix_problem(fix) is None
+        problem = self._fix_problem(fix)
+        valid = problem is None
         if valid:
             self._service |= int(fix.service)
             if self.map is None:
@@ -498,7 +499,7 @@ class FusionComponent:
                 out.extend(self._set_map(first, fix.t, fix.service))
             elif self._datum_pending:  # the datum parameter: announced with the first fix
                 out.extend(self.pending_datum(fix.t))
-        out.extend(self._on_fix(fix))
+        out.extend(self._on_fix(fix, problem))
         usable = self.map is not None and self.nav is not None and self.config is not None
         if valid and usable and not self._poisoned:
             assert self.map is not None and self.nav is not None and self.config is not None
@@ -516,7 +517,7 @@ class FusionComponent:
         out.extend(self._take_velocities())  # those that waited for this fix
         return out
 
-    def _on_fix(self, fix: GnssFix) -> FusionOutput:
+    def _on_fix(self, fix: GnssFix, problem: str | None) -> FusionOutput:
         """A ``/gps/fix`` message; unusable ones (:func:`fix_problem`) are counted and dropped.
 
         A fix is taken once the IMU stream has reached its stamp, after the output
@@ -526,7 +527,6 @@ class FusionComponent:
         orders them.
         """
         self._fixes_received += 1
-        problem = self._fix_problem(fix)
         if problem is not None:
             self.counters.fixes_invalid += 1
             self._invalid_reason = problem

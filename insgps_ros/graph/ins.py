@@ -142,7 +142,8 @@ class InsComponent:
         Screening of the samples (a plain gate: the in-process INS of the
         fusion gets screened samples).
     limits : Limits, optional
-        What a reset's speed and bias estimates may be (none).
+        What a reset's state and the bias and scale estimates may be; None: they are not checked
+        (the in-process INS of the fusion, whose corrections the fusion checks itself).
     """
 
     def __init__(
@@ -157,7 +158,7 @@ class InsComponent:
         self.free = free
         self.mounting = mounting or Mounting(np.eye(3))
         self.gate = gate or ImuGate()
-        self.limits = limits or Limits()
+        self.limits = limits
         #: Why the last refused correction was refused.
         self.last_problem = ""
         self._checked_mounting: Mounting | None = None  # mounting whose identity test is in _rotate
@@ -339,13 +340,13 @@ class InsComponent:
         """Apply a corrected state stamped ``t_k``; returns False if it was ignored (or implausible)."""
         if self.free and self.initialised:
             return False
-        if self._refused(odom_problem(reset, self.limits)):
+        if self.limits is not None and self._refused(odom_problem(reset, self.limits)):
             return False
         return self._reintegrate(odom_to_nav(reset))
 
     def on_bias(self, bias: ImuSample) -> bool:
         """Apply bias estimates valid from their stamp; returns False if ignored (or implausible)."""
-        if self.free or self._refused(correction_problem(bias, self.limits)):
+        if self.free or (self.limits is not None and self._refused(correction_problem(bias, self.limits))):
             return False
         self.b_a = np.asarray(bias.f_ib_b, float).copy()
         self.b_g = np.asarray(bias.w_ib_b, float).copy()
@@ -361,7 +362,9 @@ class InsComponent:
         ``reintegrate=False`` only stores them (the bias and reset of the same
         correction, applied next, re-integrate).
         """
-        if self.free or self._refused(correction_problem(scale, self.limits, scale=True)):
+        if self.free or (
+            self.limits is not None and self._refused(correction_problem(scale, self.limits, scale=True))
+        ):
             return False
         self.s_a = np.asarray(scale.f_ib_b, float).copy()
         self.s_g = np.asarray(scale.w_ib_b, float).copy()

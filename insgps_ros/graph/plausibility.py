@@ -125,7 +125,7 @@ class Limits:
 
 def finite(*arrays: ArrayLike) -> bool:
     """True if every element of every array is finite."""
-    return all(bool(np.all(np.isfinite(np.asarray(a, float)))) for a in arrays)
+    return all(np.isfinite(a).all() for a in arrays)
 
 
 def quaternion_problem(q: ArrayLike) -> str | None:
@@ -152,6 +152,8 @@ def covariance_problem(c: ArrayLike, what: str = "covariance") -> str | None:
     if not top <= MAX_VARIANCE:
         return f"{what} has a variance of {top:.3g}, beyond {MAX_VARIANCE:.0e}"
     scale = max(top, 1e-300)
+    if not np.any(c - np.diag(d)):  # diagonal: the variances said it all
+        return None
     if not np.all(np.abs(c - c.T) <= 1e-6 * scale):
         return f"{what} not symmetric"
     if not float(np.linalg.eigvalsh(0.5 * (c + c.T)).min()) >= -1e-9 * scale:
