@@ -14,6 +14,7 @@ them (DESIGN.md section 5).
 from __future__ import annotations
 
 import functools
+import struct
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -26,8 +27,9 @@ import yaml
 from numpy.typing import NDArray
 
 from insgps_ros.bag import BagError, BagMessage, BagReader, BagWriter, RecordBlock
-from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr
-from insgps_ros.graph.cdr import diagnostics_to_cdr, fix_to_cdr, imu_from_cdr, imu_to_cdr, odom_to_cdr
+from insgps_ros.bag.common import one_line
+from insgps_ros.graph.blocks import Encoder, imu_block_from_cdr, imu_samples_from_cdr
+from insgps_ros.graph.cdr import diagnostics_to_cdr, fix_to_cdr, imu_to_cdr, odom_to_cdr
 from insgps_ros.graph.frames import BODY_FRAME, EARTH_FRAME, MapFrame
 from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.gps_sim import GpsSimComponent
@@ -389,18 +391,27 @@ def _blocks(loop: Loop) -> bool:
 
 
 _T = TypeVar("_T")
+#: What the decoders raise on a record that is no message of its type (DecodeError; a lazy bag
+#: message's BagError "corrupt bag data"; rosbags' own errors).
+UNDECODABLE = (BagError, ValueError, struct.error, IndexError, KeyError, TypeError, AttributeError)
 _Inputs = tuple[str, str, "str | None", "str | None"]  # IMU, GNSS, GNSS velocity, set_pose topics
 
 
 class _Undecodable:
-    """Input records that do not decode: counted per topic, with the first one's reason and log time."""
+    """Input records that do not decode: counted per topic, with the first one's reason and log time.
 
-    def __init__(self) -> None:
+    The fusion counts them too (``messages_undecodable`` on /diagnostics, as live); the replay's
+    summary says it once per topic, so the fusion's own log lines of them are left out.
+    """
+
+    def __init__(self, fusion: FusionComponent) -> None:
         self.counts: dict[str, int] = {}
         self.first: dict[str, str] = {}
+        self.fusion = fusion
 
     def note(self, topic: str, exc: BaseException, stamp_ns: int | None = None) -> None:
         """One record of ``topic`` did not decode (``exc`` says why)."""
+        self.fusion.on_undecodable(topic, one_line(exc))
         n = self.counts.get(topic, 0)
         self.counts[topic] = n + 1
         if n == 0:
@@ -442,7 +453,7 @@ def _on_input(
             vel = velocity_from_msg(msg)
         else:
             pose = pose_from_msg(msg)
-    except Exception as exc:
+    except UNDECODABLE as exc:
         graph.undecodable.note(topic, exc, stamp_ns)
         return
     if topic == gnss_topic:
@@ -471,7 +482,7 @@ def _message_loop(
         if topic == imu_topic:
             try:
                 sample = imu_from_msg(msg)
-            except Exception as exc:
+            except UNDECODABLE as exc:
                 graph.undecodable.note(topic, exc, stamp_ns)
                 continue
             graph.imu(sample)
@@ -554,7 +565,7 @@ class _BlockGraph:
         self.writer: BagWriter | None = None
         self.typestore = typestore()
         self.log: list[tuple[int, str]] = []
-        self.undecodable = _Undecodable()
+        self.undecodable = _Undecodable(self.fusion)
         #: IMU records waiting for :meth:`flush`: rows (N, L) uint8, or a list of records of other layouts.
         self.block: list[NDArray | list[bytes]] = []
         self.pending = 0  # IMU records in ``block``
@@ -631,13 +642,9 @@ class _BlockGraph:
             return samples, SampleArrays(t_a, f_a, w_a, finite)
         out: list[ImuSample] = []  # (the components make the arrays of these if they need them)
         for records, part in zip(parts, decoded, strict=True):
-            if part is None:  # (one by one: a record that does not decode costs that record only)
+            if part is None:  # per record: one that is no sensor_msgs/Imu is counted and left out
                 rows = records if isinstance(records, list) else [r.tobytes() for r in records]
-                for r in rows:
-                    try:
-                        out.append(imu_from_cdr(r))
-                    except Exception as exc:
-                        self.undecodable.note(self.imu_topic, exc)
+                out.extend(imu_samples_from_cdr(rows, lambda exc: self.undecodable.note(self.imu_topic, exc)))
             else:
                 ns, fb, wb, frame_id = part
                 tb = STAMPS.remember_many(ns)
@@ -776,7 +783,7 @@ class _Graph:
         self.summary = summary
         self.writer: BagWriter | None = None
         self.log: list[tuple[int, str]] = []
-        self.undecodable = _Undecodable()
+        self.undecodable = _Undecodable(self.fusion)
         self._queue: list[tuple[float, Odom, ImuSample, ImuSample | None]] = []
         self._n_corrections = 0
 
