@@ -84,7 +84,8 @@ class Inputs:
 
     ``t``, ``f``, ``w``: the ``/imu/data`` samples (IMU frame FLU); ``fixes``: the fixes given to
     the filters (withheld ones removed); ``values``: ``FusionComponent``'s parameters;
-    ``figures``, ``options``: what the textbook filter is told (the same figures).
+    ``figures``, ``options``: what the textbook filter is told (the same figures); ``outage``: the
+    time without fixes; ``t_hold``: the last fix before it, if not at its start.
     """
 
     name: str
@@ -96,6 +97,12 @@ class Inputs:
     figures: tb.ImuFigures
     options: tb.Options
     outage: tuple[float, float]
+    t_hold: float | None = None
+
+    @property
+    def hold(self) -> float:
+        """When the states are compared: the last fix before the outage (``t_hold``, else its start)."""
+        return self.outage[0] if self.t_hold is None else self.t_hold
 
 
 def figures_of(values: dict) -> tuple[tb.ImuFigures, bool]:
@@ -178,6 +185,7 @@ class Held:
     sig_acc: np.ndarray | None = None
     s_a: np.ndarray = field(default_factory=lambda: np.zeros(3))
     s_g: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    t: float = math.nan  # time of the state, s
 
     def compensate(self, f: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """IMU samples (IMU frame) with the estimated errors removed: ``(x - b) / (1 + s)``."""
@@ -210,17 +218,21 @@ class Track:
     h: np.ndarray
     start: Held | None
     seconds: float = 0.0
+    trace: list[Held] = field(default_factory=list)  # what it held at the ``trace_times`` asked for
 
 
 def _geodetic(r_e: np.ndarray) -> tuple[float, float, float]:
     return tb.ecef_to_geodetic(r_e)
 
 
-def run_ours(inp: Inputs, overrides: dict | None = None, name: str = "ours", every: int = 1) -> Track:
+def run_ours(
+    inp: Inputs, overrides: dict | None = None, name: str = "ours", every: int = 1, trace_times: tuple = ()
+) -> Track:
     """``FusionComponent`` on the inputs, fed as ``bench/eval.py`` and ``insgps replay`` feed it.
 
     Each IMU sample, then the fixes stamped at or before it. Positions at every ``every``-th
-    sample; the state and covariance after the fix at the outage start.
+    sample; the state and covariance at the first sample at or after ``inp.hold`` (and each of
+    ``trace_times``), after its fixes.
     """
     from insgps_ros.graph.types import (
         COVARIANCE_TYPE_DIAGONAL_KNOWN,
@@ -232,12 +244,14 @@ def run_ours(inp: Inputs, overrides: dict | None = None, name: str = "ours", eve
 
     values = params_mod.parse({**inp.values, **(overrides or {})})
     fc = FusionComponent(values)
-    t0 = inp.outage[0]
+    t0 = inp.hold
     fx = inp.fixes
     ok = np.flatnonzero(np.isfinite(fx.lat))
     j = 0
     out_t, out_r = [], []
     start = None
+    trace: list[Held] = []
+    mounting = np.radians(np.array(values["imu.mounting_rpy"], dtype=float))
     wall = time.perf_counter()
     for k in range(len(inp.t)):
         tk = float(inp.t[k])
@@ -261,11 +275,14 @@ def run_ours(inp: Inputs, overrides: dict | None = None, name: str = "ours", eve
                 )
             )
             j += 1
-        if start is None and tk >= t0 - 1e-6 and fc.nav is not None and fc.ekf is not None:
-            start = _held_ours(fc, np.radians(np.array(values["imu.mounting_rpy"], dtype=float)))
+        ready = fc.nav is not None and fc.ekf is not None
+        if start is None and tk >= t0 - 1e-6 and ready:
+            start = _held_ours(fc, mounting)
+        if len(trace) < len(trace_times) and tk >= trace_times[len(trace)] - 1e-6 and ready:
+            trace.append(_held_ours(fc, mounting))
     seconds = time.perf_counter() - wall
     geo = np.array([_geodetic(r) for r in out_r]) if out_r else np.zeros((0, 3))
-    return Track(name, np.array(out_t), geo[:, 0], geo[:, 1], geo[:, 2], start, seconds)
+    return Track(name, np.array(out_t), geo[:, 0], geo[:, 1], geo[:, 2], start, seconds, trace)
 
 
 def _held_ours(fc: FusionComponent, mounting_rpy: np.ndarray) -> Held:
@@ -300,6 +317,7 @@ def _held_ours(fc: FusionComponent, mounting_rpy: np.ndarray) -> Held:
         None,
         s_a,
         s_g,
+        float(nav.t),
     )
 
 
@@ -323,18 +341,36 @@ def _held_tb(e: tb.Epoch, M: np.ndarray) -> Held:
         sig_acc,
         (M.T**2) @ e.s_a,
         (M.T**2) @ e.s_g,
+        e.t,
+    )
+
+
+def _held_tb_at(res: tb.Result, t: float) -> Held:
+    """What the textbook filter holds at its first IMU sample at or after ``t`` (after that sample's
+    updates): the navigation solution there, the sensor estimates and covariance of the last epoch."""
+    k = int(np.searchsorted(res.t, t - 1e-9))
+    held = _held_tb(res.epoch_at(float(res.t[k])), res.imu_to_body)
+    return replace(
+        held,
+        lat=float(res.lat[k]),
+        lon=float(res.lon[k]),
+        h=float(res.h[k]),
+        C_b_n=res.C_b_n[k],
+        v=res.v_ned[k],
+        t=float(res.t[k]),
     )
 
 
 def run_textbook(
-    inp: Inputs, init: tb.InitialState, name: str, smoother: bool = False
+    inp: Inputs, init: tb.InitialState, name: str, smoother: bool = False, trace_times: tuple = ()
 ) -> tuple[Track, tb.Result]:
     """The textbook filter on the inputs from ``init``."""
     wall = time.perf_counter()
     res = tb.run(inp.t, inp.f, inp.w, inp.fixes, init, inp.figures, inp.options, smoother=smoother)
     seconds = time.perf_counter() - wall
-    start = _held_tb(res.epoch_at(inp.outage[0]), res.imu_to_body)
-    return Track(name, res.t, res.lat, res.lon, res.h, start, seconds), res
+    start = _held_tb_at(res, inp.hold)
+    trace = [_held_tb_at(res, t) for t in trace_times]
+    return Track(name, res.t, res.lat, res.lon, res.h, start, seconds, trace), res
 
 
 def truth_start(run: Any, inp: Inputs) -> tb.InitialState:
@@ -417,7 +453,9 @@ def sim_user_start(inp: Inputs) -> tb.InitialState:
     )
 
 
-def run_kfgins(inp: Inputs, init: tb.InitialState, name: str = "kfgins") -> Track | None:
+def run_kfgins(
+    inp: Inputs, init: tb.InitialState, name: str = "kfgins", trace_times: tuple = ()
+) -> Track | None:
     """KF-GINS through the converter outside the repository, or None where it is not installed."""
     if not (KFGINS_BIN.is_file() and KFGINS_CONVERTER.is_file()):
         return None
@@ -428,10 +466,16 @@ def run_kfgins(inp: Inputs, init: tb.InitialState, name: str = "kfgins") -> Trac
     out = kfgins.run(KFGINS_BIN, inp, init)
     seconds = time.perf_counter() - wall
     M = tb.imu_to_body(inp.options.mounting_rpy)
-    t0 = inp.outage[0]
-    k = int(np.searchsorted(out["t"], t0 - 1e-6))
+    start = _held_kf_at(out, inp.hold, M)
+    trace = [_held_kf_at(out, t, M) for t in trace_times]
+    return Track(name, out["t"], out["lat"], out["lon"], out["h"], start, seconds, trace)
+
+
+def _held_kf_at(out: dict, t: float, M: np.ndarray) -> Held:
+    """What KF-GINS holds at its first output at or after ``t``."""
+    k = int(np.searchsorted(out["t"], t - 1e-6))
     s = {key: a[k] for key, a in out["std"].items()}
-    start = Held(
+    return Held(
         out["lat"][k],
         out["lon"][k],
         out["h"][k],
@@ -446,8 +490,8 @@ def run_kfgins(inp: Inputs, init: tb.InitialState, name: str = "kfgins") -> Trac
         None,
         (M.T**2) @ out["s_a"][k],
         (M.T**2) @ out["s_g"][k],
+        float(out["t"][k]),
     )
-    return Track(name, out["t"], out["lat"], out["lon"], out["h"], start, seconds)
 
 
 # ---------------------------------------------------------------------------------- metrics
@@ -487,10 +531,14 @@ class Window:
 
 
 def window_of(
-    inp: Inputs, f_ref: np.ndarray | None = None, w_ref: np.ndarray | None = None, ref: Held | None = None
+    inp: Inputs,
+    f_ref: np.ndarray | None = None,
+    w_ref: np.ndarray | None = None,
+    ref: Held | None = None,
+    t: float | None = None,
 ) -> Window:
     """The window's samples and the reference's view: true outputs (``f_ref``, ``w_ref``) or ``ref``'s."""
-    t0 = inp.outage[0]
+    t0 = inp.hold if t is None else t
     sel = (inp.t > t0 - WINDOW) & (inp.t <= t0 + 1e-9)
     f, w = inp.f[sel], inp.w[sel]
     if ref is not None:
@@ -544,6 +592,74 @@ def true_imu(run: Any) -> tuple[np.ndarray, np.ndarray]:
     return f @ C_imu_b.T, w @ C_imu_b.T
 
 
+def coast(inp: Inputs, held: Held, t_end: float) -> tuple[float, float, float]:
+    """Free inertial navigation from what a filter holds at the outage start, to ``t_end``.
+
+    The textbook mechanisation (:meth:`textbook_lc.TextbookFilter.mechanise`) from ``held``'s
+    position, velocity and attitude with its bias and scale-factor estimates, over the IMU samples
+    after ``held.t`` up to ``t_end``; returns the position (rad, rad, m) there.
+    """
+    t0 = held.t
+    M = tb.imu_to_body(inp.options.mounting_rpy)
+    ones = np.ones(3)
+    init = tb.InitialState(
+        t0, held.lat, held.lon, held.h, held.v, held.C_b_n, ones, ones, ones, M @ held.b_a, M @ held.b_g
+    )
+    kf = tb.TextbookFilter(init, inp.figures, replace(inp.options, scale_factors=True))
+    kf.s_a, kf.s_g = (M**2) @ held.s_a, (M**2) @ held.s_g
+    for k in range(int(np.searchsorted(inp.t, t0 + 1e-9)), int(np.searchsorted(inp.t, t_end + 1e-9))):
+        kf.mechanise(*kf.compensate(inp.f[k], inp.w[k]), float(inp.t[k]) - kf.t)
+        kf.t = float(inp.t[k])
+    return kf.L, kf.lam, kf.h
+
+
+#: What :func:`attribution` swaps: name -> the :class:`Held` fields (the attitude split in two; the
+#: tilt and the accelerometer bias also together: only their sum, the acceleration error, is observable).
+SWAPS = {
+    "position": ("lat", "lon", "h"),
+    "velocity": ("v",),
+    "tilt": (),
+    "heading": (),
+    "accel bias": ("b_a",),
+    "tilt + accel bias": ("b_a",),
+    "gyro bias": ("b_g",),
+    "accel scale": ("s_a",),
+    "gyro scale": ("s_g",),
+}
+
+
+def attribution(
+    inp: Inputs, a: Held, b: Held, t_end: float, ref: tuple[float, float, float]
+) -> dict[str, float]:
+    """Which held states make filter ``a``'s outage error differ from ``b``'s.
+
+    ``a`` coasted through the outage (:func:`coast`) as it is, and with one of its states at a time
+    replaced by ``b``'s (the tilt and the heading separately: ``b``'s attitude against ``a``'s split
+    into its North/East and Down parts), and ``b`` coasted; the horizontal error (m) at ``t_end``
+    against the reference position ``ref``. That ``a`` coasted reproduces ``a``'s own error says its
+    propagation through the outage is the textbook's; what a swap changes is what that state costs
+    ``a`` (the swaps interact: they do not add up).
+    """
+
+    def err(h: Held) -> float:
+        d = tb.ned_error(*coast(inp, h, t_end), *ref)
+        return float(math.hypot(d[0], d[1]))
+
+    out = {"as held": err(a)}
+    psi = tb.attitude_error(b.C_b_n, a.C_b_n)
+    for name, names in SWAPS.items():
+        h = replace(a)
+        for f in names:
+            setattr(h, f, getattr(b, f))
+        if name in ("tilt", "tilt + accel bias"):
+            h.C_b_n = tb.rodrigues(np.array([psi[0], psi[1], 0.0])) @ a.C_b_n
+        elif name == "heading":
+            h.C_b_n = tb.rodrigues(np.array([0.0, 0.0, psi[2]])) @ a.C_b_n
+        out[name] = err(h)
+    out["all of b's"] = err(b)
+    return out
+
+
 def truth_held(run: Any, t: float) -> Held:
     """The truth at ``t`` as a :class:`Held` (the sensor biases of the sample stamped ``t``), sigmas zero."""
     tr = run.truth
@@ -578,19 +694,25 @@ def checkpoint_times(t0: float, t1: float, dt: float) -> list[float]:
     return [t0 + dt, *inner, t1 - dt]
 
 
-def sim_case(scenario: str, grade: str, seed: int, kfgins: bool = True, tight: bool = True) -> dict[str, Any]:
-    """Every filter on one simulated run: errors in the outage and what each holds at its start."""
+def sim_case(
+    scenario: str, grade: str, seed: int, kfgins: bool = True, tight: bool = True, trace: bool = False
+) -> dict[str, Any]:
+    """Every filter on one simulated run: errors in the outage and what each holds at its start.
+
+    ``trace``: also what each holds every :data:`TRACE_EVERY` s before the outage (:func:`trace_rows`).
+    """
     run, inp = simulated(scenario, grade, seed)
     t0, t1 = inp.outage
     times = checkpoint_times(t0, t1, 1.0 / run.scenario.profile.rate)
-    tracks = [run_ours(inp)]
+    tt = (*(float(t) for t in np.arange(TRACE_EVERY, t0, TRACE_EVERY)), t0) if trace else ()
+    tracks = [run_ours(inp, trace_times=tt)]
     if tight:
         tracks.append(run_ours(inp, {"init.heading_sigma": 0.1, "init.velocity_sigma": 0.05}, "ours-tight"))
-    tracks.append(run_textbook(inp, truth_start(run, inp), "tb-truth")[0])
+    tracks.append(run_textbook(inp, truth_start(run, inp), "tb-truth", trace_times=tt)[0])
     user = sim_user_start(inp)
-    tracks.append(run_textbook(inp, user, "tb-user")[0])
+    tracks.append(run_textbook(inp, user, "tb-user", trace_times=tt)[0])
     if kfgins:
-        kt = run_kfgins(inp, user)
+        kt = run_kfgins(inp, user, trace_times=tt)
         if kt is not None:
             tracks.append(kt)
     tr = run.truth
@@ -614,6 +736,9 @@ def sim_case(scenario: str, grade: str, seed: int, kfgins: bool = True, tight: b
                 "seconds": trk.seconds,
             }
         )
+    by_name = {trk.name: trk for trk in tracks}
+    k_end = round(times[-1] * run.scenario.profile.rate)
+    ref_end = (float(tr.lat[k_end]), float(tr.lon[k_end]), float(tr.alt[k_end]))
     return {
         "run": inp.name,
         "scenario": scenario,
@@ -621,7 +746,61 @@ def sim_case(scenario: str, grade: str, seed: int, kfgins: bool = True, tight: b
         "seed": seed,
         "outage": [t0, t1],
         "rows": rows,
+        "attribution": attribution(inp, by_name["ours"].start, by_name["tb-user"].start, times[-1], ref_end),
+        "trace": trace_rows(run, inp, tracks, tt) if trace else None,
     }
+
+
+#: Interval of the traces (``--trace``), s.
+TRACE_EVERY = 100.0
+
+
+def trace_rows(run: Any, inp: Inputs, tracks: list[Track], times: tuple) -> dict[str, list[dict]]:
+    """Per filter, what it held at ``times`` against the truth: heading error and its sigma (deg), the
+    z gyro's effective error (deg/h) and scale-factor error (ppm), and the acceleration error (mg)."""
+    f_true, w_true = true_imu(run)
+    s_g_true = np.diag(run.imu.M_g) * 1e6
+    out: dict[str, list[dict]] = {}
+    for trk in tracks:
+        rows = []
+        for t, held in zip(times, trk.trace, strict=False):
+            e = held_errors(
+                held,
+                truth_held(run, held.t),
+                tb.imu_to_body(inp.options.mounting_rpy),
+                window_of(inp, f_true, w_true, t=held.t),
+            )
+            rows.append(
+                {
+                    "t": t,
+                    "heading": e["heading"],
+                    "sig_heading": e["sig_heading"],
+                    "bg_z": e["bg"][2],
+                    "sig_bg_z": e["sig_bg"][2],
+                    "sg_z": e["s_g"][2] - s_g_true[2],
+                    "acc": e["acc"],
+                }
+            )
+        out[trk.name] = rows
+    return out
+
+
+def trace_markdown(case: dict[str, Any]) -> str:
+    """The trace of one case: heading error (sigma), deg, and z gyro scale-factor error, ppm, per filter."""
+    tr = case.get("trace")
+    if not tr:
+        return ""
+    times = [r["t"] for r in next(iter(tr.values()))]
+    lines = [
+        f"{case['run']}: heading error deg (1-sigma) / z gyro scale-factor error ppm, at t =",
+        "",
+        "| filter | " + " | ".join(f"{t:.0f} s" for t in times) + " |",
+        "|---|" + "---|" * len(times),
+    ]
+    for name, rows in tr.items():
+        cells = [f"{r['heading']:.2f} ({r['sig_heading']:.2f}) / {r['sg_z']:.0f}" for r in rows]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------ Husky
@@ -695,6 +874,7 @@ def husky_inputs(
     fx = rec.fixes
     keep = ~((fx.t >= cut[0]) & (fx.t < cut[1]))
     fixes = tb.Fixes(fx.t[keep] + rec.t_bag, fx.lat[keep], fx.lon[keep], fx.alt[keep], fx.cov_enu[keep])
+    last = float(fx.t[keep][fx.t[keep] < cut[0]][-1]) + rec.t_bag  # the last fix before the cut
     return Inputs(
         f"husky cut {cut[0]:.0f} s ({label})",
         rec.t + rec.t_bag,
@@ -705,6 +885,7 @@ def husky_inputs(
         fig,
         options_of(values, scale),
         (cut[0] + rec.t_bag, cut[1] + rec.t_bag),
+        last,
     )
 
 
@@ -759,7 +940,7 @@ def husky_case(
     whole = replace(inp, fixes=tb.Fixes(fx.t + rec.t_bag, fx.lat, fx.lon, fx.alt, fx.cov_enu))
     res = tb.run(whole.t, whole.f, whole.w, whole.fixes, user, whole.figures, whole.options, smoother=True)
     sm = tb.rts_smooth(res)
-    k = int(np.searchsorted([e.t for e in res.epochs], t0 + 1e-9)) - 1
+    k = int(np.searchsorted([e.t for e in res.epochs], inp.hold + 1e-9)) - 1  # the last fix before the cut
     ref = _held_tb(sm[k], res.imu_to_body)
     M = res.imu_to_body
     window = window_of(inp, ref=ref)
@@ -798,6 +979,13 @@ def husky_case(
         "outage": [start, start + HUSKY_CUT_LENGTH],
         "rows": rows,
         "smoothed": {"b_a": (ref.b_a / MG).tolist(), "b_g": (ref.b_g / DEG_H).tolist()},
+        "attribution": attribution(
+            inp,
+            tracks[0].start,
+            tracks[1].start,
+            times[-1],
+            (fx.lat[inside][-1], fx.lon[inside][-1], fx.alt[inside][-1]),
+        ),
     }
 
 
@@ -867,6 +1055,26 @@ def summary_markdown(cases: list[dict[str, Any]], key: str = "end") -> str:
     return "\n".join(lines)
 
 
+def attribution_markdown(cases: list[dict[str, Any]]) -> str:
+    """Per case: ours's end-of-outage error, ours coasted from what it holds at the outage start, and
+    coasted with one of the textbook filter's (``tb-user``'s) states instead (:func:`attribution`), m."""
+    names = ["as held", *SWAPS, "all of b's"]
+    head = ["ours", "ours coasted", *(f"with tb-user's {n}" for n in SWAPS), "tb-user coasted", "tb-user"]
+    lines = ["| run | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+    for c in cases:
+        a = c.get("attribution")
+        if not a:
+            continue
+        own = {r["filter"]: r["h_err"][-1] for r in c["rows"] if r["h_err"]}
+        cells = [
+            f"{own.get('ours', math.nan):.2f}",
+            *(f"{a[n]:.2f}" for n in names),
+            f"{own.get('tb-user', math.nan):.2f}",
+        ]
+        lines.append(f"| {c['run']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sim", action="store_true", help="the simulated runs")
@@ -878,6 +1086,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bag", type=Path, default=HUSKY_BAG, help=f"the Husky recording (default {HUSKY_BAG})")
     ap.add_argument("--no-kfgins", action="store_true")
     ap.add_argument("--no-tight", action="store_true", help="skip ours-tight")
+    ap.add_argument(
+        "--trace", action="store_true", help=f"also what each filter holds every {TRACE_EVERY:.0f} s"
+    )
     ap.add_argument(
         "-j", "--jobs", type=int, default=1, help="worker processes (default 1: the cores are shared)"
     )
@@ -891,6 +1102,8 @@ def main(argv: list[str] | None = None) -> int:
     def done(case: dict[str, Any]) -> None:
         cases.append(case)
         print(case_markdown(case), "\n", flush=True)
+        if case.get("trace"):
+            print(trace_markdown(case), "\n", flush=True)
         if log is not None:
             log.write(json.dumps(case) + "\n")
             log.flush()
@@ -898,7 +1111,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter()
     if a.sim:
         jobs = [
-            (s, g, seed, not a.no_kfgins, not a.no_tight)
+            (s, g, seed, not a.no_kfgins, not a.no_tight, a.trace)
             for s in a.scenarios
             for seed in range(a.seeds)
             for g in a.grades
@@ -939,6 +1152,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         print("update, the textbook and KF-GINS after it: not comparable), m")
         print(summary_markdown(cases, "at_fix_output"))
+    print(
+        "\nWhat ours holds at the outage start, coasted through it, with one state at a time from tb-user, m"
+    )
+    print(attribution_markdown(cases))
     print(f"\n{time.perf_counter() - wall:.0f} s")
     return 0
 

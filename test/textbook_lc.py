@@ -407,10 +407,6 @@ class Result:
         times = np.array([e.t for e in self.epochs])
         return self.epochs[int(np.searchsorted(times, t + 1e-9, side="right")) - 1]
 
-    def sample_at(self, t: float) -> int:
-        """Index of the IMU sample stamped at ``t`` (the nearest)."""
-        return int(np.argmin(np.abs(self.t - t)))
-
 
 class TextbookFilter:
     """The closed-loop loosely coupled filter (see the module docstring).
