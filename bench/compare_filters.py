@@ -1093,7 +1093,14 @@ def main(argv: list[str] | None = None) -> int:
         "-j", "--jobs", type=int, default=1, help="worker processes (default 1: the cores are shared)"
     )
     ap.add_argument("--json", default=None, help="write every case here (JSON lines, appended as they end)")
+    ap.add_argument(
+        "--from-json", nargs="+", default=None, help="only print the summaries of these JSON-lines files"
+    )
     a = ap.parse_args(argv)
+    if a.from_json:
+        cases = [json.loads(line) for path in a.from_json for line in open(path) if line.strip()]
+        print(summaries(cases))
+        return 0
     if not (a.sim or a.husky):
         a.sim = a.husky = True
     cases: list[dict[str, Any]] = []
@@ -1144,20 +1151,53 @@ def main(argv: list[str] | None = None) -> int:
                 done(husky_case(rec, vals, s, fig, label, not a.no_kfgins))
     if log is not None:
         log.close()
-    print("Mean horizontal error at the end of the outage (one IMU sample before the first fix after it), m")
-    print(summary_markdown(cases))
-    if any("at_fix_output" in r for c in cases for r in c["rows"]):
-        print(
-            "\nThe same at the sample stamped with that fix, as each filter outputs it (ours before the fix's"
-        )
-        print("update, the textbook and KF-GINS after it: not comparable), m")
-        print(summary_markdown(cases, "at_fix_output"))
-    print(
-        "\nWhat ours holds at the outage start, coasted through it, with one state at a time from tb-user, m"
-    )
-    print(attribution_markdown(cases))
+    print(summaries(cases))
     print(f"\n{time.perf_counter() - wall:.0f} s")
     return 0
+
+
+def summaries(cases: list[dict[str, Any]]) -> str:
+    """The summary tables of the cases."""
+    out = ["Mean horizontal error at the end of the outage (one IMU sample before the first fix after it), m"]
+    out.append(summary_markdown(cases))
+    if any("at_fix_output" in r for c in cases for r in c["rows"]):
+        out.append(
+            "\nThe same at the sample stamped with that fix, as each filter outputs it (ours before the fix's"
+        )
+        out.append("update, the textbook and KF-GINS after it: not comparable), m")
+        out.append(summary_markdown(cases, "at_fix_output"))
+    out.append(
+        "\nAt the outage start: horizontal acceleration error |N, E| (mg) / heading error (deg), per case"
+    )
+    out.append(held_markdown(cases))
+    out.append(
+        "\nWhat ours holds at the outage start, coasted through it, with one state at a time from tb-user, m"
+    )
+    out.append(attribution_markdown(cases))
+    return "\n".join(out)
+
+
+def held_markdown(cases: list[dict[str, Any]]) -> str:
+    """Per case and filter: the horizontal acceleration error (norm, mg) and the heading error (deg) at the
+    outage start, against the truth or the smoothed solution: what the outage error grows from."""
+    names = sorted(
+        {
+            r["filter"]
+            for c in cases
+            for r in c["rows"]
+            if r["held"] and not r["filter"].startswith("smoothed")
+        },
+        key=lambda n: FILTER_ORDER.index(n) if n in FILTER_ORDER else 9,
+    )
+    lines = ["| run | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for c in cases:
+        held = {r["filter"]: r["held"] for r in c["rows"] if r["held"]}
+        cells = []
+        for n in names:
+            h = held.get(n)
+            cells.append(f"{math.hypot(*h['acc']):.2f} / {h['heading']:+.2f}" if h else "")
+        lines.append(f"| {c['run']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _sim_job(job: tuple) -> dict[str, Any]:
