@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from insgps_ros.graph.align import Aligner
+from insgps_ros.graph.constraints import MotionConstraints
 from insgps_ros.graph.frames import MapFrame, OdomFrame, bias_to_imu, nav_to_odom, odom_to_nav
 from insgps_ros.graph.history import History, Rows
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting, fix_problem
@@ -181,6 +182,7 @@ class FusionComponent:
         self.mounting = Mounting.from_rpy_deg(values["imu.mounting_rpy"])  # type: ignore[arg-type]
         lever = np.asarray(values["gnss.lever_arm"], float)
         self.aligner = Aligner(values, self._fix_covariance, lever)
+        self.constraints = MotionConstraints(values)
         self._navs: History[NavState] = History()  # recent corrected states, for late fixes
         self._rejected_since = math.inf  # first of the current run of gate rejections, s
         self._init_frames()
@@ -240,7 +242,10 @@ class FusionComponent:
                 continue
             if arrays is None:
                 arrays = sample_arrays(samples)
-            k = gate.check_run(arrays.t[i:], arrays.finite[i:])
+            # A run ends with the sample that brings a constraint update (if one is due in it).
+            due = self.constraints.first_due(arrays.t[i:])
+            end = n if due is None else i + due + 1
+            k = gate.check_run(arrays.t[i:end], arrays.finite[i:end])
             if k:
                 self._imu_run(samples, arrays, i, i + k, ins, out)
                 i += k
@@ -270,7 +275,11 @@ class FusionComponent:
         run = samples[a:b]
         sub = SampleArrays(arrays.t[a:b], arrays.f[a:b], arrays.w[a:b], arrays.finite[a:b])
         block = ins.step_block(run, sub)
-        if not self._run_outputs(run, sub, block, out):
+        self.constraints.add_many(sub.t, sub.f, sub.w)
+        if self._run_outputs(run, sub, block, out):
+            if self.constraints.due(sub.t[-1]):
+                out.extend(self._constrain(run[-1]))
+        else:
             window = self._imu_window()
             imu = self._imu
             made = block.per_sample()
@@ -383,6 +392,7 @@ class FusionComponent:
         s = self.mounting.apply(s)
         self._imu.append(s.t, s)
         self._imu.trim(s.t - self._imu_window())
+        self.constraints.add(s.t, np.asarray(s.f_ib_b, float), np.asarray(s.w_ib_b, float))
         if self.internal:
             assert self.ins is not None
             nav = self.ins.step(s)
@@ -724,6 +734,30 @@ class FusionComponent:
         while self._fixes and self._fixes[0].t <= nav.t + STAMP_TOLERANCE:
             out.extend(self._fuse(self._fixes.popleft()))
         out.extend(self._take_velocities())
+        if self.constraints.due(nav.t):
+            out.extend(self._constrain(sample))
+        return out
+
+    def _constrain(self, sample: ImuSample) -> FusionOutput:
+        """Fuse the motion constraints due at the newest state (:mod:`insgps_ros.graph.constraints`).
+
+        Each is an update of its own at the newest state, fed back as a fix is
+        (:meth:`_feed_back`), so that a GNSS outage is bridged with them.
+        """
+        assert self.ekf is not None and self.nav is not None and self.config is not None
+        out = FusionOutput()
+        w = self._w(np.asarray(sample.w_ib_b, float))
+        for m in self.constraints.measurements(self.nav, w, self._w):
+            self.ekf.flush()
+            at = self.nav
+            before = (self.ekf.x.copy(), self.ekf.P.copy(), self.ekf.Phi_since.copy())
+            result = self.ekf.update(m.z, m.H, m.R, self.config.gate_probability)
+            c = self.counters
+            counts = c.constraints_accepted if result.accepted else c.constraints_rejected
+            counts[m.kind] = counts.get(m.kind, 0) + 1
+            if result.accepted:
+                self._record(before, at)
+                out.extend(self._feed_back(at))
         return out
 
     def _bridge_gap(self, gap: float, interval: float) -> None:
@@ -1270,6 +1304,11 @@ class FusionComponent:
             "imu_gaps": str(self.gate.gaps),
             "restarts": str(self.loops),
         }
+        if self.constraints.enabled:
+            for kind in ("nonholonomic", "zero_velocity", "zero_rate"):
+                values[f"{kind}_accepted"] = str(c.constraints_accepted.get(kind, 0))
+                values[f"{kind}_rejected_by_gate"] = str(c.constraints_rejected.get(kind, 0))
+            values["at_rest"] = str(self.nav is not None and self.constraints.at_rest(self.nav)).lower()
         for axis, a, g in zip("xyz", self.b_a, self.b_g, strict=True):
             values[f"accel_bias_{axis}_m_s2"] = f"{a:.3e}"
             values[f"gyro_bias_{axis}_rad_s"] = f"{g:.3e}"

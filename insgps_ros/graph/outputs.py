@@ -238,3 +238,6 @@ class FusionCounters:
     fixes_stale: int = 0
     fixes_jumped: int = 0
     last_nis: float = math.nan
+    #: Motion-constraint updates (``constraints.*``) by kind: nonholonomic, zero_velocity, zero_rate.
+    constraints_accepted: dict[str, int] = field(default_factory=dict)
+    constraints_rejected: dict[str, int] = field(default_factory=dict)

@@ -227,6 +227,71 @@ PARAMETERS: tuple[Param, ...] = (
         (FUSION,),
     ),
     Param(
+        "constraints.nonholonomic",
+        False,
+        "non-holonomic constraint: the lateral and vertical velocity of constraints.lever_arm are near zero "
+        "(a ground vehicle; a vessel with loose sigmas), fused at constraints.rate while moving",
+        (FUSION,),
+    ),
+    Param(
+        "constraints.lateral_sigma",
+        0.1,
+        "m/s, 1-sigma of the constrained point's lateral velocity (vehicle ~0.05-0.1, vessel sway ~0.5)",
+        (FUSION,),
+        True,
+    ),
+    Param(
+        "constraints.vertical_sigma",
+        0.1,
+        "m/s, 1-sigma of its vertical velocity (vehicle ~0.05-0.1, vessel heave ~0.5)",
+        (FUSION,),
+        True,
+    ),
+    Param(
+        "constraints.lever_arm",
+        [0.0, 0.0, 0.0],
+        "m, body FLU: IMU origin to the constrained point (rear axle, pivot point)",
+        (FUSION,),
+    ),
+    Param(
+        "constraints.min_speed",
+        0.3,
+        "m/s, the non-holonomic constraint only above this forward speed (a turn on the spot slides)",
+        (FUSION,),
+        True,
+    ),
+    Param(
+        "constraints.zero_velocity",
+        False,
+        "zero-velocity and zero-rate updates while the IMU detects rest (moored, parked)",
+        (FUSION,),
+    ),
+    Param("constraints.zero_velocity_sigma", 0.02, "m/s, 1-sigma of the velocity at rest", (FUSION,), True),
+    Param("constraints.zero_rate_sigma", 1.0e-3, "rad/s, 1-sigma of the rate at rest", (FUSION,), True),
+    Param(
+        "constraints.rest_accel_std",
+        0.05,
+        "m/s^2: at rest the std of |f| over constraints.rest_window stays below this",
+        (FUSION,),
+        True,
+    ),
+    Param(
+        "constraints.rest_rate",
+        0.02,
+        "rad/s: at rest |w| stays below this over constraints.rest_window",
+        (FUSION,),
+        True,
+    ),
+    Param("constraints.rest_window", 1.0, "s, window of the rest detector", (FUSION,), True),
+    Param(
+        "constraints.rest_max_speed",
+        0.3,
+        "m/s: at rest the filter's speed is below this too (an IMU cannot tell rest from a steady cruise)",
+        (FUSION,),
+        True,
+    ),
+    Param("constraints.rate", 2.0, "Hz, rate of the constraint updates", (FUSION,), True),
+    Param(
         "ins.mode",
         "external",
         "external: use ins_node via /ins/odom; internal: in-process",
@@ -350,7 +415,7 @@ def check_value(name: str, value: Any) -> Value:
         raise ParameterError(f"parameter {name!r} must be one of {', '.join(p.choices)}, got {value!r}")
     if name in _NON_NEGATIVE and isinstance(value, float) and not (math.isnan(value) or value >= 0.0):
         raise ParameterError(f"parameter {name!r} must be >= 0 (NaN: from imu.grade), got {value!r}")
-    if name in ("gnss.lever_arm", "imu.mounting_rpy") and len(value) != 3:
+    if name in ("gnss.lever_arm", "imu.mounting_rpy", "constraints.lever_arm") and len(value) != 3:
         raise ParameterError(f"parameter {name!r} must have 3 elements [x, y, z], got {value!r}")
     if name == "output.rate" and not value >= 0.0:
         raise ParameterError(f"parameter {name!r} must be >= 0 (0: every IMU sample), got {value!r}")
