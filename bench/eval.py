@@ -68,6 +68,7 @@ EXTRA_OUTAGE: tuple[float, float] | None = OUTAGE
 SCENARIOS: dict[str, tuple[tuple[float, float] | None, float | None]] = {
     "harbour_patrol": ((635.0, 695.0), 760.0),
     "sea_trial_60n": (None, None),
+    "coastal_transit": (None, None),
 }
 GRADES = ("tactical", "industrial", "consumer")
 #: Sensors of the evaluation that are not presets: name -> (the filter's imu.grade, ImuErrorModel fields

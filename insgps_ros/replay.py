@@ -32,7 +32,7 @@ from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.history import Rows
 from insgps_ros.graph.imu_sim import ImuSimComponent
-from insgps_ros.graph.ins import InsComponent, SampleArrays
+from insgps_ros.graph.ins import InsComponent
 from insgps_ros.graph.msgs import (
     fix_from_msg,
     fix_to_msg,
@@ -57,6 +57,7 @@ from insgps_ros.graph.types import (
     STAMPS,
     ImuSample,
     Odom,
+    SampleArrays,
     t_to_ns,
 )
 from insgps_ros.nav.loosely_coupled import FilterConfig

@@ -12,8 +12,8 @@ import pytest
 from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
-from insgps_ros.graph.ins import sample_arrays
 from insgps_ros.graph.params import parse
+from insgps_ros.graph.types import sample_arrays
 from insgps_ros.nav.constraints import (
     StationaryDetector,
     nonholonomic_measurement,

@@ -68,6 +68,10 @@ class MotionConstraints:
             float(values["constraints.rest_accel_std"]),
             float(values["constraints.rest_rate"]),
         )
+        self.current_time = float(values["constraints.current_time"])
+        #: Water current (ECEF, horizontal, m/s) the non-holonomic constraint takes out of the
+        #: velocity over ground: zero, or the one seen while GNSS is fused (``constraints.current_time``).
+        self.current_e = np.zeros(3)
         #: Stamp of the next update, s (the first sample at or after it brings it).
         self.next_t = -math.inf
 
@@ -93,13 +97,31 @@ class MotionConstraints:
         k = int(np.searchsorted(t, self.next_t - _TOLERANCE))
         return k if k < len(t) else None
 
+    def _track_current(self, nav: NavState) -> None:
+        """First-order average (``constraints.current_time``) of the horizontal velocity off the keel.
+
+        What the GNSS-aided solution moves over ground beside the body's x axis,
+        in the local level, is the water's (a vessel's leeway is small): an
+        earth-fixed current, which an outage does not change.
+        """
+        up = nav.r_e / math.sqrt(float(nav.r_e @ nav.r_e))
+        v_h = nav.v_e - (nav.v_e @ up) * up
+        x_h = nav.C_b_e[:, 0] - (nav.C_b_e[:, 0] @ up) * up
+        x_h /= math.sqrt(float(x_h @ x_h))
+        off_keel = v_h - (v_h @ x_h) * x_h
+        self.current_e += min(1.0, 1.0 / (self.rate * self.current_time)) * (off_keel - self.current_e)
+
     def at_rest(self, nav: NavState) -> bool:
         """True if the zero updates apply: the IMU still and the filter's speed below the limit."""
         speed = math.sqrt(float(nav.v_e @ nav.v_e))
         return self.zero_velocity and speed <= self.rest_max_speed and self.detector.stationary
 
     def measurements(
-        self, nav: NavState, w_ib_b: NDArray, compensate: Callable[[NDArray], NDArray]
+        self,
+        nav: NavState,
+        w_ib_b: NDArray,
+        compensate: Callable[[NDArray], NDArray],
+        gnss_fused: bool = False,
     ) -> list[ConstraintMeasurement]:
         """The constraints to fuse at ``nav`` (call when :meth:`due`); schedules the next update.
 
@@ -111,6 +133,8 @@ class MotionConstraints:
             Its bias-corrected angular rate, rad/s.
         compensate : callable
             Raw body-frame rate -> bias-corrected (for the rest window's mean rate).
+        gnss_fused : bool
+            Fixes are being fused (no outage): the drift follows the solution.
         """
         self.next_t = (math.floor(nav.t * self.rate + _TOLERANCE) + 1.0) / self.rate
         if self.at_rest(nav):
@@ -121,6 +145,9 @@ class MotionConstraints:
                 ConstraintMeasurement("zero_rate", z_w, H_w, self.R_zaru),
             ]
         if self.nonholonomic and abs(float(nav.C_b_e[:, 0] @ nav.v_e)) >= self.min_speed:
-            z, H = nonholonomic_measurement(nav, w_ib_b, self.lever_arm)
+            if self.current_time > 0.0 and gnss_fused:
+                self._track_current(nav)
+            through_water = NavState(nav.t, nav.r_e, nav.v_e - self.current_e, nav.C_b_e)
+            z, H = nonholonomic_measurement(through_water, w_ib_b, self.lever_arm)
             return [ConstraintMeasurement("nonholonomic", z, H, self.R_nhc)]
         return []

@@ -44,7 +44,7 @@ from insgps_ros.graph.constraints import MotionConstraints
 from insgps_ros.graph.frames import MapFrame, OdomFrame, bias_to_imu, nav_to_odom, odom_to_nav
 from insgps_ros.graph.history import History, Rows
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting, fix_problem
-from insgps_ros.graph.ins import STAMP_TOLERANCE, InsComponent, SampleArrays, StateBlock, sample_arrays
+from insgps_ros.graph.ins import STAMP_TOLERANCE, InsComponent, StateBlock
 from insgps_ros.graph.outputs import EpochRecord, FusedRun, FusedState, FusionCounters, FusionOutput, InsRun
 from insgps_ros.graph.params import ParameterError, Value, imu_error_states, imu_noise
 from insgps_ros.graph.types import (
@@ -60,6 +60,8 @@ from insgps_ros.graph.types import (
     ImuSample,
     Odom,
     PoseStamped,
+    SampleArrays,
+    sample_arrays,
 )
 from insgps_ros.nav.chi2 import chi2_threshold
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
@@ -214,8 +216,9 @@ class FusionComponent:
         """Many ``/imu/data`` samples in arrival order: what :meth:`on_imu` of each gives, in one output.
 
         With the INS hosted (``ins.mode: internal`` or ``share_ins``), the
-        filter aligned, the mounting the identity and no fix waiting for its
-        state, the samples the gate passes plainly are integrated by the INS in
+        filter aligned and no fix waiting for its state, the samples the gate
+        passes plainly (rotated into the body frame as arrays, and as samples
+        made on access) are integrated by the INS in
         one call (:meth:`InsComponent.step_block`; no correction can come
         between them) and then go through the filter one by one as in
         :meth:`on_imu`; any other sample is :meth:`on_imu`'s. ``arrays``: the
@@ -225,6 +228,7 @@ class FusionComponent:
         out = FusionOutput()
         n, i = len(samples), 0
         gate = self.gate
+        body: tuple[Sequence[ImuSample], SampleArrays] | None = None  # the samples in the body frame
         while i < n:
             ins = self.ins
             if not (
@@ -235,19 +239,20 @@ class FusionComponent:
                 and not self._early
                 and not self._fixes
                 and not self._velocities
-                and self.mounting.identity
             ):
                 out.extend(self.on_imu(samples[i]))
                 i += 1
                 continue
             if arrays is None:
                 arrays = sample_arrays(samples)
+            if body is None:
+                body = self.mounting.apply_block(samples, arrays)
             # A run ends with the sample that brings a constraint update (if one is due in it).
             due = self.constraints.first_due(arrays.t[i:])
             end = n if due is None else i + due + 1
             k = gate.check_run(arrays.t[i:end], arrays.finite[i:end])
             if k:
-                self._imu_run(samples, arrays, i, i + k, ins, out)
+                self._imu_run(*body, i, i + k, ins, out)
                 i += k
             if i < n:  # a sample the gate does not pass plainly (or one after a gap): as on_imu
                 gaps, s = gate.gaps, samples[i]  # (a host's samples may be made on access: once)
@@ -306,7 +311,6 @@ class FusionComponent:
             len(block.runs) != 1  # (the states of one integration: arrays, no state objects)
             or block.states
             or len(block.runs[0][0]) != n
-            or self.s_g is not None
             or self.odom_frame is not None
             or float(self.values["output.rate"]) > 0.0
         ):
@@ -322,10 +326,9 @@ class FusionComponent:
         C_prev = np.concatenate([prev.C_b_e[None], C_a[:-1]])
         r_prev = np.concatenate([prev.r_e[None], r_a[:-1]])
         P9 = self.ekf.P[:9, :9].copy()
-        propagated = self.ekf.predict_many(
-            C_prev, r_prev, compensate(sub.f, self.b_a, self.s_a), tau_a.tolist()
-        )
         w = self._w(sub.w)
+        f = compensate(sub.f, self.b_a, self.s_a)
+        propagated = self.ekf.predict_many(C_prev, r_prev, f, tau_a.tolist(), w if self.ekf.n_scale else None)
         v = self.values
         gyro_sigma = self.config.noise.gyroscope_noise_density / math.sqrt(self._dt)
         service, base, map_frame, frame = (
@@ -614,7 +617,7 @@ class FusionComponent:
     def _w(self, w_raw: NDArray) -> NDArray:
         """Angular rate compensated with the current gyro estimates (bias, scale, misalignment), rad/s."""
         if self._G_g is not None:
-            return self._G_g @ (w_raw - self.b_g)
+            return (w_raw - self.b_g) @ self._G_g.T  # (one sample or rows of samples)
         return compensate(w_raw, self.b_g, self.s_g)
 
     def _integrate(self, nav: NavState, s: ImuSample) -> NavState:
@@ -747,7 +750,8 @@ class FusionComponent:
         assert self.ekf is not None and self.nav is not None and self.config is not None
         out = FusionOutput()
         w = self._w(np.asarray(sample.w_ib_b, float))
-        for m in self.constraints.measurements(self.nav, w, self._w):
+        fused = self._gnss_age() <= OUTAGE_AFTER
+        for m in self.constraints.measurements(self.nav, w, self._w, fused):
             self.ekf.flush()
             at = self.nav
             before = (self.ekf.x.copy(), self.ekf.P.copy(), self.ekf.Phi_since.copy())

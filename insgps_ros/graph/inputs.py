@@ -22,7 +22,14 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from insgps_ros.graph.types import COVARIANCE_TYPE_UNKNOWN, STATUS_FIX, GnssFix, ImuSample
+from insgps_ros.graph.history import Rows
+from insgps_ros.graph.types import (
+    COVARIANCE_TYPE_UNKNOWN,
+    STATUS_FIX,
+    GnssFix,
+    ImuSample,
+    SampleArrays,
+)
 from insgps_ros.nav.rotation import dcm_to_quat, euler_to_dcm, quat_to_dcm
 
 OK, INVALID, DUPLICATE, BACKWARD, LOOP = "ok", "invalid", "duplicate", "backward", "loop"
@@ -174,6 +181,16 @@ class Mounting:
     def identity(self) -> bool:
         """True if the IMU axes are the body axes."""
         return bool(np.allclose(self.C_imu_b, np.eye(3), atol=1e-12))
+
+    def apply_block(
+        self, samples: Sequence[ImuSample], arrays: SampleArrays
+    ) -> tuple[Sequence[ImuSample], SampleArrays]:
+        """:meth:`apply` of many samples: the arrays rotated at once, the samples rotated on access."""
+        if self.identity:
+            return samples, arrays
+        C = self.C_imu_b
+        rotated = SampleArrays(arrays.t, arrays.f @ C.T, arrays.w @ C.T, arrays.finite)
+        return Rows(self.apply, samples), rotated
 
     def apply(self, s: ImuSample) -> ImuSample:
         """The sample resolved in the body frame (and its orientation, if any, of the body)."""

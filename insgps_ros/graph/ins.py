@@ -24,7 +24,7 @@ from insgps_ros.graph.frames import nav_to_odom, odom_to_nav
 from insgps_ros.graph.history import History, Rows
 from insgps_ros.graph.inputs import LOOP, OK, ImuGate, Mounting
 from insgps_ros.graph.params import Value
-from insgps_ros.graph.types import ImuSample, Odom
+from insgps_ros.graph.types import ImuSample, Odom, SampleArrays, sample_arrays
 from insgps_ros.nav.strapdown import NavState, integrate, mechanise
 
 #: Stamps closer than this are the same instant, s (float stamps near Unix time resolve ~0.24 us).
@@ -84,35 +84,6 @@ class StateBlock:
             for i, t, r, v, C, w in zip(index, ts, r_e, v_e, C_b_e, w_ib_b, strict=True)
         ]
         return sorted([*zip(self.index, self.states, self.w_ib_b, strict=True), *made], key=lambda x: x[0])
-
-
-@dataclass(frozen=True)
-class SampleArrays:
-    """IMU samples as arrays (:func:`sample_arrays`).
-
-    Attributes
-    ----------
-    t : ndarray, shape (N,)
-        Stamps, s.
-    f, w : ndarray, shape (N, 3)
-        Specific force (m/s^2) and angular rate (rad/s), the samples' frame.
-    finite : ndarray of bool, shape (N,)
-        True where the stamp and the six values are finite.
-    """
-
-    t: NDArray
-    f: NDArray
-    w: NDArray
-    finite: NDArray
-
-
-def sample_arrays(samples: Sequence[ImuSample]) -> SampleArrays:
-    """The stamps and values of ``samples`` as arrays (for the block paths of the components)."""
-    t = np.array([s.t for s in samples], float)
-    f = np.array([s.f_ib_b for s in samples], float).reshape(-1, 3)
-    w = np.array([s.w_ib_b for s in samples], float).reshape(-1, 3)
-    finite = np.isfinite(t) & np.isfinite(f).all(axis=1) & np.isfinite(w).all(axis=1)
-    return SampleArrays(t, f, w, finite)
 
 
 @dataclass
@@ -216,9 +187,9 @@ class InsComponent:
 
         The same screening, buffer and states as :meth:`step` one sample at a
         time; a free INS keeps no buffer once initialised (it ignores every
-        later correction, so nothing would re-integrate it). Before
-        initialisation, with a mounting rotation, or from a loop on, the
-        samples go through :meth:`step` one by one.
+        later correction, so nothing would re-integrate it). With a mounting
+        rotation the arrays are rotated at once. Before initialisation, or from
+        a loop on, the samples go through :meth:`step` one by one.
 
         Parameters
         ----------
@@ -234,8 +205,9 @@ class InsComponent:
         """
         block = StateBlock([], [], [])
         n, i = len(samples), 0
+        body: SampleArrays | None = None  # the arrays in the body frame
         while i < n:
-            if self.nav is None or self.mounting is not self._checked_mounting or self._rotate:
+            if self.nav is None or self.mounting is not self._checked_mounting:
                 state = self.step(samples[i])
                 if state is not None:
                     block.add(i, state, self.w_ib_b)
@@ -243,11 +215,13 @@ class InsComponent:
                 continue
             if arrays is None:
                 arrays = sample_arrays(samples)
+            if body is None:
+                body = self.mounting.apply_block(samples, arrays)[1]
             t = arrays.t
             # The samples the gate passes plainly, newer than the state: one integration.
             k = self.gate.check_run(t[i:], arrays.finite[i:]) if t[i] > self.nav.t else 0
             if k:
-                self._integrate_run(arrays, i, i + k, block)
+                self._integrate_run(body, i, i + k, block)
                 i += k
             if i < n:  # a sample the gate does not pass plainly (or not newer): as step() does
                 s = samples[i]  # (a host's samples may be made on access: once)

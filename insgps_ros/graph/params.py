@@ -254,6 +254,14 @@ PARAMETERS: tuple[Param, ...] = (
         (FUSION,),
     ),
     Param(
+        "constraints.current_time",
+        0.0,
+        "s: a vessel's constraint is on its velocity through the water: the water current (horizontal, "
+        "earth-fixed) is averaged over this time while GNSS is fused and held through an outage; "
+        "0: no current (a ground vehicle)",
+        (FUSION,),
+    ),
+    Param(
         "constraints.min_speed",
         0.3,
         "m/s, the non-holonomic constraint only above this forward speed (a turn on the spot slides)",
@@ -417,6 +425,8 @@ def check_value(name: str, value: Any) -> Value:
         raise ParameterError(f"parameter {name!r} must be >= 0 (NaN: from imu.grade), got {value!r}")
     if name in ("gnss.lever_arm", "imu.mounting_rpy", "constraints.lever_arm") and len(value) != 3:
         raise ParameterError(f"parameter {name!r} must have 3 elements [x, y, z], got {value!r}")
+    if name == "constraints.current_time" and not value >= 0.0:
+        raise ParameterError(f"parameter {name!r} must be >= 0 (0: constrain to zero), got {value!r}")
     if name == "output.rate" and not value >= 0.0:
         raise ParameterError(f"parameter {name!r} must be >= 0 (0: every IMU sample), got {value!r}")
     if name == "spin_period" and not 0.0 <= value <= 1.0:

@@ -473,3 +473,32 @@ class PoseStamped:
     position: NDArray
     orientation_xyzw: NDArray
     cov: NDArray
+
+
+@dataclass(frozen=True)
+class SampleArrays:
+    """IMU samples as arrays (:func:`sample_arrays`).
+
+    Attributes
+    ----------
+    t : ndarray, shape (N,)
+        Stamps, s.
+    f, w : ndarray, shape (N, 3)
+        Specific force (m/s^2) and angular rate (rad/s), the samples' frame.
+    finite : ndarray of bool, shape (N,)
+        True where the stamp and the six values are finite.
+    """
+
+    t: NDArray
+    f: NDArray
+    w: NDArray
+    finite: NDArray
+
+
+def sample_arrays(samples: Sequence[ImuSample]) -> SampleArrays:
+    """The stamps and values of ``samples`` as arrays (for the block paths of the components)."""
+    t = np.array([s.t for s in samples], float)
+    f = np.array([s.f_ib_b for s in samples], float).reshape(-1, 3)
+    w = np.array([s.w_ib_b for s in samples], float).reshape(-1, 3)
+    finite = np.isfinite(t) & np.isfinite(f).all(axis=1) & np.isfinite(w).all(axis=1)
+    return SampleArrays(t, f, w, finite)

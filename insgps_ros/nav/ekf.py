@@ -40,7 +40,6 @@ from insgps_ros.nav.error_model import (
     bias_instability_density,
     ins_noise_density,
     scale_factor_coupling,
-    transition_matrix,
 )
 from insgps_ros.nav.imu_gaps import MotionHistory, gap_covariance
 from insgps_ros.nav.imu_model import ImuErrorStates, ImuNoise
@@ -251,30 +250,34 @@ class ErrorStateEKF:
                 lengths.append(acc)
                 acc = 0.0
         a = 0
-        if ends and not (self.n_scale or self.n_gm):
+        if ends:
             # The interval means of every closed interval at once (the first one adds what came before).
             b = ends[-1] + 1
             starts = [0, *(e + 1 for e in ends[:-1])]
+            spans = list(zip(starts, ends, strict=True))
             tC = np.asarray(tau[:b], float)[:, None, None] * C_b_e[:b]
-            tf = (tC @ f_ib_b[:b, :, None])[:, :, 0]
-            # (sums in sample order, as _accumulate's: np.add.reduceat adds in another)
-            C_sum = np.array([tC[i : j + 1].sum(axis=0) for i, j in zip(starts, ends, strict=True)])
-            f_sum = np.array([tf[i : j + 1].sum(axis=0) for i, j in zip(starts, ends, strict=True)])
-            C_sum[0] = self._acc_C + C_sum[0]
-            f_sum[0] = self._acc_f_e + f_sum[0]
+
+            def sums(x: NDArray, before: NDArray) -> NDArray:
+                # (in sample order, as _accumulate's: np.add.reduceat adds in another)
+                out = np.array([x[i : j + 1].sum(axis=0) for i, j in spans])
+                out[0] = before + out[0]
+                return out
+
+            C_sum = sums(tC, self._acc_C)
+            f_sum = sums((tC @ f_ib_b[:b, :, None])[:, :, 0], self._acc_f_e)
             C0 = [C_b_e[0] if self._acc_C0 is None else self._acc_C0, *(C_b_e[k] for k in starts[1:])]
             T = np.array(lengths)
-            Ps = self._propagate(T, C_sum / T[:, None, None], f_sum / T[:, None], r_e[ends], C0)
+            extra = None
+            if self.n_scale:
+                # Scale-factor (and misalignment) columns of F: the interval means of C diag(f), C diag(w).
+                w = np.zeros((b, 3)) if w_ib_b is None else np.asarray(w_ib_b, float)[:b]
+                Cf = sums(tC * f_ib_b[:b, None, :], self._acc_Cf)
+                Cw = sums(tC * w[:, None, :], self._acc_Cw)
+                Cm = sums(tC[:, :, MISALIGNMENT[0]] * w[:, None, MISALIGNMENT[1]], self._acc_Cm)
+                extra = (Cf, Cw, Cm)
+            Ps = self._propagate(T, C_sum / T[:, None, None], f_sum / T[:, None], r_e[ends], C0, extra)
             out = list(zip(ends, Ps, strict=True))
             a = b
-        else:
-            for j, length in zip(ends, lengths, strict=True):
-                self._accumulate(
-                    C_b_e[a : j + 1], r_e[a : j + 1], f_ib_b[a : j + 1], tau[a : j + 1], w_ib_b, a, length
-                )
-                self.flush()
-                out.append((j, self.P))
-                a = j + 1
         if a < len(tau):
             self._accumulate(C_b_e[a:], r_e[a:], f_ib_b[a:], tau[a:], w_ib_b, a, acc)
         return out
@@ -306,19 +309,29 @@ class ErrorStateEKF:
         if tau <= 0.0:
             return
         C0 = self._acc_C0
+        extra = (self._acc_Cf[None], self._acc_Cw[None], self._acc_Cm[None]) if self.n_scale else None
         self._propagate(
-            np.array([tau]), (self._acc_C / tau)[None], (self._acc_f_e / tau)[None], self._acc_r_e[None], [C0]
+            np.array([tau]),
+            (self._acc_C / tau)[None],
+            (self._acc_f_e / tau)[None],
+            self._acc_r_e[None],
+            [C0],
+            extra,
         )
 
     def _propagate(
-        self, tau: NDArray, C_mean: NDArray, f_e: NDArray, r_e: NDArray, C0: list[NDArray | None]
+        self,
+        tau: NDArray,
+        C_mean: NDArray,
+        f_e: NDArray,
+        r_e: NDArray,
+        C0: list[NDArray | None],
+        scale_sums: tuple[NDArray, NDArray, NDArray] | None = None,
     ) -> list[NDArray]:
         """Propagate the covariance over ``K`` consecutive intervals (Groves eq. 14.72, 14.81, 3.14-3.15).
 
         ``F``, ``Phi`` and ``Q`` of every interval are made at once; ``x``, ``P`` and
-        :attr:`Phi_since` are then carried through them. With the scale-factor or
-        Gauss-Markov bias states, ``K`` is 1 (their ``F`` columns come from the
-        accumulators of the one interval).
+        :attr:`Phi_since` are then carried through them.
 
         Parameters
         ----------
@@ -332,6 +345,10 @@ class ErrorStateEKF:
             ECEF position at the end of each interval, m.
         C0 : list of ndarray
             Attitude at the start of each interval (motion history).
+        scale_sums : tuple of ndarray, optional
+            With the scale-factor states: the interval sums of ``tau C diag(f_b)``
+            (K, 3, 3), ``tau C diag(w_b)`` (K, 3, 3) and, per misalignment element
+            ``(i, j)``, ``tau C[:, i] w_j`` (K, 3, 6).
 
         Returns
         -------
@@ -356,9 +373,12 @@ class ErrorStateEKF:
         self._acc_C = np.zeros((3, 3))
         self._acc_f_e = np.zeros(3)
         self._acc_C0 = None
+        self._acc_Cf = np.zeros((3, 3))
+        self._acc_Cw = np.zeros((3, 3))
+        self._acc_Cm = np.zeros((3, 6))
         t3 = tau[:, None, None]
         if self.n_scale or self.n_gm:
-            Phi = self._transition_with_scale(F[0], tau_l[0], C_mean[0])[None]
+            Phi = self._transitions_extended(F, tau, C_mean, scale_sums)
         else:
             Ft = F * t3
             Phi = np.repeat(np.eye(n)[None], K, axis=0)
@@ -384,43 +404,55 @@ class ErrorStateEKF:
         self.x, self.P, self.Phi_since = x, P, since
         return out
 
-    def _transition_with_scale(self, F15: NDArray, tau: float, C_b_e: NDArray | None = None) -> NDArray:
-        """``Phi`` (Groves eq. 14.72) of the INS states with the scale-factor and bias-state columns of ``F``.
+    def _transitions_extended(
+        self,
+        F15: NDArray,
+        tau: NDArray,
+        C_mean: NDArray,
+        scale_sums: tuple[NDArray, NDArray, NDArray] | None,
+    ) -> NDArray:
+        """``Phi`` (Groves eq. 14.72) of ``K`` intervals, with the scale-factor and bias-state columns of F.
 
-        The GNSS states' block is set by :meth:`flush` (exact Gauss-Markov). The
-        Gauss-Markov bias states enter as the biases do (``-C_b_e``, Groves eq. 14.48)
-        and decay with ``exp(-tau / T)`` (eq. 14.90).
+        The scale-factor errors enter as :func:`~insgps_ros.nav.error_model.scale_factor_coupling`
+        (the interval means of ``C diag(f)`` and ``C diag(w)``), the misalignments as
+        ``psi_dot = -C dM_g w`` (element ``(i, j)``: ``-C[:, i] w_j``), the Gauss-Markov
+        bias states as the biases do (``-C_b_e``, Groves eq. 14.48), decaying with
+        ``exp(-tau / T)`` (eq. 14.90, exact). The GNSS states' block is set by the caller.
+
+        Returns
+        -------
+        ndarray, shape (K, n, n)
         """
-        ins = np.r_[0:N_INS_STATES, self.SA.start : self.n]  # INS, scale and bias states
-        F = np.zeros((len(ins), len(ins)))
-        F[:N_INS_STATES, :N_INS_STATES] = F15
+        K, n = len(tau), self.n
+        ins = np.r_[0:N_INS_STATES, self.SA.start : n]  # INS, scale and bias states
+        m = len(ins)
         o = N_INS_STATES - self.SA.start  # offset of the states after the INS ones in ``ins``
 
         def at(sl: slice) -> slice:
             return slice(sl.start + o, sl.stop + o)
 
-        if self.n_scale:
-            F_v_sa, F_psi_sg = scale_factor_coupling(self._acc_Cf / tau, self._acc_Cw / tau)
-            self._acc_Cf = np.zeros((3, 3))
-            self._acc_Cw = np.zeros((3, 3))
-            F[DV, at(self.SA)] = F_v_sa
-            F[PSI, at(self.SG)] = F_psi_sg
+        F = np.zeros((K, m, m))
+        F[:, :N_INS_STATES, :N_INS_STATES] = F15
+        t3 = tau[:, None, None]
+        if self.n_scale and scale_sums is not None:
+            Cf, Cw, Cm = scale_sums
+            F_v_sa, F_psi_sg = scale_factor_coupling(Cf / t3, Cw / t3)
+            F[:, DV, at(self.SA)] = F_v_sa
+            F[:, PSI, at(self.SG)] = F_psi_sg
             if self.n_scale == 12:
-                # psi_dot = -C_b_e dM_g w: element (i, j) of the gyro error matrix enters as -C[:, i] w_j.
-                F[PSI, at(self.MG)] = -self._acc_Cm / tau
-                self._acc_Cm = np.zeros((3, 6))
+                F[:, PSI, at(self.MG)] = -Cm / t3
         if self.n_gm:
-            C = -F15[DV, BA] if C_b_e is None else C_b_e
-            F[DV, at(self.GA)] = -C
-            F[PSI, at(self.GG)] = -C
+            F[:, DV, at(self.GA)] = -C_mean
+            F[:, PSI, at(self.GG)] = -C_mean
             for sl, _, T in self._gm:
                 if math.isfinite(T) and T > 0.0:
-                    F[at(sl), at(sl)] = -_I3 / T
-        Phi = np.eye(self.n)
-        Phi[np.ix_(ins, ins)] = transition_matrix(F, tau)
+                    F[:, at(sl), at(sl)] = -_I3 / T
+        Ft = F * t3
+        Phi = np.repeat(np.eye(n)[None], K, axis=0)
+        Phi[:, ins[:, None], ins[None, :]] = np.eye(m) + Ft + 0.5 * (Ft @ Ft)  # (transition_matrix)
         for sl, _, T in self._gm:
             if math.isfinite(T) and T > 0.0:
-                Phi[sl, sl] = math.exp(-tau / T) * _I3  # exact (Groves eq. 14.90)
+                Phi[:, sl, sl] = np.exp(-tau / T)[:, None, None] * _I3  # exact (Groves eq. 14.90)
         return Phi
 
     def add_imu_gap(self, gap: float, noise: NDArray | None = None) -> None:

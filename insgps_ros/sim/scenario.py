@@ -12,6 +12,7 @@ A scenario file (angles in deg and deg/s, the rest SI)::
       - {start: 55, end: 65, yaw_rate: 10.0}           # deg/s, positive turns left
     waves:                        # wave-induced motion: one entry per component
       - {period: 8.0, roll: 4.0, pitch: 1.5, heave: 0.5, phase: 0.0}
+    current: {east: 0.3, north: -0.1}  # m/s, water current: over ground = through the water + this
     lever_arm: [0.0, 0.0, 2.5]    # m, IMU origin -> antenna, body FLU
     imu_mounting_rpy: [0, 0, 0]   # deg, the IMU's roll, pitch, yaw in the body frame
     imu: {grade: industrial}       # bias_instability: true adds the grade's Gauss-Markov bias
@@ -182,6 +183,7 @@ def scenario_from_dict(d: dict[str, Any]) -> Scenario:
         speed=float(start.get("speed", 0.0)),
         pulses=pulses,
         waves=waves,
+        current=(float(d.get("current", {}).get("east", 0.0)), float(d.get("current", {}).get("north", 0.0))),
     )
     gnss = dict(d.get("gnss", {}))
     gnss["outages"] = tuple(tuple(float(x) for x in o) for o in gnss.get("outages", ()))

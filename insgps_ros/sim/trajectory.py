@@ -101,6 +101,9 @@ class MotionProfile:
         Manoeuvres.
     waves : tuple of Wave
         Wave-induced motion.
+    current : tuple of float
+        Water current (east, north), m/s: the vessel's velocity over ground is its
+        velocity through the water (surge and sway, along and across its keel) plus this.
     """
 
     duration: float
@@ -112,6 +115,7 @@ class MotionProfile:
     speed: float = 0.0
     pulses: tuple[Pulse, ...] = ()
     waves: tuple[Wave, ...] = field(default_factory=tuple)
+    current: tuple[float, float] = (0.0, 0.0)
 
 
 @dataclass
@@ -190,7 +194,8 @@ def make_trajectory(profile: MotionProfile) -> Truth:
     v = _cumtrapz(a_sway, dt)
     roll, pitch, heave, heave_rate = _waves(profile, t)
     cy, sy = np.cos(yaw), np.sin(yaw)
-    v_n = np.stack([cy * u - sy * v, sy * u + cy * v, heave_rate], axis=-1)
+    c_e, c_n = profile.current
+    v_n = np.stack([cy * u - sy * v + c_e, sy * u + cy * v + c_n, heave_rate], axis=-1)
 
     # Geodetic position for the ENU -> ECEF rotation of the velocity (first pass).
     R_N, R_E = radii_of_curvature(profile.lat)
