@@ -20,7 +20,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-jazzy-$(ROS)
 
-.PHONY: venv test demo bench faults eval lint clean
+.PHONY: venv test demo bench faults eval eval-real lint clean
 
 $(STAMP): requirements.txt requirements-dev.txt requirements-ros.txt requirements-cluster.txt setup.py
 	@test -n "$(PYTHON)" || { echo "make: no Python 3.12 found (ROS 2 Jazzy's Python): install it" \
@@ -63,6 +63,12 @@ faults: $(STAMP)
 SEEDS ?= 20
 eval: $(STAMP)
 	nice -n 5 $(BIN)/python bench/eval.py --seeds $(SEEDS) --budget --json bench/eval_results.json
+
+# `make eval-real`: outages cut into the real recordings of ../shared/data (and BAGS="BAG:PARAMS ..."),
+# bridged against the withheld fixes beside the hold and constant-velocity baselines (issue 23; a few minutes).
+BAGS ?=
+eval-real: $(STAMP)
+	$(BIN)/python bench/eval_real.py $(BAGS) --json bench/eval_real.json --plot docs
 
 # `make lint`: ruff over everything, and mypy over the rclpy layer (insgps_ros/ros) against the
 # real Jazzy rclpy in .venv.

@@ -27,6 +27,7 @@ Usage::
     python bench/eval_real.py                       # every recording of RECORDINGS found
     python bench/eval_real.py BAG:PARAMS [...]      # your own (PARAMS: a ROS 2 parameter file)
     python bench/eval_real.py --durations 30 --json bench/eval_real.json --plot docs/
+    python bench/eval_real.py --set constraints.nonholonomic=false   # the same without the constraint
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import yaml
 from numpy.typing import NDArray
 
 from insgps_ros.bag import BagReader, BagWriter
@@ -151,8 +153,17 @@ def baselines(fixes: Fixes, t0: float, t: NDArray) -> tuple[NDArray, NDArray]:
     return hold, p_last + np.outer(t - tb[-1], v)
 
 
-def evaluate(recording: str, bag: str, params: str, start: float, duration: float) -> OutageResult:
-    """Cut one outage into ``bag``, replay it with ``params`` and compare with the withheld fixes."""
+def with_overrides(params: str, overrides: dict[str, object], path: Path) -> Path:
+    """A parameter file at ``path``: the values of ``params`` for the fusion, then ``overrides``."""
+    values = {**load_params(params, FUSION), **overrides}
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": values}}))
+    return path
+
+
+def evaluate(
+    recording: str, bag: str, params: str, start: float, duration: float, overrides: dict | None = None
+) -> OutageResult:
+    """Cut one outage into ``bag``, replay it with ``params`` (and ``overrides``), compare with the fixes."""
     values = load_params(params, FUSION)
     topic = str(values["gnss_topic"])
     with BagReader(bag) as r:
@@ -161,6 +172,8 @@ def evaluate(recording: str, bag: str, params: str, start: float, duration: floa
     a, b = t_bag + start, t_bag + start + duration
     work = Path(tempfile.mkdtemp(prefix="insgps_eval_real_"))
     try:
+        if overrides:
+            params = str(with_overrides(params, overrides, work / "params.yaml"))
         cut_bag(bag, work / "in", topic, a, b)
         replay_bag(work / "in", work / "out", params)
         fused, _ = read_fixes(work / "out", "/gps/filtered", frame)
@@ -261,7 +274,7 @@ def plot(results: list[OutageResult], path: Path) -> None:
     save_figure(fig, path)
 
 
-def _job(args: tuple[str, str, str, float, float]) -> OutageResult:
+def _job(args: tuple[str, str, str, float, float, dict]) -> OutageResult:
     return evaluate(*args)
 
 
@@ -274,9 +287,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first", type=float, default=FIRST, help="first outage start after the bag's start, s")
     ap.add_argument("--step", type=float, default=STEP, help="between outage starts, s")
     ap.add_argument("-j", "--jobs", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a parameter of every recording (YAML value), e.g. constraints.nonholonomic=false",
+    )
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument("--plot", type=Path, default=None, help="write eval_real_<recording>.png into this dir")
     args = ap.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"eval_real: --set takes KEY=VALUE, got {item!r}")
+        overrides[key] = yaml.safe_load(value)
     jobs = []
     for name, bag, params in recordings(args.recordings):
         with BagReader(bag) as r:
@@ -284,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
         for duration in args.durations:
             start = args.first
             while start + duration <= length - 1.0:
-                jobs.append((name, bag, params, start, duration))
+                jobs.append((name, bag, params, start, duration, overrides))
                 start += args.step
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         results = list(pool.map(_job, jobs))

@@ -4,11 +4,14 @@ and the fusion with them: same outputs on the block and per-sample paths, and an
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from insgps_ros.bag import BagReader
 from insgps_ros.graph.fusion import FusionComponent
 from insgps_ros.graph.gps_sim import GpsSimComponent
 from insgps_ros.graph.imu_sim import ImuSimComponent
@@ -156,3 +159,26 @@ def test_the_nonholonomic_constraint_bridges_an_outage(straight_run):
         e = ecef_to_enu(np.array([r[k], truth]), straight_run.truth.r_e[0])
         err[name] = math.hypot(*(e[0, :2] - e[1, :2]))
     assert err["on"] < 0.7 * err["off"], err
+
+
+ROOT = Path(__file__).resolve().parents[1]
+HUSKY = ROOT.parent / "shared" / "data" / "husky_gps_imu"
+sys.path.insert(0, str(ROOT / "bench"))
+
+
+@pytest.mark.skipif(not HUSKY.exists(), reason="../shared/data/husky_gps_imu not here")
+def test_eval_real_cuts_an_outage_into_the_husky_recording_and_bridges_it(tmp_path):
+    """make eval-real's measurement on one cut: the withheld fixes are the reference, the replay with
+    config/husky.yaml (non-holonomic constraint) ends the 30 s outage closer than both baselines."""
+    from eval_real import cut_bag, evaluate, read_fixes
+
+    fixes, _ = read_fixes(HUSKY, "/fix")
+    with BagReader(HUSKY) as r:
+        t0 = r.start_ns * 1e-9
+    dropped = cut_bag(HUSKY, tmp_path / "cut", "/fix", t0 + 250.0, t0 + 280.0)
+    assert dropped == int(((fixes.t >= t0 + 250.0) & (fixes.t < t0 + 280.0)).sum()) > 60
+    assert len(read_fixes(tmp_path / "cut", "/fix")[0].t) == len(fixes.t) - dropped
+    r = evaluate("husky", str(HUSKY), str(ROOT / "config" / "husky.yaml"), 250.0, 30.0)
+    assert r.fixes == dropped
+    assert r.end_h < 5.0 and r.end_h < r.cv_end_h and r.end_h < r.hold_end_h, r
+    assert r.misleading_s == 0.0 and 0.1 < r.nees_h < 3.0, r

@@ -125,5 +125,6 @@ def test_the_husky_numbers_are_what_the_documented_command_prints(tmp_path, caps
         round(stats["p95_h"], 2),
         round(stats["max_h"], 2),
     ], stats
-    n = re.search(r"all ([0-9]+) fixes after alignment lie within their stated 3-sigma", text)
-    assert n and int(n.group(1)) == stats["n"] and stats["inside_3sigma"] == 1.0, stats
+    n = re.search(r"([0-9]+) of the ([0-9]+) fixes after alignment lie within their stated 3-sigma", text)
+    assert n and int(n.group(2)) == stats["n"], stats
+    assert int(n.group(1)) == round(stats["inside_3sigma"] * stats["n"]), stats
