@@ -42,10 +42,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from insgps_ros.graph.align import Aligner
+from insgps_ros.graph.constraints import MotionConstraints
 from insgps_ros.graph.frames import MapFrame, OdomFrame, bias_to_imu, nav_to_odom, odom_to_nav
 from insgps_ros.graph.history import History, Rows
 from insgps_ros.graph.inputs import FAR, INVALID, LOOP, OK, RANGE, RELEASE, ImuGate, Mounting, fix_problem
-from insgps_ros.graph.ins import STAMP_TOLERANCE, InsComponent, SampleArrays, StateBlock, sample_arrays
+from insgps_ros.graph.ins import STAMP_TOLERANCE, InsComponent, StateBlock
 from insgps_ros.graph.outputs import EpochRecord, FusedRun, FusedState, FusionCounters, FusionOutput, InsRun
 from insgps_ros.graph.params import ParameterError, Value, check_value, imu_error_states, imu_noise
 from insgps_ros.graph.plausibility import (
@@ -70,6 +71,8 @@ from insgps_ros.graph.types import (
     ImuSample,
     Odom,
     PoseStamped,
+    SampleArrays,
+    sample_arrays,
 )
 from insgps_ros.nav.chi2 import chi2_threshold
 from insgps_ros.nav.earth import C_e_n, C_n_e, ecef_to_geodetic, geodetic_to_ecef
@@ -216,6 +219,7 @@ class FusionComponent:
         self.mounting = Mounting.from_rpy_deg(values["imu.mounting_rpy"])  # type: ignore[arg-type]
         lever = np.asarray(values["gnss.lever_arm"], float)
         self.aligner = Aligner(values, self._fix_covariance, lever)
+        self.constraints = MotionConstraints(values)
         self._navs: History[NavState] = History()  # recent corrected states, for late fixes
         self._rejected_since = math.inf  # first of the current run of gate rejections, s
         self._init_frames()
@@ -283,8 +287,9 @@ class FusionComponent:
         """Many ``/imu/data`` samples in arrival order: what :meth:`on_imu` of each gives, in one output.
 
         With the INS hosted (``ins.mode: internal`` or ``share_ins``), the
-        filter aligned, the mounting the identity and no fix waiting for its
-        state, the samples the gate passes plainly are integrated by the INS in
+        filter aligned and no fix waiting for its state, the samples the gate
+        passes plainly (rotated into the body frame as arrays, and as samples
+        made on access) are integrated by the INS in
         one call (:meth:`InsComponent.step_block`; no correction can come
         between them) and then go through the filter one by one as in
         :meth:`on_imu`; any other sample is :meth:`on_imu`'s. ``arrays``: the
@@ -293,6 +298,7 @@ class FusionComponent:
         """
         out = FusionOutput()
         n, i = len(samples), 0
+        body: tuple[Sequence[ImuSample], SampleArrays] | None = None  # the samples in the body frame
         while i < n:
             ins, gate = self.ins, self.gate
             if not (
@@ -303,16 +309,21 @@ class FusionComponent:
                 and not self._early
                 and not self._fixes
                 and not self._velocities
-                and self.mounting.identity
             ):
                 out.extend(self.on_imu(samples[i]))
                 i += 1
                 continue
             if arrays is None:
                 arrays = sample_arrays(samples)
-            k = gate.check_run(arrays.t[i:], arrays.finite[i:], arrays.f[i:], arrays.w[i:])
+            if body is None:
+                body = self.mounting.apply_block(samples, arrays)
+            # A run ends with the sample that brings a constraint update (if one is due in it).
+            due = self.constraints.first_due(arrays.t[i:])
+            end = n if due is None else i + due + 1
+            # (the ranges are the sensor's: checked on its own axes)
+            k = gate.check_run(arrays.t[i:end], arrays.finite[i:end], arrays.f[i:end], arrays.w[i:end])
             if k:
-                self._imu_run(samples, arrays, i, i + k, ins, out)
+                self._imu_run(*body, i, i + k, ins, out)
                 i += k
             if i < n:  # a sample the gate does not pass plainly (or one after a gap): as on_imu
                 out.extend(self._gated(samples[i]))  # (a host's samples may be made on access: once)
@@ -339,7 +350,11 @@ class FusionComponent:
         run = samples[a:b]
         sub = SampleArrays(arrays.t[a:b], arrays.f[a:b], arrays.w[a:b], arrays.finite[a:b])
         block = ins.step_block(run, sub)
-        if not self._run_outputs(run, sub, block, out):
+        self.constraints.add_many(sub.t, sub.f, sub.w)
+        if self._run_outputs(run, sub, block, out):
+            if self.constraints.due(sub.t[-1]):
+                out.extend(self._constrain(run[-1]))
+        else:
             window = self._imu_window()
             imu = self._imu
             made = block.per_sample()
@@ -366,7 +381,6 @@ class FusionComponent:
             len(block.runs) != 1  # (the states of one integration: arrays, no state objects)
             or block.states
             or len(block.runs[0][0]) != n
-            or self.s_g is not None
             or self.odom_frame is not None
             or float(self.values["output.rate"]) > 0.0
         ):
@@ -382,14 +396,12 @@ class FusionComponent:
         C_prev = np.concatenate([prev.C_b_e[None], C_a[:-1]])
         r_prev = np.concatenate([prev.r_e[None], r_a[:-1]])
         P9 = self.ekf.P[:9, :9].copy()
-        propagated = self.ekf.predict_many(
-            C_prev, r_prev, compensate(sub.f, self.b_a, self.s_a), tau_a.tolist()
-        )
-        _, ts, r_a, v_a, C_a, w_a = block.runs[0]
+        w = self._w(sub.w)
+        f = compensate(sub.f, self.b_a, self.s_a)
+        propagated = self.ekf.predict_many(C_prev, r_prev, f, tau_a.tolist(), w if self.ekf.n_scale else None)
         if not finite(r_a, v_a, C_a, self.ekf.P):
             self._poisoned = True  # nothing of it published (_reset_nonfinite)
             return True
-        w = self._w(sub.w)
         v = self.values
         gyro_sigma = self.config.noise.gyroscope_noise_density / math.sqrt(self._dt)
         service, base, map_frame, frame = (
@@ -461,6 +473,7 @@ class FusionComponent:
         s = self.mounting.apply(s)
         self._imu.append(s.t, s)
         self._imu.trim(s.t - self._imu_window())
+        self.constraints.add(s.t, np.asarray(s.f_ib_b, float), np.asarray(s.w_ib_b, float))
         if self.internal:
             assert self.ins is not None
             nav = self.ins.step(s)
@@ -755,7 +768,7 @@ class FusionComponent:
     def _w(self, w_raw: NDArray) -> NDArray:
         """Angular rate compensated with the current gyro estimates (bias, scale, misalignment), rad/s."""
         if self._G_g is not None:
-            return self._G_g @ (w_raw - self.b_g)
+            return (w_raw - self.b_g) @ self._G_g.T  # (one sample or rows of samples)
         return compensate(w_raw, self.b_g, self.s_g)
 
     def _integrate(self, nav: NavState, s: ImuSample) -> NavState:
@@ -875,6 +888,31 @@ class FusionComponent:
         while self._fixes and self._fixes[0].t <= nav.t + STAMP_TOLERANCE:
             out.extend(self._fuse(self._fixes.popleft()))
         out.extend(self._take_velocities())
+        if self.constraints.due(nav.t):
+            out.extend(self._constrain(sample))
+        return out
+
+    def _constrain(self, sample: ImuSample) -> FusionOutput:
+        """Fuse the motion constraints due at the newest state (:mod:`insgps_ros.graph.constraints`).
+
+        Each is an update of its own at the newest state, fed back as a fix is
+        (:meth:`_feed_back`), so that a GNSS outage is bridged with them.
+        """
+        assert self.ekf is not None and self.nav is not None and self.config is not None
+        out = FusionOutput()
+        w = self._w(np.asarray(sample.w_ib_b, float))
+        fused = self._gnss_age() <= OUTAGE_AFTER
+        for m in self.constraints.measurements(self.nav, w, self._w, fused):
+            self.ekf.flush()
+            at = self.nav
+            before = (self.ekf.x.copy(), self.ekf.P.copy(), self.ekf.Phi_since.copy())
+            result = self.ekf.update(m.z, m.H, m.R, self.config.gate_probability)
+            c = self.counters
+            counts = c.constraints_accepted if result.accepted else c.constraints_rejected
+            counts[m.kind] = counts.get(m.kind, 0) + 1
+            if result.accepted:
+                self._record(before, at)
+                out.extend(self._feed_back(at))
         return out
 
     def _bridge_gap(self, gap: float, interval: float) -> None:
@@ -1444,6 +1482,11 @@ class FusionComponent:
         }
         for topic, n in self.undecodable.items():
             values[f"messages_undecodable {topic}"] = str(n)
+        if self.constraints.enabled:
+            for kind in ("nonholonomic", "zero_velocity", "zero_rate"):
+                values[f"{kind}_accepted"] = str(c.constraints_accepted.get(kind, 0))
+                values[f"{kind}_rejected_by_gate"] = str(c.constraints_rejected.get(kind, 0))
+            values["at_rest"] = str(self.nav is not None and self.constraints.at_rest(self.nav)).lower()
         for axis, a, g in zip("xyz", self.b_a, self.b_g, strict=True):
             values[f"accel_bias_{axis}_m_s2"] = f"{a:.3e}"
             values[f"gyro_bias_{axis}_rad_s"] = f"{g:.3e}"

@@ -244,3 +244,6 @@ class FusionCounters:
     #: Times the state or covariance was not finite: not published, the filter re-initialised.
     filter_resets: int = 0
     last_nis: float = math.nan
+    #: Motion-constraint updates (``constraints.*``) by kind: nonholonomic, zero_velocity, zero_rate.
+    constraints_accepted: dict[str, int] = field(default_factory=dict)
+    constraints_rejected: dict[str, int] = field(default_factory=dict)
