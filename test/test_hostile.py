@@ -532,7 +532,11 @@ def test_one_undecodable_imu_record_offline_costs_only_itself(planar, tmp_path):
                 w.write(topic, msg, ns)
     out = tmp_path / "out"
     lines: list[str] = []
-    replay_bag(spoiled, out, bag / SIM_PARAMS_FILE, log=lambda level, line: lines.append(line))
+    summary = replay_bag(spoiled, out, bag / SIM_PARAMS_FILE, log=lambda level, line: lines.append(line))
     with BagReader(out) as r:
         n = sum(1 for _ in r.messages(["/odometry/filtered"]))
-    assert n > 1500 and sum("message undecodable" in line for line in lines) == 2, lines[-5:]
+    assert n > 1500
+    # One warning per topic in the replay's summary (the fusion counts them on /diagnostics, as live).
+    assert summary.undecodable["/imu/data"] == 1 and summary.undecodable["/gps/fix"] >= 1, summary.undecodable
+    assert sum("undecodable record" in w for w in summary.warnings) == 2, summary.warnings
+    assert not any("message undecodable" in line for line in lines), lines[-5:]
