@@ -98,6 +98,15 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "15": {"filter.scale_factors": False},
     "21": {"filter.scale_factors": True},
     "27": {"filter.scale_factors": True, "filter.gyro_misalignment": True},
+    # A vessel's motion constraint (README, Motion constraints): its velocity through the water is
+    # along its keel (sway and heave loose), the water current estimated while GNSS is fused.
+    "vessel": {
+        "constraints.nonholonomic": True,
+        "constraints.lateral_sigma": 0.3,
+        "constraints.vertical_sigma": 0.6,
+        "constraints.current_time": 120.0,
+        "constraints.rate": 0.5,
+    },
 }
 # Experiment variants: INSGPS_EVAL_CONFIGS='{"name": {...params...}}' adds configs.
 CONFIGS.update(json.loads(os.environ.get("INSGPS_EVAL_CONFIGS", "{}")))
@@ -352,11 +361,17 @@ def _scale_estimates(fc: FusionComponent) -> tuple[np.ndarray, ...]:
     return tuple(out)
 
 
+#: Horizontal Mahalanobis distance squared beyond which an output is misleading: outside the 5-sigma
+#: ellipse of its own covariance (wrong and confident).
+MISLEADING_D2 = 25.0
+
+
 def _stats(prefix: str, t: np.ndarray, err: np.ndarray, cov: np.ndarray) -> dict[str, float]:
+    d2_all = np.einsum("ni,ni->n", err[:, :2], np.linalg.solve(cov[:, :2, :2], err[:, :2, None])[..., 0])
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
     sel = t >= AFTER
     e = err[sel, :2]
-    P = cov[sel, :2, :2]
-    nees = np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0])
+    nees = d2_all[sel]
     h = np.hypot(e[:, 0], e[:, 1])
     t0, t1 = OUTAGE
     inside = (t[sel] > t0) & (t[sel] <= t1)
@@ -365,6 +380,8 @@ def _stats(prefix: str, t: np.ndarray, err: np.ndarray, cov: np.ndarray) -> dict
         f"{prefix}_nees_h": float(np.mean(nees)),
         f"{prefix}_nees_outage": float(np.mean(nees[inside])),
         f"{prefix}_nees_fixes": float(np.mean(nees[~inside])),
+        # From the first output on (not only after AFTER): the seconds a user is misled.
+        f"{prefix}_misleading_s": float(np.count_nonzero(d2_all > MISLEADING_D2) * dt),
     }
 
 
@@ -544,6 +561,7 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "end_p90": float(np.percentile(end, 90)),
         }
         keys = ("fwd_rms_h", "smo_rms_h", "fwd_nees_h", "smo_nees_h", "smo_outage_max_h")
+        keys += ("fwd_misleading_s", "smo_misleading_s")
         keys += ("fwd_nees_outage", "smo_nees_outage", "fwd_nees_fixes", "smo_nees_fixes", "gnss_draw_chi2")
         for key in keys:
             vals = [r[key] for r in rs if key in r]
@@ -568,8 +586,8 @@ def markdown(table: list[dict[str, Any]], label: str = "") -> str:
         "| IMU | filter | states | runs | end of outage: mean / median / p90 (m) "
         "| smoothed max in outage (m) "
         "| RMS fwd / smo (m) | NEES_h fwd / smo | NEES_h in the outage fwd / smo (+- s.e.) "
-        "| GNSS draws around the outage, chi2 (2 for the model) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| GNSS draws around the outage, chi2 (2 for the model) | misleading s fwd / smo (total) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def nees(r: dict[str, Any], key: str) -> str:
@@ -582,7 +600,29 @@ def markdown(table: list[dict[str, Any]], label: str = "") -> str:
             f"| {r['end_mean']:.2f} / {r['end_median']:.2f} / {r['end_p90']:.2f} "
             f"| {r['smo_outage_max_h']:.2f} | {r['fwd_rms_h']:.2f} / {r['smo_rms_h']:.2f} "
             f"| {r['fwd_nees_h']:.2f} / {r['smo_nees_h']:.2f} "
-            f"| {nees(r, 'fwd_nees_outage')} / {nees(r, 'smo_nees_outage')} | {nees(r, 'gnss_draw_chi2')} |"
+            f"| {nees(r, 'fwd_nees_outage')} / {nees(r, 'smo_nees_outage')} | {nees(r, 'gnss_draw_chi2')} "
+            f"| {r['fwd_misleading_s'] * r['runs']:.1f} / {r['smo_misleading_s'] * r['runs']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def side_by_side(table: list[dict[str, Any]], sigma: float) -> str:
+    """Position fixes only beside fixes with Doppler velocities of ``sigma`` m/s, per IMU and filter."""
+    suffix = f" vel {sigma:g} m/s"
+    by = {(r["grade"], r["config"]): r for r in table}
+    lines = [
+        f"| IMU | filter | end of outage, mean (m): positions / + velocity {sigma:g} m/s | RMS fwd (m) "
+        "| NEES_h fwd | misleading s fwd (total) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (grade, config), p in by.items():
+        v = by.get((grade, config + suffix))
+        if config.endswith(suffix) or v is None:
+            continue
+        lines.append(
+            f"| {grade} | {config} | {p['end_mean']:.2f} / {v['end_mean']:.2f} "
+            f"| {p['fwd_rms_h']:.2f} / {v['fwd_rms_h']:.2f} | {p['fwd_nees_h']:.2f} / {v['fwd_nees_h']:.2f} "
+            f"| {p['fwd_misleading_s'] * p['runs']:.1f} / {v['fwd_misleading_s'] * v['runs']:.1f} |"
         )
     return "\n".join(lines)
 
@@ -648,6 +688,14 @@ def main(argv: list[str] | None = None) -> int:
         default=0.0,
         help="simulated GNSS Doppler velocity noise, m/s per ENU axis, fed to the fusion (0: none)",
     )
+    ap.add_argument(
+        "--with-velocity",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="run every job twice, position fixes only and with Doppler velocities of SIGMA m/s, "
+        "and print the two side by side",
+    )
     a = ap.parse_args(argv)
     if a.from_rows:
         with open(a.from_rows) as fh:
@@ -661,6 +709,7 @@ def main(argv: list[str] | None = None) -> int:
     # Seed-major order: an interrupted run (Ctrl-C) still has every grade and filter on its first seeds.
     configure(a.scenario)
     duration = a.duration if a.duration is not None else SCENARIOS[a.scenario][1]
+    velocities = [a.gnss_velocity_sigma] + ([a.with_velocity] if a.with_velocity > 0.0 else [])
     jobs = [
         (
             g,
@@ -669,12 +718,13 @@ def main(argv: list[str] | None = None) -> int:
             not a.no_smooth,
             a.budget,
             duration,
-            (tuple(a.sim_without), a.gnss_white_scale, a.gnss_velocity_sigma),
+            (tuple(a.sim_without), a.gnss_white_scale, vel),
             a.scenario,
         )
         for s in range(a.first_seed, a.seeds)
         for g in a.grades
         for c in a.configs
+        for vel in velocities
     ]
     t = time.perf_counter()
     rows: list[dict[str, Any]] = []
@@ -699,6 +749,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{time.perf_counter() - t:.0f} s"
     )
     print(markdown(table, a.label))
+    if a.with_velocity > 0.0:
+        print()
+        print(side_by_side(table, a.with_velocity))
     if a.budget:
         print()
         print("Error budget: horizontal error at the end of the outage from each source alone (mean norm, m)")

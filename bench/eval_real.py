@@ -258,7 +258,10 @@ def plot(results: list[OutageResult], path: Path) -> None:
     fig = new_figure(6.0 * len(groups), 4.0)
     for i, (rec, dur) in enumerate(groups):
         ax = fig.add_subplot(1, len(groups), i + 1)
-        for j, r in enumerate(x for x in results if (x.recording, x.duration) == (rec, dur)):
+        rows = [x for x in results if (x.recording, x.duration) == (rec, dur)]
+        top = 1.3 * max(max(max(r.err_h), max(r.cv_err_h)) for r in rows)
+        ax.set_ylim(0.0, top)  # (the 3 sigma lines may leave the axes: the errors are what is compared)
+        for j, r in enumerate(rows):
             c = f"C{j}"
             ax.plot(r.t, r.err_h, color=c, lw=1.4, label=f"from {r.start:g} s")
             ax.plot(r.t, 3.0 * np.asarray(r.sigma_h), color=c, lw=0.8, ls=":")
@@ -272,6 +275,17 @@ def plot(results: list[OutageResult], path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     save_figure(fig, path)
+
+
+def _rounded(x: object) -> object:
+    """Floats to 4 decimals (mm, ms), through lists and dicts: a JSON file of a reasonable size."""
+    if isinstance(x, float):
+        return round(x, 4)
+    if isinstance(x, list):
+        return [_rounded(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _rounded(v) for k, v in x.items()}
+    return x
 
 
 def _job(args: tuple[str, str, str, float, float, dict]) -> OutageResult:
@@ -316,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
         results = list(pool.map(_job, jobs))
     print(table(results))
     if args.json is not None:
-        args.json.write_text(json.dumps([asdict(r) for r in results], indent=1) + "\n")
+        args.json.write_text(json.dumps([_rounded(asdict(r)) for r in results], indent=1) + "\n")
     if args.plot is not None:
         args.plot.mkdir(parents=True, exist_ok=True)
         for rec in sorted({r.recording for r in results}):

@@ -3,6 +3,7 @@ and the fusion with them: same outputs on the block and per-sample paths, and an
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from dataclasses import replace
@@ -178,7 +179,22 @@ def test_eval_real_cuts_an_outage_into_the_husky_recording_and_bridges_it(tmp_pa
     dropped = cut_bag(HUSKY, tmp_path / "cut", "/fix", t0 + 250.0, t0 + 280.0)
     assert dropped == int(((fixes.t >= t0 + 250.0) & (fixes.t < t0 + 280.0)).sum()) > 60
     assert len(read_fixes(tmp_path / "cut", "/fix")[0].t) == len(fixes.t) - dropped
-    r = evaluate("husky", str(HUSKY), str(ROOT / "config" / "husky.yaml"), 250.0, 30.0)
+    r = evaluate("husky_gps_imu", str(HUSKY), str(ROOT / "config" / "husky.yaml"), 250.0, 30.0)
     assert r.fixes == dropped
     assert r.end_h < 5.0 and r.end_h < r.cv_end_h and r.end_h < r.hold_end_h, r
     assert r.misleading_s == 0.0 and 0.1 < r.nees_h < 3.0, r
+    # The README's eval-real table (bench/eval_real.json, `make eval-real`) is what the code measures.
+    stored = next(
+        x for x in json.loads((ROOT / "bench" / "eval_real.json").read_text())
+        if x["start"] == 250.0 and x["duration"] == 30.0
+    )
+    assert abs(stored["end_h"] - r.end_h) < 0.05 and abs(stored["max_h"] - r.max_h) < 0.05, (stored, r)
+
+
+def test_the_readme_eval_real_table_is_bench_eval_real_json():
+    from eval_real import OutageResult, table
+
+    text = (ROOT / "README.md").read_text()
+    rows = text.split("<!-- eval-real table -->\n", 1)[1].split("<!-- end of the eval-real table -->", 1)[0]
+    results = [OutageResult(**x) for x in json.loads((ROOT / "bench" / "eval_real.json").read_text())]
+    assert rows.strip() == table(results).strip(), "README: paste the table make eval-real prints"
