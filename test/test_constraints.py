@@ -198,3 +198,26 @@ def test_the_readme_eval_real_table_is_bench_eval_real_json():
     rows = text.split("<!-- eval-real table -->\n", 1)[1].split("<!-- end of the eval-real table -->", 1)[0]
     results = [OutageResult(**x) for x in json.loads((ROOT / "bench" / "eval_real.json").read_text())]
     assert rows.strip() == table(results).strip(), "README: paste the table make eval-real prints"
+
+
+def test_a_vessel_in_a_current_estimates_the_current_from_the_turns_and_holds_it():
+    """Over ground = speed along the keel + an earth-fixed current: across the keel, while GNSS is fused,
+    the current comes out of a turn in both components; in an outage it is what the constraint removes."""
+    from insgps_ros.graph.constraints import MotionConstraints
+
+    mc = MotionConstraints(
+        parse({"constraints.nonholonomic": True, "constraints.current_time": 120.0, "constraints.rate": 1.0})
+    )
+    lat, lon = math.radians(43.3), math.radians(5.35)
+    C_n_e = C_e_n(lat, lon).T
+    r_e = geodetic_to_ecef(lat, lon, 0.0)
+    current = np.array([0.3, -0.27, 0.0])
+    for k in range(240):  # 4 minutes at 1 Hz, a 180 deg turn in the middle
+        yaw = math.radians(30.0 + (180.0 if k > 140 else 180.0 * max(0, k - 100) / 40.0))
+        C_b_n = euler_to_dcm(0.0, 0.0, yaw)
+        v_n = C_b_n @ np.array([6.0, 0.0, 0.0]) + current
+        nav = NavState(float(k), r_e, C_n_e @ v_n, C_n_e @ C_b_n)
+        assert mc.measurements(nav, np.zeros(3), lambda w: w, gnss_fused=True) == []  # waits for an outage
+    assert np.allclose(C_e_n(lat, lon) @ mc.current_e, current, atol=0.02), C_e_n(lat, lon) @ mc.current_e
+    (m,) = mc.measurements(nav, np.zeros(3), lambda w: w, gnss_fused=False)  # outage: through the water
+    assert m.kind == "nonholonomic" and np.all(np.abs(m.z) < 0.02), m.z

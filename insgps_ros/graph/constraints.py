@@ -26,6 +26,7 @@ from insgps_ros.nav.constraints import (
     zero_rate_measurement,
     zero_velocity_measurement,
 )
+from insgps_ros.nav.earth import C_e_n, ecef_to_geodetic
 from insgps_ros.nav.strapdown import NavState
 
 #: Stamps this close count as the same instant, s.
@@ -72,6 +73,9 @@ class MotionConstraints:
         #: Water current (ECEF, horizontal, m/s) the non-holonomic constraint takes out of the
         #: velocity over ground: zero, or the one seen while GNSS is fused (``constraints.current_time``).
         self.current_e = np.zeros(3)
+        # Its least-squares estimate, East and North: information and its right-hand side (_track_current).
+        self._current_A = np.zeros((2, 2))
+        self._current_b = np.zeros(2)
         #: Stamp of the next update, s (the first sample at or after it brings it).
         self.next_t = -math.inf
 
@@ -98,18 +102,29 @@ class MotionConstraints:
         return k if k < len(t) else None
 
     def _track_current(self, nav: NavState) -> None:
-        """First-order average (``constraints.current_time``) of the horizontal velocity off the keel.
+        """Least-squares water current from the GNSS-aided velocity across the keel, forgetting over
+        ``constraints.current_time``.
 
-        What the GNSS-aided solution moves over ground beside the body's x axis,
-        in the local level, is the water's (a vessel's leeway is small): an
-        earth-fixed current, which an outage does not change.
+        A vessel's velocity over ground is its speed through the water along the keel plus an
+        earth-fixed current ``c`` (its leeway is small): across the keel, ``v . y_k = c . y_k``
+        with ``y_k`` the horizontal port axis. Each update adds that equation, the older ones
+        weighted down by ``exp(-dt / T)``; the turns make both components observable (on a straight
+        leg only the one across the track is, and a weak prior of no current, 1 m/s, holds the other).
         """
-        up = nav.r_e / math.sqrt(float(nav.r_e @ nav.r_e))
-        v_h = nav.v_e - (nav.v_e @ up) * up
-        x_h = nav.C_b_e[:, 0] - (nav.C_b_e[:, 0] @ up) * up
-        x_h /= math.sqrt(float(x_h @ x_h))
-        off_keel = v_h - (v_h @ x_h) * x_h
-        self.current_e += min(1.0, 1.0 / (self.rate * self.current_time)) * (off_keel - self.current_e)
+        lat, lon, _ = ecef_to_geodetic(nav.r_e)
+        C = C_e_n(float(lat), float(lon))
+        y = (C @ nav.C_b_e[:, 1])[:2]
+        norm = math.sqrt(float(y @ y))
+        if norm < 0.5:  # (heeled over beyond 60 deg: no horizontal port axis)
+            return
+        y /= norm
+        across = float(y @ (C @ nav.v_e)[:2])
+        keep = math.exp(-1.0 / (self.rate * self.current_time))
+        self._current_A = keep * self._current_A + np.outer(y, y)
+        self._current_b = keep * self._current_b + y * across
+        prior = 1.0 / (self.rate * self.current_time)  # (about one look's worth of "no current", 1 m/s)
+        c_en = np.linalg.solve(self._current_A + prior * np.eye(2), self._current_b)
+        self.current_e = C.T @ np.array([c_en[0], c_en[1], 0.0])
 
     def at_rest(self, nav: NavState) -> bool:
         """True if the zero updates apply: the IMU still and the filter's speed below the limit."""
@@ -146,7 +161,11 @@ class MotionConstraints:
             ]
         if self.nonholonomic and abs(float(nav.C_b_e[:, 0] @ nav.v_e)) >= self.min_speed:
             if self.current_time > 0.0 and gnss_fused:
+                # A vessel in a current: while GNSS is fused the current is what the solution moves
+                # beside the keel, and the constraint waits for an outage (fused beside the fixes it
+                # would turn the heading to put the current along the keel).
                 self._track_current(nav)
+                return []
             through_water = NavState(nav.t, nav.r_e, nav.v_e - self.current_e, nav.C_b_e)
             z, H = nonholonomic_measurement(through_water, w_ib_b, self.lever_arm)
             return [ConstraintMeasurement("nonholonomic", z, H, self.R_nhc)]

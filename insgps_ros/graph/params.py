@@ -289,9 +289,9 @@ PARAMETERS: tuple[Param, ...] = (
     Param(
         "constraints.current_time",
         0.0,
-        "s: a vessel's constraint is on its velocity through the water: the water current (horizontal, "
-        "earth-fixed) is averaged over this time while GNSS is fused and held through an outage; "
-        "0: no current (a ground vehicle)",
+        "s: a vessel in a current: while GNSS is fused the water current is estimated (least squares "
+        "across the keel, forgetting over this time) and the constraint, on the velocity through the "
+        "water, waits for an outage; 0: no current, the constraint always (a ground vehicle)",
         (FUSION,),
     ),
     Param(
