@@ -97,6 +97,7 @@ class Config:
     live_duration: float = LIVE_DURATION
     replay_repeats: int = 3  # (a) in this many fresh processes: the least CPU time is reported (as timeit)
     smooth: bool = True  # (a) once more with the smoother (``insgps replay --smooth``)
+    variants: bool = True  # (a) with the filter settings of VARIANTS too
 
     @classmethod
     def offline(cls, work: Path, repeats: int = 3) -> Config:
@@ -106,7 +107,8 @@ class Config:
     @classmethod
     def quick(cls, work: Path) -> Config:
         """A few seconds of everything (smoke test)."""
-        return cls(work, 40.0, 60.0, {100.0: 30.0, 400.0: 15.0}, False, ((100.0, "internal", None),), 15.0, 1)
+        live = ((100.0, "internal", None),)
+        return cls(work, 40.0, 60.0, {100.0: 30.0, 400.0: 15.0}, False, live, 15.0, 1, variants=False)
 
 
 # --------------------------------------------------------------------------- bags
@@ -203,9 +205,11 @@ def peak_rss_mb() -> float:
     return rss / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)
 
 
-def replay_in_subprocess(bag: Path, out: Path, keep: bool = False, smooth: bool = False) -> dict[str, Any]:
+def replay_in_subprocess(
+    bag: Path, out: Path, keep: bool = False, smooth: bool = False, params: Path | None = None
+) -> dict[str, Any]:
     """Replay ``bag`` into ``out`` in a fresh Python process (``insgps replay --smooth`` with ``smooth``);
-    wall/CPU time, samples, peak RSS."""
+    wall/CPU time, samples, peak RSS. ``params``: the bag's own parameter file unless given."""
     from insgps_ros.replay import SIM_PARAMS_FILE
 
     if out.exists():
@@ -216,7 +220,7 @@ def replay_in_subprocess(bag: Path, out: Path, keep: bool = False, smooth: bool 
         "--child-replay",
         str(bag),
         str(out),
-        str(bag / SIM_PARAMS_FILE),
+        str(params or bag / SIM_PARAMS_FILE),
         *(["--smooth"] if smooth else []),
     ]
     proc = subprocess.run(cmd, check=True, capture_output=True, text=True, env=_env())
@@ -229,6 +233,59 @@ def replay_in_subprocess(bag: Path, out: Path, keep: bool = False, smooth: bool 
     if not keep:
         shutil.rmtree(out, ignore_errors=True)
     return result
+
+
+#: Filter settings that must keep the replay at full speed (issue 23): label -> parameter overrides
+#: (a mounting also rotates the bag's IMU into that frame, so the filter sees the same motion).
+VARIANTS: dict[str, dict[str, Any]] = {
+    "consumer preset: 30 states (scale factors, Gauss-Markov bias states)": {"imu.grade": "consumer"},
+    "27 INS states (gyro misalignment)": {
+        "filter.scale_factors": True,
+        "filter.gyro_misalignment": True,
+        "imu.gyroscope_scale_sigma": 300.0,
+        "ins.mode": "internal",
+    },
+    "IMU mounted at roll 10, pitch -5, yaw 30 deg": {"imu.mounting_rpy": [10.0, -5.0, 30.0]},
+    "non-holonomic constraint at 2 Hz": {"constraints.nonholonomic": True},
+}
+
+
+def variant_input(work: Path, bag: Path, label: str) -> tuple[Path, Path]:
+    """The bag (rotated into the variant's IMU frame if it has a mounting) and its parameter file."""
+    import yaml
+
+    from insgps_ros.bag import BagReader, BagWriter
+    from insgps_ros.graph.cdr import imu_from_cdr, imu_to_cdr
+    from insgps_ros.graph.types import ImuSample
+    from insgps_ros.nav.rotation import euler_to_dcm
+    from insgps_ros.replay import SIM_PARAMS_FILE
+
+    overrides = VARIANTS[label]
+    doc = yaml.safe_load((bag / SIM_PARAMS_FILE).read_text())
+    doc["/**"]["ros__parameters"].update(overrides)
+    key = hashlib.sha256(label.encode()).hexdigest()[:8]
+    params = work / f"variant_{key}.yaml"
+    params.write_text(yaml.safe_dump(doc))
+    rpy = overrides.get("imu.mounting_rpy")
+    if rpy is None:
+        return bag, params
+    rotated = work / f"{bag.name}_imu_{key}"
+    stamp = rotated / "bench_input.json"
+    want = {"from": json.loads((bag / "bench_input.json").read_text()), "mounting_rpy": rpy}
+    if stamp.is_file() and json.loads(stamp.read_text()) == want:
+        return rotated, params
+    shutil.rmtree(rotated, ignore_errors=True)
+    C_b_imu = euler_to_dcm(*np.radians(rpy)).T  # body -> IMU axes
+    with BagReader(bag) as r, BagWriter(rotated) as w:
+        for name, msgtype in r.topics().items():
+            w.add_topic(name, msgtype, "sensor")
+        for topic, ns, data in r.raw_messages():
+            if topic == "/imu/data":
+                x = imu_from_cdr(data)
+                data = imu_to_cdr(ImuSample(x.t, C_b_imu @ x.f_ib_b, C_b_imu @ x.w_ib_b, None, x.frame_id))
+            w.write_cdr(topic, data, ns)
+    stamp.write_text(json.dumps(want))
+    return rotated, params
 
 
 def _bag_duration(bag: Path) -> float:
@@ -584,6 +641,12 @@ def run(config: Config, log: Any = print) -> dict[str, Any]:
     if config.smooth:
         log("(a) and with --smooth")
         results["replay_smooth"] = replay_in_subprocess(bag, out, smooth=True)
+    results["replay_variants"] = {}
+    for label in VARIANTS if config.variants else ():
+        log(f"(a) with {label}")
+        vbag, vparams = variant_input(work, bag, label)
+        runs = [replay_in_subprocess(vbag, out, params=vparams) for _ in range(config.replay_repeats)]
+        results["replay_variants"][label] = min(runs, key=lambda r: r["cpu_s"])
 
     results["timing"] = {}
     for rate, duration in config.timing.items():
@@ -671,6 +734,11 @@ def format_table(res: dict[str, Any]) -> str:
         lines.append(
             f"    with --smooth: CPU {sm['cpu_s']:.1f} s, {sm['cpu_s'] / a['cpu_s']:.2f}x the forward "
             f"replay's, {sm['realtime_factor_cpu']:.1f}x real time"
+        )
+    for label, v in res.get("replay_variants", {}).items():
+        ok = v["realtime_factor"] >= T["realtime_factor"]
+        lines.append(
+            f"    {label}: {v['realtime_factor']:.1f}x (CPU {v['realtime_factor_cpu']:.1f}x; {_verdict(ok)})"
         )
     if res["timing"]:
         lines += [
